@@ -1,0 +1,253 @@
+//! The `idp3` command-line tool. A thin layer: it parses arguments, calls the library and prints.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use idp3::bench::sim::{reaching_run, run_mujoco_peer, SimReport};
+use idp3::robot::RobotModel;
+use idp3::scene::Scene;
+use idp3::sim::SimConfig;
+
+#[derive(Parser)]
+#[command(
+    name = "idp3",
+    version,
+    about = "Simulation-first harness for generalizable humanoid manipulation with 3D diffusion policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run a scene headless with the robot following a contact-free reaching trajectory.
+    Sim(SimArgs),
+    /// Benchmarks that print JSON.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Args)]
+struct SimArgs {
+    /// Scene file (TOML); default: the embedded lab scene.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Simulated seconds.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Physics speed and tracking on the lab scene; with Python's `mujoco`, MuJoCo on the same work.
+    Sim(BenchSimArgs),
+}
+
+#[derive(Args)]
+struct BenchSimArgs {
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Simulated seconds per repetition.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Repetitions; the median speed is reported.
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+    /// Skip the MuJoCo peer.
+    #[arg(long)]
+    no_peer: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+fn load_scene(path: Option<&Path>) -> Result<(Scene, RobotModel)> {
+    let scene = match path {
+        Some(p) => Scene::load(p)?,
+        None => Scene::lab(),
+    };
+    let model = match &scene.robot {
+        Some(urdf) => RobotModel::from_file(urdf)?,
+        None => RobotModel::default_gr1()?,
+    };
+    Ok((scene, model))
+}
+
+fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(total);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ticks {msg}",
+        )
+        .expect("valid template"),
+    );
+    pb
+}
+
+fn print_sim_report(r: &SimReport) {
+    println!("scene               {}", r.scene);
+    println!("sim seconds         {:.2}", r.sim_seconds);
+    println!("wall seconds        {:.3}", r.wall_seconds);
+    println!("real-time factor    {:.1}x", r.realtime_factor);
+    println!(
+        "physics step        {:.3} ms ({} steps, {:.0} steps/s, {} solver iteration)",
+        r.physics_step_s * 1e3,
+        r.steps,
+        r.steps_per_s,
+        r.solver_iterations
+    );
+    println!(
+        "mean contacts       {:.2} (robot-environment {:.2})",
+        r.mean_contacts, r.mean_robot_contacts
+    );
+    println!(
+        "tracking RMS (arms) {:.5} rad (worst {} {:.5})",
+        r.tracking_rms_rad, r.tracking_worst_joint, r.tracking_worst_rms_rad
+    );
+    println!(
+        "tracking RMS hands  {:.5} rad, waist/head {:.5} rad",
+        r.hand_tracking_rms_rad, r.trunk_tracking_rms_rad
+    );
+    for (name, d) in &r.object_displacement_m {
+        println!("{name:<19} moved {:.2} mm", d * 1e3);
+    }
+}
+
+fn cmd_sim(a: SimArgs) -> Result<()> {
+    let (scene, model) = load_scene(a.scene.as_deref())?;
+    if !(a.seconds > 0.0 && a.seconds.is_finite()) {
+        anyhow::bail!("--seconds must be a positive number, got {}", a.seconds);
+    }
+    let config = SimConfig::default();
+    let ticks = (a.seconds / config.control_period).round() as u64;
+    let pb = progress_bar(ticks, a.json);
+    let (report, _) = reaching_run(&scene, model, config, a.seed, a.seconds, |i, _| {
+        pb.set_position(i)
+    })?;
+    pb.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_sim_report(&report);
+    }
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+    v[v.len() / 2]
+}
+
+fn cmd_bench_sim(a: BenchSimArgs) -> Result<()> {
+    let (scene, model) = load_scene(a.scene.as_deref())?;
+    let config = SimConfig::default();
+    let reps = a.reps.max(1);
+    let mut reports = Vec::new();
+    let mut trace = None;
+    for rep in 0..reps {
+        if !a.json {
+            eprintln!("rapier repetition {}/{reps}", rep + 1);
+        }
+        let (r, t) = reaching_run(
+            &scene,
+            model.clone(),
+            config.clone(),
+            0,
+            a.seconds,
+            |_, _| {},
+        )?;
+        reports.push(r);
+        trace = Some(t);
+    }
+    let trace = trace.expect("at least one repetition");
+    let steps_per_s = median(reports.iter().map(|r| r.steps_per_s).collect());
+    let last = reports.last().expect("one report").clone();
+    let mut out = serde_json::json!({
+        "benchmark": "sim",
+        "scene": scene.name,
+        "physics_step_s": last.physics_step_s,
+        "sim_seconds": last.sim_seconds,
+        "reps": reps,
+        "steps_per_s": steps_per_s,
+        "steps_per_s_all": reports.iter().map(|r| r.steps_per_s).collect::<Vec<_>>(),
+        "realtime_factor": steps_per_s * last.physics_step_s,
+        "tracking_rms_rad": last.tracking_rms_rad,
+        "tracking_worst_joint": last.tracking_worst_joint,
+        "hand_tracking_rms_rad": last.hand_tracking_rms_rad,
+        "mean_contacts": last.mean_contacts,
+        "mean_robot_contacts": last.mean_robot_contacts,
+    });
+    if !a.no_peer {
+        let dir = std::env::temp_dir().join(format!("idp3-bench-sim-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let urdf_path = match &scene.robot {
+            Some(p) => p
+                .canonicalize()
+                .with_context(|| format!("cannot resolve {}", p.display()))?,
+            None => {
+                let p = dir.join("gr1t2_cart.urdf");
+                std::fs::write(&p, idp3::robot::model::DEFAULT_URDF)?;
+                p
+            }
+        };
+        if !a.json {
+            eprintln!("running the MuJoCo peer");
+        }
+        match run_mujoco_peer(&scene, &model, &urdf_path, &trace, &config, &dir) {
+            Ok(Some(peer)) => {
+                let mj = peer
+                    .get("mujoco_steps_per_s")
+                    .and_then(|v| v.as_f64())
+                    .unwrap_or(f64::NAN);
+                out["mujoco_steps_per_s"] = serde_json::json!(mj);
+                out["mujoco_ratio"] = serde_json::json!(steps_per_s / mj);
+                out["mujoco_tracking_rms_rad"] =
+                    peer.get("tracking_rms_rad").cloned().unwrap_or_default();
+                out["mujoco"] = peer;
+            }
+            Ok(None) => {
+                out["mujoco"] = serde_json::json!({"available": false, "reason": "python3 with the mujoco package was not found (pip install mujoco)"})
+            }
+            Err(e) => out["mujoco"] = serde_json::json!({"available": false, "reason": e}),
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "rapier  {:>8.0} steps/s  {:>5.1}x real time  arm tracking {:.5} rad",
+            steps_per_s,
+            steps_per_s * last.physics_step_s,
+            last.tracking_rms_rad
+        );
+        match out.get("mujoco_steps_per_s").and_then(|v| v.as_f64()) {
+            Some(mj) => println!("mujoco  {:>8.0} steps/s  {:>5.1}x real time  arm tracking {:.5} rad  (rapier/mujoco {:.2})", mj, mj * last.physics_step_s, out["mujoco_tracking_rms_rad"].as_f64().unwrap_or(f64::NAN), steps_per_s / mj),
+            None => println!("mujoco  not run: {}", out["mujoco"]["reason"].as_str().unwrap_or("--no-peer")),
+        }
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Cmd::Sim(a) => cmd_sim(a),
+        Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
+    }
+}

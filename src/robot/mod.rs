@@ -1,0 +1,29 @@
+//! The robot: its URDF model, the named joint layouts iDP3 uses (32-d state, 25-d action), and the
+//! conversion between those channels and URDF joints.
+
+pub mod layout;
+pub mod model;
+
+pub use layout::{Channel, ChannelUnit, JointLayout};
+pub use model::{Geometry, JointId, JointKind, JointLimits, JointSpec, LinkId, RobotModel};
+
+/// Errors from reading or querying a robot description.
+#[derive(Debug, thiserror::Error)]
+pub enum RobotError {
+    #[error("cannot read robot description {file}: {message}")]
+    Io { file: String, message: String },
+    #[error("malformed URDF {file}: {message}")]
+    Urdf { file: String, message: String },
+    #[error("invalid URDF {file}: {item}: {message}")]
+    Invalid {
+        file: String,
+        item: String,
+        message: String,
+    },
+    #[error("robot '{robot}' has no link named '{link}'")]
+    MissingLink { robot: String, link: String },
+    #[error("robot '{robot}' has no joint named '{joint}'")]
+    MissingJoint { robot: String, joint: String },
+    #[error("layout channel '{channel}': {message}")]
+    Layout { channel: String, message: String },
+}
