@@ -41,6 +41,9 @@ struct SimArgs {
     seconds: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Physics steps per 1/15 s control period (default 24: a 2.78 ms step).
+    #[arg(long)]
+    substeps: Option<u32>,
     /// Print JSON instead of text.
     #[arg(long)]
     json: bool,
@@ -62,6 +65,9 @@ struct BenchSimArgs {
     /// Repetitions; the median speed is reported.
     #[arg(long, default_value_t = 3)]
     reps: usize,
+    /// Physics steps per 1/15 s control period (default 24: a 2.78 ms step).
+    #[arg(long)]
+    substeps: Option<u32>,
     /// Skip the MuJoCo peer.
     #[arg(long)]
     no_peer: bool,
@@ -79,6 +85,14 @@ fn load_scene(path: Option<&Path>) -> Result<(Scene, RobotModel)> {
         None => RobotModel::default_gr1()?,
     };
     Ok((scene, model))
+}
+
+fn sim_config(substeps: Option<u32>) -> SimConfig {
+    let mut c = SimConfig::default();
+    if let Some(n) = substeps {
+        c.substeps = n;
+    }
+    c
 }
 
 fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
@@ -129,7 +143,7 @@ fn cmd_sim(a: SimArgs) -> Result<()> {
     if !(a.seconds > 0.0 && a.seconds.is_finite()) {
         anyhow::bail!("--seconds must be a positive number, got {}", a.seconds);
     }
-    let config = SimConfig::default();
+    let config = sim_config(a.substeps);
     let ticks = (a.seconds / config.control_period).round() as u64;
     let pb = progress_bar(ticks, a.json);
     let (report, _) = reaching_run(&scene, model, config, a.seed, a.seconds, |i, _| {
@@ -151,7 +165,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn cmd_bench_sim(a: BenchSimArgs) -> Result<()> {
     let (scene, model) = load_scene(a.scene.as_deref())?;
-    let config = SimConfig::default();
+    let config = sim_config(a.substeps);
     let reps = a.reps.max(1);
     let mut reports = Vec::new();
     let mut trace = None;
@@ -204,22 +218,62 @@ fn cmd_bench_sim(a: BenchSimArgs) -> Result<()> {
         if !a.json {
             eprintln!("running the MuJoCo peer");
         }
-        match run_mujoco_peer(&scene, &model, &urdf_path, &trace, &config, &dir) {
-            Ok(Some(peer)) => {
-                let mj = peer
+        // MuJoCo at the same step first; if it diverges with these servo gains, at half the step.
+        let mut dt = config.dt();
+        let mut diverged_at = Vec::new();
+        let mut peer = None;
+        for _ in 0..3 {
+            match run_mujoco_peer(&scene, &model, &urdf_path, &trace, &config, dt, &dir) {
+                Ok(Some(v)) if idp3::bench::sim::peer_diverged(&v) => {
+                    diverged_at.push(dt);
+                    dt /= 2.0;
+                }
+                Ok(Some(v)) => {
+                    peer = Some(Ok(v));
+                    break;
+                }
+                Ok(None) => {
+                    peer = Some(Err(
+                        "python3 with the mujoco package was not found (pip install mujoco)"
+                            .to_string(),
+                    ));
+                    break;
+                }
+                Err(e) => {
+                    peer = Some(Err(e));
+                    break;
+                }
+            }
+        }
+        out["mujoco_diverged_at_dt_s"] = serde_json::json!(diverged_at);
+        match peer {
+            Some(Ok(v)) => {
+                let mj = v
                     .get("mujoco_steps_per_s")
-                    .and_then(|v| v.as_f64())
+                    .and_then(|x| x.as_f64())
                     .unwrap_or(f64::NAN);
+                let mj_rtf = mj * dt;
+                out["mujoco_dt_s"] = serde_json::json!(dt);
                 out["mujoco_steps_per_s"] = serde_json::json!(mj);
-                out["mujoco_ratio"] = serde_json::json!(steps_per_s / mj);
+                out["mujoco_realtime_factor"] = serde_json::json!(mj_rtf);
+                // Steps per second compare only at the same step; real-time factors always.
+                out["mujoco_ratio"] = if diverged_at.is_empty() {
+                    serde_json::json!(steps_per_s / mj)
+                } else {
+                    serde_json::Value::Null
+                };
+                out["mujoco_realtime_ratio"] =
+                    serde_json::json!(steps_per_s * last.physics_step_s / mj_rtf);
                 out["mujoco_tracking_rms_rad"] =
-                    peer.get("tracking_rms_rad").cloned().unwrap_or_default();
-                out["mujoco"] = peer;
+                    v.get("tracking_rms_rad").cloned().unwrap_or_default();
+                out["mujoco"] = v;
             }
-            Ok(None) => {
-                out["mujoco"] = serde_json::json!({"available": false, "reason": "python3 with the mujoco package was not found (pip install mujoco)"})
+            Some(Err(reason)) => {
+                out["mujoco"] = serde_json::json!({"available": false, "reason": reason})
             }
-            Err(e) => out["mujoco"] = serde_json::json!({"available": false, "reason": e}),
+            None => {
+                out["mujoco"] = serde_json::json!({"available": true, "diverged": true, "reason": "MuJoCo diverged at every step tried"})
+            }
         }
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -233,7 +287,14 @@ fn cmd_bench_sim(a: BenchSimArgs) -> Result<()> {
             last.tracking_rms_rad
         );
         match out.get("mujoco_steps_per_s").and_then(|v| v.as_f64()) {
-            Some(mj) => println!("mujoco  {:>8.0} steps/s  {:>5.1}x real time  arm tracking {:.5} rad  (rapier/mujoco {:.2})", mj, mj * last.physics_step_s, out["mujoco_tracking_rms_rad"].as_f64().unwrap_or(f64::NAN), steps_per_s / mj),
+            Some(mj) => println!(
+                "mujoco  {:>8.0} steps/s  {:>5.1}x real time  arm tracking {:.5} rad  at {:.3} ms  (rapier/mujoco real-time {:.2})",
+                mj,
+                out["mujoco_realtime_factor"].as_f64().unwrap_or(f64::NAN),
+                out["mujoco_tracking_rms_rad"].as_f64().unwrap_or(f64::NAN),
+                out["mujoco_dt_s"].as_f64().unwrap_or(f64::NAN) * 1e3,
+                out["mujoco_realtime_ratio"].as_f64().unwrap_or(f64::NAN)
+            ),
             None => println!("mujoco  not run: {}", out["mujoco"]["reason"].as_str().unwrap_or("--no-peer")),
         }
     }

@@ -197,6 +197,7 @@ pub fn run_mujoco_peer(
     urdf_path: &Path,
     trace: &PeerTrace,
     config: &SimConfig,
+    dt: f64,
     work_dir: &Path,
 ) -> Result<Option<serde_json::Value>, String> {
     let seconds = trace.targets.len() as f64 * config.control_period;
@@ -231,7 +232,7 @@ pub fn run_mujoco_peer(
         .collect();
     let spec = serde_json::json!({
         "urdf": urdf_path,
-        "dt": config.dt(),
+        "dt": dt,
         "control_dt": config.control_period,
         "seconds": seconds,
         "cart": {"x": instance.cart_x, "y": instance.cart_y, "yaw": instance.cart_yaw, "lift": instance.lift},
@@ -279,4 +280,9 @@ pub fn run_mujoco_peer(
         return Ok(None);
     }
     Ok(Some(v))
+}
+
+/// Whether a peer result shows a diverged simulation (non-finite or radian-scale tracking error).
+pub fn peer_diverged(v: &serde_json::Value) -> bool {
+    !matches!(v.get("tracking_rms_rad").and_then(|x| x.as_f64()), Some(e) if e.is_finite() && e < 0.5)
 }

@@ -54,7 +54,8 @@ pub enum SimError {
 pub struct SimConfig {
     /// Control period the physics step divides evenly (s); 1/15 s as in the paper.
     pub control_period: f64,
-    /// Physics steps per control period: 32 gives a 2.08 ms step.
+    /// Physics steps per control period: 24 gives a 2.78 ms step (see ARCHITECTURE.md for the
+    /// measured choice; 32 gives 2.08 ms).
     pub substeps: u32,
     /// Rapier solver iterations; 1 suffices because the servos are implicit springs.
     pub solver_iterations: usize,
@@ -72,7 +73,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         Self {
             control_period: 1.0 / 15.0,
-            substeps: 32,
+            substeps: 24,
             solver_iterations: 1,
             arm_omega: 60.0,
             trunk_omega: 60.0,
