@@ -9,5 +9,6 @@ pub mod control;
 pub mod hardware;
 pub mod robot;
 pub mod scene;
+pub mod sensor;
 pub mod sim;
 pub mod util;

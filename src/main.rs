@@ -9,6 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use idp3::bench::sim::{reaching_run, run_mujoco_peer, SimReport};
 use idp3::robot::RobotModel;
 use idp3::scene::Scene;
+use idp3::sensor::{L515Mode, NoiseConfig, View};
 use idp3::sim::SimConfig;
 
 #[derive(Parser)]
@@ -26,6 +27,8 @@ struct Cli {
 enum Cmd {
     /// Run a scene headless with the robot following a contact-free reaching trajectory.
     Sim(SimArgs),
+    /// Render one frame of a scene: depth, RGB, labels and point clouds as PNG and PLY files.
+    Render(RenderArgs),
     /// Benchmarks that print JSON.
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -49,10 +52,69 @@ struct SimArgs {
     json: bool,
 }
 
+#[derive(Args)]
+struct RenderArgs {
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Which camera: the robot's head camera or the scene's third-person camera.
+    #[arg(long, value_enum, default_value_t = View::Ego)]
+    view: View,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// L515 depth mode.
+    #[arg(long, value_enum, default_value_t = ModeArg::Vga)]
+    mode: ModeArg,
+    /// Noise model: the L515 defaults, iDP3's settings (0.05 m minimum distance), or none.
+    #[arg(long, value_enum, default_value_t = NoiseArg::Idp3)]
+    noise: NoiseArg,
+    /// Intrinsics calibration file (TOML: width height fx fy cx cy) overriding the mode's nominal ones.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ModeArg {
+    Xga,
+    Vga,
+    Qvga,
+}
+
+impl From<ModeArg> for L515Mode {
+    fn from(m: ModeArg) -> Self {
+        match m {
+            ModeArg::Xga => L515Mode::Xga,
+            ModeArg::Vga => L515Mode::Vga,
+            ModeArg::Qvga => L515Mode::Qvga,
+        }
+    }
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum NoiseArg {
+    L515,
+    Idp3,
+    None,
+}
+
+impl From<NoiseArg> for NoiseConfig {
+    fn from(n: NoiseArg) -> Self {
+        match n {
+            NoiseArg::L515 => NoiseConfig::default(),
+            NoiseArg::Idp3 => NoiseConfig::idp3(),
+            NoiseArg::None => NoiseConfig::zero(),
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum BenchCmd {
     /// Physics speed and tracking on the lab scene; with Python's `mujoco`, MuJoCo on the same work.
     Sim(BenchSimArgs),
+    /// Ray-casting and point-cloud speed; with Python's `open3d` or `embreex`, Embree on the same rays.
+    Render(BenchRenderArgs),
 }
 
 #[derive(Args)]
@@ -69,6 +131,20 @@ struct BenchSimArgs {
     #[arg(long)]
     substeps: Option<u32>,
     /// Skip the MuJoCo peer.
+    #[arg(long)]
+    no_peer: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct BenchRenderArgs {
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Repetitions; the best is reported.
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Skip the Embree peer.
     #[arg(long)]
     no_peer: bool,
     #[arg(long)]
@@ -154,6 +230,86 @@ fn cmd_sim(a: SimArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print_sim_report(&report);
+    }
+    Ok(())
+}
+
+fn cmd_render(a: RenderArgs) -> Result<()> {
+    let (scene, model) = load_scene(a.scene.as_deref())?;
+    let intrinsics = match &a.calibration {
+        Some(p) => Some(idp3::sensor::Intrinsics::load(p)?),
+        None => None,
+    };
+    let shot = idp3::sensor::snapshot::Snapshot {
+        view: a.view,
+        mode: a.mode.into(),
+        intrinsics,
+        noise: a.noise.into(),
+        seed: a.seed,
+    };
+    let files = idp3::sensor::snapshot::render_snapshot(&scene, model, &shot, &a.out)?;
+    for f in files {
+        println!("{}", f.display());
+    }
+    Ok(())
+}
+
+fn cmd_bench_render(a: BenchRenderArgs) -> Result<()> {
+    let (scene, model) = load_scene(a.scene.as_deref())?;
+    let (bench, sim) = idp3::bench::render::run(&scene, model, a.reps)?;
+    let mut out = serde_json::to_value(&bench)?;
+    out["benchmark"] = serde_json::json!("render");
+    if !a.no_peer {
+        let dir = std::env::temp_dir().join(format!("idp3-bench-render-{}", std::process::id()));
+        match idp3::bench::render::run_embree_peer(&sim, &dir, a.reps) {
+            Ok(Some(peer)) => {
+                let theirs = peer
+                    .get("rays_per_s_per_core")
+                    .and_then(|v| v.as_f64())
+                    .unwrap_or(f64::NAN);
+                out["embree_rays_per_s_per_core"] = serde_json::json!(theirs);
+                out["embree_ratio"] = serde_json::json!(bench.rays_per_s_per_core / theirs);
+                out["embree"] = peer;
+            }
+            Ok(None) => {
+                out["embree"] = serde_json::json!({"available": false, "reason": "python3 with open3d or embreex was not found (pip install open3d embreex)"})
+            }
+            Err(e) => out["embree"] = serde_json::json!({"available": false, "reason": e}),
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "ray casting  {:.2} Mrays/s per core ({:.2} on {} threads), {}x{}, {} primitives",
+            bench.rays_per_s_per_core / 1e6,
+            bench.rays_per_s_all_threads / 1e6,
+            bench.threads,
+            bench.width,
+            bench.height,
+            bench.primitives
+        );
+        for (mode, hz) in &bench.cloud_hz_per_core_by_mode {
+            println!(
+                "ego cloud    {hz:.1} clouds/s per core at {mode} (4096 points, whole pipeline)"
+            );
+        }
+        match out
+            .get("embree_rays_per_s_per_core")
+            .and_then(|v| v.as_f64())
+        {
+            Some(e) => println!(
+                "embree       {:.2} Mrays/s per core ({}), ratio {:.2}",
+                e / 1e6,
+                out["embree"]["backend"].as_str().unwrap_or("?"),
+                bench.rays_per_s_per_core / e
+            ),
+            None => println!(
+                "embree       not run: {}",
+                out["embree"]["reason"].as_str().unwrap_or("--no-peer")
+            ),
+        }
     }
     Ok(())
 }
@@ -309,6 +465,8 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Cmd::Sim(a) => cmd_sim(a),
+        Cmd::Render(a) => cmd_render(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
+        Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
     }
 }

@@ -85,3 +85,40 @@ fn bench_sim_without_peer_prints_json() {
     assert!(v["steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["realtime_factor"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn render_writes_the_pictures_and_clouds() {
+    let dir = std::env::temp_dir().join(format!("idp3-render-test-{}", std::process::id()));
+    for view in ["ego", "third"] {
+        let out = dir.join(view);
+        let o = idp3()
+            .args(["render", "--view", view, "--mode", "qvga", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for f in [
+            "depth.png",
+            "rgb_sensor.png",
+            "rgb_224.png",
+            "labels.png",
+            "cloud.png",
+            "cloud_camera_frame.ply",
+            "cloud_world_frame_fps1024.ply",
+        ] {
+            let p = out.join(f);
+            assert!(
+                std::fs::metadata(&p)
+                    .map(|m| m.len() > 100)
+                    .unwrap_or(false),
+                "{}",
+                p.display()
+            );
+        }
+        let ply = std::fs::read_to_string(out.join("cloud_camera_frame.ply")).unwrap();
+        assert!(ply.contains("element vertex 10000"));
+        let png = std::fs::read(out.join("rgb_224.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -274,3 +274,24 @@ fn bad_sim_config_is_named() {
     .unwrap();
     assert!(e.to_string().contains("substeps"), "{e}");
 }
+
+/// Regression: trunk links hanging from a welded link (the head from the torso, welded to the waist)
+/// took their parent's pose as the origin after the first step, dropping the head to the floor.
+#[test]
+fn trunk_links_keep_their_forward_kinematics_pose_while_stepping() {
+    let mut sim = lab_sim(0);
+    let m = sim.model().clone();
+    let cam = m.require_link("head_camera_optical_frame").unwrap();
+    let base = m.require_link("base_link").unwrap();
+    let before = sim.link_pose(cam);
+    sim.advance(0.5).unwrap();
+    let after = sim.link_pose(cam);
+    assert!(
+        (after.translation - before.translation).length() < 0.005,
+        "{before:?} -> {after:?}"
+    );
+    // And it agrees with the model's kinematics at the measured joint positions.
+    let fk = m.forward_kinematics(sim.link_pose(m.root), sim.joint_positions());
+    assert!((fk[cam].translation - after.translation).length() < 1e-3);
+    assert!((fk[base].translation - sim.link_pose(base).translation).length() < 1e-4);
+}

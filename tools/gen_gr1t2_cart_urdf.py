@@ -198,8 +198,9 @@ link("head_pitch_link", 0.06, (-0.0021765, -4.18e-07, 0.017509), (2.509e-05, 1.7
 joint("head_yaw_joint", "revolute", "head_pitch_link", "head_yaw_link", (0, 0, 0.0513), axis=(0, 0, 1), lower=-2.71, upper=2.71, effort=5.25, vel=15.08)
 link("head_yaw_link", 1.58, (0.02710, -0.00206, 0.09577), (7.54439e-3, 0.01013433, 5.65975e-3, 7.210e-5, 9.5183e-4, 5.051e-5),
      [("sphere", (0.0165, -0.0015, 0.089), 0.108)], "shell_white")
-# The L515 mount pose is unpublished (reference 7.9): the camera sits on the face, tilted 0.35 rad down.
-joint("head_camera_joint", "fixed", "head_yaw_link", "head_camera_link", (0.118, 0, 0.085), rpy=(0, 0.35, 0))
+# The L515 mount pose is unpublished (reference 7.9): the camera sits on the face, tilted 0.55 rad down
+# so that, with the head pitched 0.35 rad, the workspace in front of the hands lies within 1 m (iDP3 crop).
+joint("head_camera_joint", "fixed", "head_yaw_link", "head_camera_link", (0.118, 0, 0.085), rpy=(0, 0.55, 0))
 link("head_camera_link", 0.1, (0, 0, 0), (3e-5, 3e-5, 3e-5, 0, 0, 0), [("cylinder", (0, 0, 0), (0, PI / 2, 0), 0.0305, 0.026)], "camera_black")
 joint("head_camera_optical_joint", "fixed", "head_camera_link", "head_camera_optical_frame", (0.013, 0, 0), rpy=(-PI / 2, 0, -PI / 2))
 link("head_camera_optical_frame")

@@ -197,7 +197,7 @@
     </collision>
   </link>
   <joint name="head_camera_joint" type="fixed">
-    <origin xyz="0.118 0 0.085" rpy="0 0.35 0"/>
+    <origin xyz="0.118 0 0.085" rpy="0 0.55 0"/>
     <parent link="head_yaw_link"/>
     <child link="head_camera_link"/>
   </joint>

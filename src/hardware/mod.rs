@@ -7,8 +7,11 @@
 //!   waits for the wall clock.
 //! - [`RobotBackend`]: the three together, plus the layout the backend speaks.
 //!
+//! - [`DepthCamera`]: named depth cameras (the L515 on the head, a third-person one), each frame
+//!   in the same form whether rendered or read from a device.
+//!
 //! Decorators wrap a backend and are backends themselves: [`safety::SafetyLayer`] limits every
-//! command. The depth camera joins these traits with the sensor.
+//! command.
 
 pub mod control_loop;
 pub mod safety;
@@ -31,6 +34,12 @@ pub enum HalError {
     WidthMismatch { expected: usize, got: usize },
     #[error("controller failed at tick {tick}: {message}")]
     Controller { tick: u64, message: String },
+    #[error("backend '{backend}' has no camera '{camera}' (it has: {available})")]
+    NoSuchCamera {
+        backend: String,
+        camera: String,
+        available: String,
+    },
 }
 
 /// One measurement of the robot's joints.
@@ -58,6 +67,13 @@ pub trait Clock {
     fn now(&self) -> f64;
     /// Returns once the backend time has reached `t`.
     fn wait_until(&mut self, t: f64) -> Result<(), HalError>;
+}
+
+/// Depth cameras of a backend, by name.
+pub trait DepthCamera {
+    fn camera_names(&self) -> Vec<String>;
+    /// The next frame of `camera`.
+    fn capture(&mut self, camera: &str) -> Result<crate::sensor::DepthFrame, HalError>;
 }
 
 /// A complete robot backend.

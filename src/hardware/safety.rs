@@ -202,6 +202,16 @@ impl<B: RobotBackend> RobotBackend for SafetyLayer<B> {
     }
 }
 
+impl<B: super::DepthCamera> super::DepthCamera for SafetyLayer<B> {
+    fn camera_names(&self) -> Vec<String> {
+        self.inner.camera_names()
+    }
+
+    fn capture(&mut self, camera: &str) -> Result<crate::sensor::DepthFrame, HalError> {
+        self.inner.capture(camera)
+    }
+}
+
 /// The last target the layer let through, if any.
 impl<B> SafetyLayer<B> {
     pub fn last_target(&self) -> Option<&[f32]> {

@@ -1,20 +1,34 @@
 //! The simulator as a HAL backend. Commands start a first-order hold over one control period;
 //! waiting on the clock advances physics.
 
-use super::{Clock, HalError, JointCommander, JointState, JointStateReader, RobotBackend};
+use super::{
+    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, RobotBackend,
+};
 use crate::robot::JointLayout;
+use crate::sensor::{DepthFrame, SimCamera};
 use crate::sim::Simulator;
 
 pub struct SimBackend {
     pub sim: Simulator,
     /// Duration over which a new target is ramped in (the control period).
     hold: f64,
+    cameras: Vec<SimCamera>,
 }
 
 impl SimBackend {
     pub fn new(sim: Simulator) -> Self {
         let hold = sim.config().control_period;
-        Self { sim, hold }
+        Self {
+            sim,
+            hold,
+            cameras: Vec::new(),
+        }
+    }
+
+    /// Adds a simulated L515 (egocentric or third-person) readable through [`DepthCamera`].
+    pub fn with_camera(mut self, camera: SimCamera) -> Self {
+        self.cameras.push(camera);
+        self
     }
 
     fn err(e: impl std::fmt::Display) -> HalError {
@@ -53,6 +67,27 @@ impl Clock for SimBackend {
         }
         self.sim.sample_contacts();
         Ok(())
+    }
+}
+
+impl DepthCamera for SimBackend {
+    fn camera_names(&self) -> Vec<String> {
+        self.cameras.iter().map(|c| c.name.clone()).collect()
+    }
+
+    fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
+        let available = self.camera_names().join(", ");
+        let sim = &self.sim;
+        let cam = self
+            .cameras
+            .iter_mut()
+            .find(|c| c.name == camera)
+            .ok_or_else(|| HalError::NoSuchCamera {
+                backend: "sim".into(),
+                camera: camera.into(),
+                available,
+            })?;
+        Ok(cam.capture(sim))
     }
 }
 

@@ -131,7 +131,7 @@ pub fn initial_pose(model: &RobotModel, layout: &JointLayout) -> Vec<f32> {
             "left_elbow_pitch" | "right_elbow_pitch" => -1.6,
             "left_shoulder_roll" => 0.1,
             "right_shoulder_roll" => -0.1,
-            "head_pitch" => 0.3,
+            "head_pitch" => 0.35,
             n if n.contains("_hand_") => 1.0,
             _ => 0.0,
         }
@@ -197,7 +197,7 @@ pub struct Simulator {
     config: SimConfig,
     time: f64,
     steps: u64,
-    collider_links: HashMap<ColliderHandle, LinkId>,
+    collider_links: HashMap<ColliderHandle, (LinkId, usize)>,
     tracking: TrackingStats,
     tracked: Vec<usize>,
     contact_sum: u64,
@@ -488,6 +488,11 @@ impl Simulator {
 
     /// The link a collider belongs to, if it is part of the robot or cart.
     pub fn collider_link(&self, collider: ColliderHandle) -> Option<LinkId> {
+        self.collider_links.get(&collider).map(|(l, _)| *l)
+    }
+
+    /// The link and the index of its URDF shape that a robot or cart collider stands for.
+    pub fn collider_shape(&self, collider: ColliderHandle) -> Option<(LinkId, usize)> {
         self.collider_links.get(&collider).copied()
     }
 

@@ -103,8 +103,11 @@ pub(crate) struct SimRobot {
     pub link_bodies: Vec<Option<LinkBody>>,
     pub base_pose: Pose,
     trunk: TrunkServo,
-    /// Trunk bodies and their links, in topological order.
-    trunk_bodies: Vec<(LinkId, RigidBodyHandle)>,
+    /// Every trunk link in topological order, with its body when it is a body link (links welded to
+    /// a body by fixed joints have none but still need their pose for their children).
+    trunk_links: Vec<(LinkId, Option<RigidBodyHandle>)>,
+    /// Scratch: trunk link poses.
+    trunk_poses: Vec<Pose>,
     torso_link: LinkId,
     base_link: LinkId,
     arms: Vec<Arm>,
@@ -173,7 +176,7 @@ impl SimRobot {
         lift: f32,
         q0: &[f32],
         config: &SimConfig,
-        collider_links: &mut HashMap<ColliderHandle, LinkId>,
+        collider_links: &mut HashMap<ColliderHandle, (LinkId, usize)>,
     ) -> Result<Self, SimError> {
         let lift_joint = model.require_joint(CART_LIFT_JOINT)?;
         let cart_link = model.joints[lift_joint].parent;
@@ -220,7 +223,6 @@ impl SimRobot {
         for &j in model.joints_topological() {
             topo_links.push(model.joints[j].child);
         }
-        let mut trunk_bodies = Vec::new();
         for &l in &topo_links {
             let (b, _) = body_of_link[l];
             if b != l {
@@ -242,10 +244,22 @@ impl SimRobot {
                 handle,
                 offset: Pose::IDENTITY,
             });
-            if l != cart_link && arm_of(l).is_none() {
-                trunk_bodies.push((l, handle));
-            }
         }
+        let trunk_links: Vec<(LinkId, Option<RigidBodyHandle>)> = topo_links
+            .iter()
+            .copied()
+            .filter(|&l| l != cart_link && arm_of(l).is_none())
+            .map(|l| {
+                (
+                    l,
+                    if body_of_link[l].0 == l {
+                        link_bodies[l].map(|b| b.handle)
+                    } else {
+                        None
+                    },
+                )
+            })
+            .collect();
         for l in 0..n_links {
             let (b, off) = body_of_link[l];
             if b != l {
@@ -264,7 +278,7 @@ impl SimRobot {
             } else {
                 robot_groups
             };
-            for s in &model.links[l].shapes {
+            for (k, s) in model.links[l].shapes.iter().enumerate() {
                 let c = ColliderBuilder::new(collider_shape(&s.geometry))
                     .position(lb.offset * shape_pose(&s.geometry, s.origin))
                     .density(0.0)
@@ -275,7 +289,7 @@ impl SimRobot {
                 let ch = world
                     .colliders
                     .insert_with_parent(c, lb.handle, &mut world.bodies);
-                collider_links.insert(ch, l);
+                collider_links.insert(ch, (l, k));
             }
         }
 
@@ -410,7 +424,8 @@ impl SimRobot {
             link_bodies,
             base_pose,
             trunk,
-            trunk_bodies,
+            trunk_links,
+            trunk_poses: poses.clone(),
             torso_link,
             base_link,
             arms,
@@ -466,16 +481,18 @@ impl SimRobot {
             self.q[j] = qn;
             self.qd[j] = v;
         }
-        let mut poses = vec![Pose::IDENTITY; self.model.links.len()];
+        let poses = &mut self.trunk_poses;
         poses[self.base_link] = self.base_pose;
-        for &(l, h) in &self.trunk_bodies {
+        for &(l, h) in &self.trunk_links {
             if let Some(j) = self.model.links[l].parent_joint {
                 let js = &self.model.joints[j];
                 if js.kind != JointKind::Prismatic {
                     poses[l] = poses[js.parent] * js.child_pose(self.q[j]);
                 }
             }
-            world.bodies[h].set_next_kinematic_position(poses[l]);
+            if let Some(h) = h {
+                world.bodies[h].set_next_kinematic_position(poses[l]);
+            }
         }
 
         // Arms: teleport the mounts to the torso's current pose, then set the springs.

@@ -1,0 +1,237 @@
+//! `idp3 bench render`: ray-casting speed on the lab scene, the egocentric cloud rate through the whole
+//! pipeline, and Embree (Open3D or embreex) casting the same rays at the same scene as triangles.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::robot::RobotModel;
+use crate::scene::Scene;
+use crate::sensor::pointcloud::egocentric_cloud;
+use crate::sensor::render::{render, RenderOptions};
+use crate::sensor::{L515Mode, NoiseConfig, SceneGeometry, SimCamera};
+use crate::sim::{SimConfig, SimError, Simulator};
+use crate::util::rng::Rng;
+
+/// The Embree peer, embedded so the benchmark works from any directory.
+pub const EMBREE_PEER: &str = include_str!("../../bench/embree_peer.py");
+
+#[derive(Clone, Debug, Serialize)]
+pub struct RenderBench {
+    pub scene: String,
+    pub width: u32,
+    pub height: u32,
+    pub primitives: usize,
+    /// Primary rays (closest hit, depth only) per second on one thread.
+    pub rays_per_s_per_core: f64,
+    /// The same with every available thread.
+    pub rays_per_s_all_threads: f64,
+    pub threads: usize,
+    /// Egocentric 4096-point clouds per second on one thread, whole pipeline (geometry from the
+    /// simulator, render with colour, noise, clip, back-projection, crop, voxel grid, sampling), in
+    /// `cloud_mode`; `cloud_hz_per_core_by_mode` has every L515 mode.
+    pub cloud_hz_per_core: f64,
+    pub cloud_mode: String,
+    pub cloud_hz_per_core_by_mode: Vec<(String, f64)>,
+}
+
+fn best_of<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
+    let mut best = f64::INFINITY;
+    let mut last = None;
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        let out = f();
+        best = best.min(t.elapsed().as_secs_f64());
+        last = Some(out);
+    }
+    (best, last.expect("at least one repetition"))
+}
+
+/// The lab scene with the robot at its start pose, settled for half a second.
+pub fn lab_sim(scene: &Scene, model: RobotModel) -> Result<Simulator, SimError> {
+    let mut sim = Simulator::new(scene, &scene.sample(0), model, SimConfig::default())?;
+    sim.advance(0.5)?;
+    Ok(sim)
+}
+
+pub fn run(
+    scene: &Scene,
+    model: RobotModel,
+    reps: usize,
+) -> Result<(RenderBench, Simulator), SimError> {
+    let sim = lab_sim(scene, model)?;
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| SimError::Model(e.to_string()))?;
+    let cam = SimCamera::egocentric(&sim, L515Mode::Vga, NoiseConfig::idp3(), 0)
+        .map_err(|e| SimError::Model(e.to_string()))?;
+    let geo = SceneGeometry::from_sim(&sim);
+    let pose = cam.pose(&sim);
+    let intr = cam.intrinsics;
+    let opts = RenderOptions {
+        max_depth: 20.0,
+        shade: false,
+    };
+    let (t1, _) = one.install(|| best_of(reps, || render(&geo, &pose, &intr, &opts)));
+    let (tn, _) = best_of(reps, || render(&geo, &pose, &intr, &opts));
+    let rays = intr.pixels() as f64;
+
+    let mut by_mode = Vec::new();
+    for (name, mode) in [
+        ("xga", L515Mode::Xga),
+        ("vga", L515Mode::Vga),
+        ("qvga", L515Mode::Qvga),
+    ] {
+        let mut cam = SimCamera::egocentric(&sim, mode, NoiseConfig::idp3(), 0)
+            .map_err(|e| SimError::Model(e.to_string()))?;
+        let mut rng = Rng::new(0);
+        let frames = 10;
+        let (t, _) = one.install(|| {
+            best_of(reps, || {
+                for _ in 0..frames {
+                    let f = cam.capture(&sim);
+                    std::hint::black_box(egocentric_cloud(
+                        &f.depth,
+                        Some(&f.color),
+                        &f.intrinsics,
+                        4096,
+                        &mut rng,
+                    ));
+                }
+            })
+        });
+        by_mode.push((name.to_string(), frames as f64 / t));
+    }
+    let cloud_mode = "qvga".to_string();
+    let cloud_hz_per_core = by_mode
+        .iter()
+        .find(|(n, _)| *n == cloud_mode)
+        .map(|m| m.1)
+        .unwrap_or(0.0);
+    Ok((
+        RenderBench {
+            scene: scene.name.clone(),
+            width: intr.width,
+            height: intr.height,
+            primitives: geo.prims.len(),
+            rays_per_s_per_core: rays / t1,
+            rays_per_s_all_threads: rays / tn,
+            threads: rayon::current_num_threads(),
+            cloud_hz_per_core,
+            cloud_mode,
+            cloud_hz_per_core_by_mode: by_mode,
+        },
+        sim,
+    ))
+}
+
+/// Exports the benchmark's frame as triangles and rays, runs the Embree peer on one thread, and
+/// compares its depths with ours. `Ok(None)` when Python, Open3D and embreex are all missing.
+pub fn run_embree_peer(
+    sim: &Simulator,
+    work_dir: &Path,
+    reps: usize,
+) -> Result<Option<serde_json::Value>, String> {
+    let cam = SimCamera::egocentric(sim, L515Mode::Vga, NoiseConfig::idp3(), 0)
+        .map_err(|e| e.to_string())?;
+    let geo = SceneGeometry::from_sim(sim);
+    let pose = cam.pose(sim);
+    let intr = cam.intrinsics;
+    let ours = render(
+        &geo,
+        &pose,
+        &intr,
+        &RenderOptions {
+            max_depth: 1e6,
+            shade: false,
+        },
+    );
+    let tris = geo.triangles();
+    std::fs::create_dir_all(work_dir)
+        .map_err(|e| format!("cannot create {}: {e}", work_dir.display()))?;
+    let mut tri_bytes = Vec::with_capacity(tris.len() * 36);
+    for t in &tris {
+        for v in t {
+            for c in [v.x, v.y, v.z] {
+                tri_bytes.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+    }
+    let mut ray_bytes = Vec::with_capacity(intr.pixels() * 24);
+    let o = pose.translation;
+    for v in 0..intr.height {
+        for u in 0..intr.width {
+            let d = pose.rotation * intr.ray_dir(u, v);
+            for c in [o.x, o.y, o.z, d.x, d.y, d.z] {
+                ray_bytes.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+    }
+    let write = |name: &str, bytes: &[u8]| {
+        std::fs::write(work_dir.join(name), bytes).map_err(|e| format!("cannot write {name}: {e}"))
+    };
+    write("triangles.f32", &tri_bytes)?;
+    write("rays.f32", &ray_bytes)?;
+    write("meta.json", serde_json::json!({"triangles": tris.len(), "rays": intr.pixels(), "width": intr.width, "height": intr.height}).to_string().as_bytes())?;
+    write("embree_peer.py", EMBREE_PEER.as_bytes())?;
+    let out = match Command::new("python3")
+        .arg(work_dir.join("embree_peer.py"))
+        .arg("--dir")
+        .arg(work_dir)
+        .arg("--reps")
+        .arg(reps.max(1).to_string())
+        .arg("--threads")
+        .arg("1")
+        .output()
+    {
+        Ok(o) => o,
+        Err(_) => return Ok(None),
+    };
+    if !out.status.success() {
+        return Err(format!(
+            "Embree peer failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        ));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .ok_or("Embree peer printed no JSON")?;
+    let mut v: serde_json::Value =
+        serde_json::from_str(line).map_err(|e| format!("Embree peer printed bad JSON: {e}"))?;
+    if v.get("available") == Some(&serde_json::Value::Bool(false)) {
+        return Ok(None);
+    }
+    // Agreement of the two depth images (the peer sees tessellated curved shapes).
+    let bytes = std::fs::read(work_dir.join("t_hit.f32"))
+        .map_err(|e| format!("cannot read the peer's t_hit.f32: {e}"))?;
+    let theirs: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    if theirs.len() == ours.depth.len() {
+        let mut both = 0usize;
+        let mut same_hit = 0usize;
+        let mut within_2mm = 0usize;
+        for (a, b) in ours.depth.iter().zip(&theirs) {
+            let (ha, hb) = (*a > 0.0, b.is_finite());
+            if ha == hb {
+                same_hit += 1;
+            }
+            if ha && hb {
+                both += 1;
+                if (a - b).abs() < 0.002 {
+                    within_2mm += 1;
+                }
+            }
+        }
+        v["agreement_hit_miss"] = serde_json::json!(same_hit as f64 / theirs.len() as f64);
+        v["agreement_depth_within_2mm"] = serde_json::json!(within_2mm as f64 / both.max(1) as f64);
+    }
+    Ok(Some(v))
+}

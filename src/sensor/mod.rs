@@ -1,0 +1,231 @@
+//! The GPU-free synthetic L515: ray-cast depth with a per-pixel label, shaded RGB, the L515 noise
+//! model, and the iDP3 / DP3 point-cloud pipelines.
+//!
+//! - [`camera`]: L515 modes, intrinsics (from the field of view or a calibration file), optical poses.
+//! - [`geometry`]: the simulator's colliders as analytic primitives for one frame.
+//! - [`render`]: the tiled CPU ray caster (depth, incidence, material label, colour).
+//! - [`noise`]: range noise, dropout, flying pixels, quantisation, range limits; seeded.
+//! - [`pointcloud`]: the pipeline stages as plain functions.
+//! - [`output`]: PNG and PLY files.
+//! - [`SimCamera`]: an egocentric (head link) or third-person camera on the simulator.
+
+pub mod camera;
+pub mod geometry;
+pub mod noise;
+pub mod output;
+pub mod pointcloud;
+pub mod render;
+pub mod snapshot;
+
+use rapier3d::math::{Pose, Vector};
+use serde::{Deserialize, Serialize};
+
+pub use camera::{Intrinsics, L515Mode};
+pub use geometry::SceneGeometry;
+pub use noise::NoiseConfig;
+pub use render::{RenderOptions, RenderOutput};
+
+use crate::robot::LinkId;
+use crate::sim::Simulator;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SensorError {
+    #[error("cannot write or read {file}: {message}")]
+    Io { file: String, message: String },
+    #[error("invalid camera configuration {file}: {message}")]
+    Config { file: String, message: String },
+    #[error("camera '{camera}': {message}")]
+    Camera { camera: String, message: String },
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+}
+
+/// Where a camera is.
+#[derive(Clone, Debug, PartialEq)]
+pub enum CameraMount {
+    /// Rigidly on a robot link (the L515 on the head: moves with waist and head joints).
+    Link(LinkId),
+    /// Fixed in the world (optical frame pose).
+    Fixed(Pose),
+}
+
+/// Which view a command renders.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum View {
+    /// The robot's head camera (1st person).
+    Ego,
+    /// The scene's third-person camera.
+    Third,
+}
+
+/// One captured frame.
+#[derive(Clone, Debug)]
+pub struct DepthFrame {
+    pub intrinsics: Intrinsics,
+    /// Measured depth (m), 0 = no return.
+    pub depth: Vec<f32>,
+    /// Colour at depth resolution (what the cloud's rgb comes from).
+    pub color: Vec<[u8; 3]>,
+    /// Material/instance label per pixel (index into `labels`), `render::NO_HIT` for none.
+    pub label: Vec<u16>,
+    pub labels: Vec<String>,
+    /// Optical-frame pose of the camera when the frame was taken.
+    pub pose: Pose,
+    pub stamp: f64,
+}
+
+/// A simulated L515.
+#[derive(Clone, Debug)]
+pub struct SimCamera {
+    pub name: String,
+    pub mount: CameraMount,
+    pub intrinsics: Intrinsics,
+    pub noise: NoiseConfig,
+    pub seed: u64,
+    frames: u64,
+}
+
+impl SimCamera {
+    pub fn new(
+        name: &str,
+        mount: CameraMount,
+        intrinsics: Intrinsics,
+        noise: NoiseConfig,
+        seed: u64,
+    ) -> Result<Self, SensorError> {
+        let bad = |message: String| SensorError::Camera {
+            camera: name.to_string(),
+            message,
+        };
+        intrinsics.validate().map_err(bad)?;
+        noise.validate().map_err(bad)?;
+        Ok(Self {
+            name: name.to_string(),
+            mount,
+            intrinsics,
+            noise,
+            seed,
+            frames: 0,
+        })
+    }
+
+    /// The robot's head camera (`head_camera_optical_frame`).
+    pub fn egocentric(
+        sim: &Simulator,
+        mode: L515Mode,
+        noise: NoiseConfig,
+        seed: u64,
+    ) -> Result<Self, SensorError> {
+        let link = sim
+            .model()
+            .require_link("head_camera_optical_frame")
+            .map_err(|e| SensorError::Camera {
+                camera: "ego".into(),
+                message: e.to_string(),
+            })?;
+        Self::new(
+            "ego",
+            CameraMount::Link(link),
+            mode.intrinsics(),
+            noise,
+            seed,
+        )
+    }
+
+    /// The scene's first third-person camera.
+    pub fn third_person(
+        scene: &crate::scene::Scene,
+        mode: L515Mode,
+        noise: NoiseConfig,
+        seed: u64,
+    ) -> Result<Self, SensorError> {
+        let c = scene.cameras.first().ok_or_else(|| SensorError::Camera {
+            camera: "third".into(),
+            message: format!("scene '{}' defines no [[cameras]]", scene.name),
+        })?;
+        let v = |a: [f64; 3]| Vector::new(a[0] as f32, a[1] as f32, a[2] as f32);
+        Self::new(
+            &c.name,
+            CameraMount::Fixed(camera::look_at(v(c.position), v(c.look_at))),
+            mode.intrinsics(),
+            noise,
+            seed,
+        )
+    }
+
+    /// Optical-frame pose now.
+    pub fn pose(&self, sim: &Simulator) -> Pose {
+        match &self.mount {
+            CameraMount::Link(l) => sim.link_pose(*l),
+            CameraMount::Fixed(p) => *p,
+        }
+    }
+
+    /// Renders and applies the noise model. Each call is a new frame with fresh noise.
+    pub fn capture(&mut self, sim: &Simulator) -> DepthFrame {
+        let geo = SceneGeometry::from_sim(sim);
+        let frame = self.capture_geometry(&geo, self.pose(sim));
+        DepthFrame {
+            stamp: sim.time(),
+            ..frame
+        }
+    }
+
+    /// As [`Self::capture`] on prepared geometry.
+    pub fn capture_geometry(&mut self, geo: &SceneGeometry, pose: Pose) -> DepthFrame {
+        let out = render::render(
+            geo,
+            &pose,
+            &self.intrinsics,
+            &RenderOptions {
+                max_depth: self.noise.max_distance * 1.5 + 1.0,
+                shade: true,
+            },
+        );
+        let reflectivity: Vec<f32> = geo.materials.iter().map(|m| m.reflectivity).collect();
+        let depth = noise::apply_noise(&out, &reflectivity, &self.noise, self.seed, self.frames);
+        self.frames += 1;
+        DepthFrame {
+            intrinsics: self.intrinsics,
+            depth,
+            color: out.color,
+            label: out.material,
+            labels: geo.materials.iter().map(|m| m.label.clone()).collect(),
+            pose,
+            stamp: 0.0,
+        }
+    }
+
+    pub fn frames_taken(&self) -> u64 {
+        self.frames
+    }
+}
+
+/// An RGB image at any size with the camera's field of view (224 x 224 for the image baseline).
+pub fn render_rgb(
+    geo: &SceneGeometry,
+    pose: &Pose,
+    base: &Intrinsics,
+    width: u32,
+    height: u32,
+) -> Vec<[u8; 3]> {
+    let intr = Intrinsics {
+        width,
+        height,
+        fx: base.fx * width as f32 / base.width as f32,
+        fy: base.fy * height as f32 / base.height as f32,
+        cx: width as f32 / 2.0,
+        cy: height as f32 / 2.0,
+    };
+    render::render(
+        geo,
+        pose,
+        &intr,
+        &RenderOptions {
+            max_depth: 30.0,
+            shade: true,
+        },
+    )
+    .color
+}

@@ -1,0 +1,342 @@
+//! The L515 depth noise model: seeded, per-pixel deterministic (a counter-based hash of seed, frame
+//! and pixel), so a frame renders identically however the work is split across threads.
+//!
+//! Defaults and their sources (`../shared/reference/gr1-robot-and-sensors.md` section 4):
+//! - Range noise: sigma = 2.5 mm at 1 m on a 95 percent reflective target (datasheet), growing as
+//!   (z / 1 m)^0.83, which also meets the quoted 15.5 mm at 9 m; scaled by sqrt(0.95 / reflectivity)
+//!   since a weaker return is noisier.
+//! - Dropout: the return strength is modelled as reflectivity * cos(incidence) / z^2. Returns near or
+//!   below `dropout_signal` vanish (a smooth step of width `dropout_width`). The threshold makes a
+//!   15 percent target vanish near 4 m and a black (5 percent) one at about 1 m, as reported for the
+//!   L515, and takes out grazing surfaces.
+//! - Flying pixels: where neighbouring true depths jump by more than `edge_jump` (+ 2 percent of
+//!   depth), a pixel takes a mixed depth between the two surfaces with probability `flying_prob`.
+//! - Quantisation to the L515's fixed 0.25 mm depth unit; returns outside [min_distance, max_distance]
+//!   read 0 (iDP3 lowered min_distance to 0.05 m).
+
+use serde::{Deserialize, Serialize};
+
+use super::render::{RenderOutput, NO_HIT};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseConfig {
+    /// Depth standard deviation at 1 m on a 95 percent target (m).
+    pub sigma_1m: f32,
+    /// Growth exponent of sigma with range.
+    pub sigma_exponent: f32,
+    /// Scale sigma by sqrt(0.95 / reflectivity).
+    pub reflectivity_scaling: bool,
+    /// Return strength (reflectivity * cos / z^2) at which half the returns drop out.
+    pub dropout_signal: f32,
+    pub dropout_width: f32,
+    /// Depth jump between neighbours that counts as a discontinuity (m).
+    pub edge_jump: f32,
+    /// Probability that a pixel at a discontinuity becomes a mixed-depth flying pixel.
+    pub flying_prob: f32,
+    /// Depth unit (m); 0 disables quantisation.
+    pub depth_unit: f32,
+    /// Closest valid return (m).
+    pub min_distance: f32,
+    /// Farthest valid return (m).
+    pub max_distance: f32,
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        Self {
+            sigma_1m: 0.0025,
+            sigma_exponent: 0.83,
+            reflectivity_scaling: true,
+            dropout_signal: 0.04,
+            dropout_width: 0.01,
+            edge_jump: 0.03,
+            flying_prob: 0.3,
+            depth_unit: 0.00025,
+            min_distance: 0.25,
+            max_distance: 9.0,
+        }
+    }
+}
+
+impl NoiseConfig {
+    /// No noise, no dropout, no flying pixels, no quantisation: exact depth within the range limits.
+    pub fn zero() -> Self {
+        Self {
+            sigma_1m: 0.0,
+            reflectivity_scaling: false,
+            dropout_signal: 0.0,
+            dropout_width: 0.0,
+            flying_prob: 0.0,
+            depth_unit: 0.0,
+            ..Self::default()
+        }
+    }
+
+    /// The configuration iDP3 ran its L515 with (min_distance lowered to 0.05 m).
+    pub fn idp3() -> Self {
+        Self {
+            min_distance: 0.05,
+            ..Self::default()
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let nonneg = [
+            ("sigma_1m", self.sigma_1m),
+            ("sigma_exponent", self.sigma_exponent),
+            ("dropout_signal", self.dropout_signal),
+            ("dropout_width", self.dropout_width),
+            ("edge_jump", self.edge_jump),
+            ("depth_unit", self.depth_unit),
+            ("min_distance", self.min_distance),
+        ];
+        for (n, v) in nonneg {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(format!("noise `{n}` = {v}: must be zero or positive"));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.flying_prob) {
+            return Err(format!(
+                "noise `flying_prob` = {}: must lie in [0, 1]",
+                self.flying_prob
+            ));
+        }
+        if !(self.max_distance > self.min_distance) {
+            return Err(format!(
+                "noise `max_distance` = {} must exceed `min_distance` = {}",
+                self.max_distance, self.min_distance
+            ));
+        }
+        Ok(())
+    }
+
+    /// Standard deviation of a return at depth z from a surface of the given reflectivity.
+    pub fn sigma(&self, z: f32, reflectivity: f32) -> f32 {
+        let s = self.sigma_1m * z.max(0.0).powf(self.sigma_exponent);
+        if self.reflectivity_scaling {
+            s * (0.95 / reflectivity.max(0.01)).sqrt()
+        } else {
+            s
+        }
+    }
+
+    /// Probability that a return drops out.
+    pub fn dropout_probability(&self, z: f32, cos: f32, reflectivity: f32) -> f32 {
+        if self.dropout_signal <= 0.0 {
+            return 0.0;
+        }
+        let s = reflectivity * cos / (z * z).max(1e-6);
+        if self.dropout_width <= 0.0 {
+            return if s < self.dropout_signal { 1.0 } else { 0.0 };
+        }
+        let x = (s - self.dropout_signal) / self.dropout_width;
+        if x > 30.0 {
+            // exp(-30) ~ 1e-13: a strong return never drops out (and skips the exponential).
+            return 0.0;
+        }
+        1.0 / (1.0 + x.exp())
+    }
+}
+
+/// sigma(z) / sigma_1m tabulated on [0, max_distance] (linear interpolation; 0.01 percent accurate),
+/// since a power per pixel is most of the model's cost.
+struct RangeTable {
+    step: f32,
+    values: Vec<f32>,
+}
+
+impl RangeTable {
+    fn new(cfg: &NoiseConfig) -> Self {
+        let n = 2048;
+        let step = cfg.max_distance.max(1e-3) * 1.6 / n as f32;
+        let values = (0..=n + 1)
+            .map(|i| (i as f32 * step).powf(cfg.sigma_exponent))
+            .collect();
+        Self { step, values }
+    }
+
+    #[inline]
+    fn pow(&self, z: f32) -> f32 {
+        let x = (z / self.step).max(0.0);
+        let i = (x as usize).min(self.values.len() - 2);
+        let f = x - i as f32;
+        self.values[i] + (self.values[i + 1] - self.values[i]) * f
+    }
+}
+
+/// Counter-based random numbers: independent of thread scheduling.
+#[inline]
+fn hash3(seed: u64, frame: u64, pixel: u64, stream: u64) -> u64 {
+    let mut z = seed
+        ^ frame.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ pixel.wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ stream.wrapping_mul(0x1656_67B1_9E37_79F9);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Two independent uniforms in (0, 1) from one hash (its high and low halves).
+#[inline]
+fn units(h: u64) -> (f32, f32) {
+    let a = ((h >> 40) as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
+    let b = (((h >> 8) & 0xFF_FFFF) as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
+    (a, b)
+}
+
+/// Standard normal by inverse-CDF lookup: 4096 equal-probability cells, each at its exact conditional
+/// midpoint quantile, interpolated. Mean 0, variance 1 to 0.1 percent; tails end at about 3.7 sigma.
+fn normal_table() -> &'static [f32] {
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let n = 4096;
+        let mut t: Vec<f32> = (0..=n)
+            .map(|i| inverse_normal_cdf((i as f64 + 0.5) / (n as f64 + 1.0)) as f32)
+            .collect();
+        // Rescale so the table's own variance is exactly 1.
+        let var = t.iter().map(|x| (*x as f64) * (*x as f64)).sum::<f64>() / t.len() as f64;
+        let k = (1.0 / var.sqrt()) as f32;
+        t.iter_mut().for_each(|x| *x *= k);
+        t
+    })
+}
+
+/// Acklam's rational approximation of the inverse standard normal CDF (relative error < 1.2e-9).
+#[allow(clippy::excessive_precision)] // the published coefficients, as published
+fn inverse_normal_cdf(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239e0,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838e0,
+        -2.549732539343734e0,
+        4.374664141464968e0,
+        2.938163982698783e0,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996e0,
+        3.754408661907416e0,
+    ];
+    let pl = 0.02425;
+    if p < pl {
+        let q = (-2.0 * p.ln()).sqrt();
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    } else if p <= 1.0 - pl {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    } else {
+        -inverse_normal_cdf(1.0 - p)
+    }
+}
+
+#[inline]
+fn standard_normal(table: &[f32], u: f32) -> f32 {
+    let x = u * (table.len() - 1) as f32;
+    let i = (x as usize).min(table.len() - 2);
+    let f = x - i as f32;
+    table[i] + (table[i + 1] - table[i]) * f
+}
+
+/// Applies the noise model to exact depth. Returns measured depth (m), 0 where there is no return.
+/// `reflectivity` gives each material's reflectivity.
+pub fn apply_noise(
+    frame: &RenderOutput,
+    reflectivity: &[f32],
+    cfg: &NoiseConfig,
+    seed: u64,
+    frame_index: u64,
+) -> Vec<f32> {
+    let (w, h) = (
+        frame.intrinsics.width as usize,
+        frame.intrinsics.height as usize,
+    );
+    let mut out = vec![0.0f32; w * h];
+    let table = RangeTable::new(cfg);
+    let normals = normal_table();
+    let sigma_scale: Vec<f32> = reflectivity
+        .iter()
+        .map(|&rho| {
+            if cfg.reflectivity_scaling {
+                cfg.sigma_1m * (0.95 / rho.max(0.01)).sqrt()
+            } else {
+                cfg.sigma_1m
+            }
+        })
+        .collect();
+    let depth = &frame.depth;
+    let far = cfg.max_distance;
+    let inv_unit = if cfg.depth_unit > 0.0 {
+        1.0 / cfg.depth_unit
+    } else {
+        0.0
+    };
+    for v in 0..h {
+        let row = v * w;
+        for u in 0..w {
+            let i = row + u;
+            let z = depth[i];
+            let m = frame.material[i];
+            if z <= 0.0 || m == NO_HIT {
+                continue;
+            }
+            let rho = reflectivity.get(m as usize).copied().unwrap_or(0.5);
+            let mut zm = z;
+            if cfg.flying_prob > 0.0 {
+                // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed return.
+                let jump = cfg.edge_jump + 0.02 * z;
+                let other = |j: usize| {
+                    let zn = depth[j];
+                    let zn = if zn <= 0.0 { far } else { zn };
+                    ((zn - z).abs() > jump).then_some(zn)
+                };
+                let neighbour = (if u + 1 < w { other(i + 1) } else { None })
+                    .or_else(|| if u > 0 { other(i - 1) } else { None })
+                    .or_else(|| if v + 1 < h { other(i + w) } else { None })
+                    .or_else(|| if v > 0 { other(i - w) } else { None });
+                if let Some(zn) = neighbour {
+                    let (p, a) = units(hash3(seed, frame_index, i as u64, 1));
+                    if p < cfg.flying_prob {
+                        zm = z + (zn - z) * a;
+                    }
+                }
+            }
+            let (u_drop, u_normal) = units(hash3(seed, frame_index, i as u64, 2));
+            if u_drop < cfg.dropout_probability(zm, frame.cos_incidence[i], rho) {
+                continue;
+            }
+            let sigma =
+                sigma_scale.get(m as usize).copied().unwrap_or(cfg.sigma_1m) * table.pow(zm);
+            if sigma > 0.0 {
+                zm += sigma * standard_normal(normals, u_normal);
+            }
+            if inv_unit > 0.0 && zm > 0.0 {
+                // Round half up by truncation (depths are positive; avoids a libm call per pixel).
+                zm = ((zm * inv_unit + 0.5) as u32) as f32 * cfg.depth_unit;
+            }
+            if zm >= cfg.min_distance && zm <= cfg.max_distance {
+                out[i] = zm;
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,280 @@
+//! The point-cloud pipeline, stage by stage as plain functions, identical to iDP3's processing
+//! (`../shared/reference/idp3-reference.md` section 2), so a real L515 backend reuses them unchanged.
+//!
+//! Egocentric (iDP3): clip depth to [0.01, 1.0] m, back-project in the camera frame, keep
+//! 0.1 < z < 1.0, 5 mm voxel grid keeping the first point per voxel (output in sorted key order),
+//! sample with replacement to N points (zero-padding when short), shuffle. No calibration or
+//! segmentation. World frame (DP3): the same back-projection moved by the camera pose, cropped to a
+//! workspace box, then farthest-point sampled.
+
+use rapier3d::math::{Pose, Vector};
+
+use super::camera::Intrinsics;
+use crate::util::rng::Rng;
+
+/// A point: x, y, z (m) and r, g, b (0-255 as floats), iDP3's 6-d layout.
+pub type Point = [f32; 6];
+
+/// iDP3's depth clip.
+pub const CLIP_MIN: f32 = 0.01;
+pub const CLIP_MAX: f32 = 1.0;
+/// iDP3's depth crop (strict inequalities).
+pub const CROP_NEAR: f32 = 0.1;
+pub const CROP_FAR: f32 = 1.0;
+/// iDP3's voxel size (m).
+pub const VOXEL: f32 = 0.005;
+
+/// Stage 1: clips depth in place (invalid zeros become `lo`, as in iDP3, and are cropped later).
+pub fn clip_depth(depth: &mut [f32], lo: f32, hi: f32) {
+    for z in depth {
+        *z = z.clamp(lo, hi);
+    }
+}
+
+/// Stage 2: back-projection in the camera frame (x right, y down, z forward), with colour when given.
+pub fn back_project(depth: &[f32], color: Option<&[[u8; 3]]>, intr: &Intrinsics) -> Vec<Point> {
+    let w = intr.width as usize;
+    let mut out = Vec::with_capacity(depth.len());
+    for (i, &z) in depth.iter().enumerate() {
+        let (u, v) = ((i % w) as f32, (i / w) as f32);
+        let c = color.map(|c| c[i]).unwrap_or([0, 0, 0]);
+        out.push([
+            (u - intr.cx) * z / intr.fx,
+            (v - intr.cy) * z / intr.fy,
+            z,
+            c[0] as f32,
+            c[1] as f32,
+            c[2] as f32,
+        ]);
+    }
+    out
+}
+
+/// Stage 3: keeps points with near < z < far.
+pub fn crop_depth_range(points: &mut Vec<Point>, near: f32, far: f32) {
+    points.retain(|p| p[2] > near && p[2] < far);
+}
+
+/// Clip, back-projection and crop fused into one pass over the depth image (the same result as the
+/// three stages in a row, without materialising the dropped points).
+pub fn depth_to_camera_points(
+    depth: &[f32],
+    color: Option<&[[u8; 3]]>,
+    intr: &Intrinsics,
+) -> Vec<Point> {
+    let w = intr.width as usize;
+    let mut out = Vec::with_capacity(depth.len() / 2);
+    for (i, &raw) in depth.iter().enumerate() {
+        let z = raw.clamp(CLIP_MIN, CLIP_MAX);
+        if !(z > CROP_NEAR && z < CROP_FAR) {
+            continue;
+        }
+        let (u, v) = ((i % w) as f32, (i / w) as f32);
+        let c = color.map(|c| c[i]).unwrap_or([0, 0, 0]);
+        out.push([
+            (u - intr.cx) * z / intr.fx,
+            (v - intr.cy) * z / intr.fy,
+            z,
+            c[0] as f32,
+            c[1] as f32,
+            c[2] as f32,
+        ]);
+    }
+    out
+}
+
+/// The voxel key iDP3 uses: g = floor(xyz / size), key = gx + gy * 10^4 + gz * 10^8.
+#[inline]
+pub fn voxel_key(p: &Point, size: f32) -> i64 {
+    // floor without a libm call: truncate, then step down for negative non-integers.
+    let g = |x: f32| {
+        let q = x / size;
+        let t = q as i64;
+        if (t as f32) > q {
+            t - 1
+        } else {
+            t
+        }
+    };
+    g(p[0]) + g(p[1]) * 10_000 + g(p[2]) * 100_000_000
+}
+
+/// Stage 4: voxel grid sampling, the first point of each voxel, in ascending key order (as
+/// `np.unique(..., return_index=True)` gives). No averaging.
+pub fn voxel_grid_first(points: &[Point], size: f32) -> Vec<Point> {
+    // A point whose key equals the previous point's is never the first of its voxel, so it can be
+    // dropped before sorting (points from a depth image arrive in scan order, neighbours share voxels).
+    let mut keyed: Vec<(i64, u32)> = Vec::with_capacity(points.len() / 2);
+    let mut prev = None;
+    for (i, p) in points.iter().enumerate() {
+        let k = voxel_key(p, size);
+        if prev != Some(k) {
+            keyed.push((k, i as u32));
+            prev = Some(k);
+        }
+    }
+    // Sort by (key, index): packed into one u64 when the keys allow it (much faster to sort).
+    const IDX_BITS: u32 = 24;
+    const BIAS: i64 = 1 << 38;
+    let packable = points.len() < (1 << IDX_BITS) && keyed.iter().all(|(k, _)| k.abs() < BIAS);
+    let mut out = Vec::with_capacity(keyed.len());
+    if packable {
+        let mut packed: Vec<u64> = keyed
+            .iter()
+            .map(|&(k, i)| (((k + BIAS) as u64) << IDX_BITS) | i as u64)
+            .collect();
+        packed.sort_unstable();
+        let mut last = u64::MAX;
+        for p in packed {
+            let k = p >> IDX_BITS;
+            if k != last {
+                out.push(points[(p & ((1 << IDX_BITS) - 1)) as usize]);
+                last = k;
+            }
+        }
+    } else {
+        keyed.sort_unstable();
+        let mut last = None;
+        for (k, i) in keyed {
+            if last != Some(k) {
+                out.push(points[i as usize]);
+                last = Some(k);
+            }
+        }
+    }
+    out
+}
+
+/// The same points as [`voxel_grid_first`] (the first point of every voxel) in first-occurrence
+/// order instead of key order, found with a hash set rather than a sort. The egocentric pipeline
+/// uses it: the next stage samples uniformly with replacement and shuffles, so the order of its
+/// input does not change the distribution of the result.
+pub fn voxel_grid_first_unordered(points: &[Point], size: f32) -> Vec<Point> {
+    let cap = (points.len() * 2).next_power_of_two().max(16);
+    let mask = cap - 1;
+    const EMPTY: i64 = i64::MIN;
+    let mut table = vec![EMPTY; cap];
+    let mut out = Vec::with_capacity(points.len() / 2);
+    let mut prev = EMPTY;
+    for p in points {
+        let k = voxel_key(p, size);
+        if k == prev {
+            continue;
+        }
+        prev = k;
+        let mut slot = ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 20) as usize & mask;
+        loop {
+            let e = table[slot];
+            if e == k {
+                break;
+            }
+            if e == EMPTY {
+                table[slot] = k;
+                out.push(*p);
+                break;
+            }
+            slot = (slot + 1) & mask;
+        }
+    }
+    out
+}
+
+/// Stage 5: exactly `n` points: zero-padded when short, otherwise drawn uniformly with replacement;
+/// then shuffled.
+pub fn sample_uniform(points: &[Point], n: usize, rng: &mut Rng) -> Vec<Point> {
+    let mut out: Vec<Point> = if points.len() < n {
+        let mut v = points.to_vec();
+        v.resize(n, [0.0; 6]);
+        v
+    } else {
+        (0..n).map(|_| points[rng.below(points.len())]).collect()
+    };
+    shuffle(&mut out, rng);
+    out
+}
+
+pub fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
+    for i in (1..v.len()).rev() {
+        let j = rng.below(i + 1);
+        v.swap(i, j);
+    }
+}
+
+/// The whole egocentric pipeline: depth (m, 0 = no return) to an `n`-point camera-frame cloud.
+pub fn egocentric_cloud(
+    depth: &[f32],
+    color: Option<&[[u8; 3]]>,
+    intr: &Intrinsics,
+    n: usize,
+    rng: &mut Rng,
+) -> Vec<Point> {
+    let pts = depth_to_camera_points(depth, color, intr);
+    let vox = voxel_grid_first_unordered(&pts, VOXEL);
+    sample_uniform(&vox, n, rng)
+}
+
+/// Moves camera-frame points into the world frame with the camera pose.
+pub fn transform_points(points: &mut [Point], pose: &Pose) {
+    for p in points {
+        let q = pose.transform_point(Vector::new(p[0], p[1], p[2]));
+        p[0] = q.x;
+        p[1] = q.y;
+        p[2] = q.z;
+    }
+}
+
+/// Keeps points inside the axis-aligned box [lo, hi].
+pub fn crop_box(points: &mut Vec<Point>, lo: [f32; 3], hi: [f32; 3]) {
+    points.retain(|p| (0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]));
+}
+
+/// Farthest-point sampling to `n` points, starting from the first point (deterministic). Returns all
+/// points, zero-padded to `n`, when there are fewer than `n`.
+pub fn farthest_point_sample(points: &[Point], n: usize) -> Vec<Point> {
+    if points.len() <= n {
+        let mut v = points.to_vec();
+        v.resize(n, [0.0; 6]);
+        return v;
+    }
+    // Structure of arrays keeps the inner loop vectorisable.
+    let xs: Vec<f32> = points.iter().map(|p| p[0]).collect();
+    let ys: Vec<f32> = points.iter().map(|p| p[1]).collect();
+    let zs: Vec<f32> = points.iter().map(|p| p[2]).collect();
+    let mut dist = vec![f32::INFINITY; points.len()];
+    let mut out = Vec::with_capacity(n);
+    let mut current = 0usize;
+    for _ in 0..n {
+        out.push(points[current]);
+        let (cx, cy, cz) = (xs[current], ys[current], zs[current]);
+        let mut best = 0usize;
+        let mut best_d = -1.0f32;
+        for i in 0..xs.len() {
+            let (dx, dy, dz) = (xs[i] - cx, ys[i] - cy, zs[i] - cz);
+            let d = (dx * dx + dy * dy + dz * dz).min(dist[i]);
+            dist[i] = d;
+            if d > best_d {
+                best_d = d;
+                best = i;
+            }
+        }
+        current = best;
+    }
+    out
+}
+
+/// DP3's world-frame cloud: back-projection (all valid returns up to `max_depth`), the camera pose,
+/// a workspace crop, then farthest-point sampling to `n`.
+pub fn world_cloud(
+    depth: &[f32],
+    color: Option<&[[u8; 3]]>,
+    intr: &Intrinsics,
+    camera_pose: &Pose,
+    workspace: ([f32; 3], [f32; 3]),
+    n: usize,
+) -> Vec<Point> {
+    let mut pts = back_project(depth, color, intr);
+    pts.retain(|p| p[2] > 0.0);
+    transform_points(&mut pts, camera_pose);
+    crop_box(&mut pts, workspace.0, workspace.1);
+    farthest_point_sample(&pts, n)
+}

@@ -1,0 +1,332 @@
+//! The CPU ray caster: primary rays through every pixel against the frame's analytic primitives.
+//!
+//! Primary rays share one origin, so instead of a general BVH each primitive's bounding box is
+//! projected into the image once per frame and listed in the 8 x 8-pixel tiles it can cover, sorted
+//! by the nearest depth it can have. A ray walks its tile's short list near-to-far and stops as
+//! soon as the next primitive cannot be closer than its hit. Tiles are processed in parallel bands.
+
+use rapier3d::math::{Matrix, Pose, Vector};
+use rayon::prelude::*;
+
+use super::camera::Intrinsics;
+use super::geometry::{PrimShape, SceneGeometry};
+
+const TILE: usize = 8;
+/// Geometry closer than this (m, z-depth) is not seen: far below any depth camera's minimum range.
+const NEAR: f32 = 1e-3;
+/// Material index of pixels that hit nothing.
+pub const NO_HIT: u16 = u16::MAX;
+
+/// What one frame's rays found (before any sensor noise).
+#[derive(Clone, Debug)]
+pub struct RenderOutput {
+    pub intrinsics: Intrinsics,
+    /// Exact z-depth in metres, 0 where the ray hit nothing within range.
+    pub depth: Vec<f32>,
+    /// |cos| of the angle between the ray and the surface normal (0 where no hit).
+    pub cos_incidence: Vec<f32>,
+    /// Material index per pixel into `SceneGeometry::materials`, or [`NO_HIT`].
+    pub material: Vec<u16>,
+    /// Shaded colour (sRGB-ish, gamma 2), empty unless requested.
+    pub color: Vec<[u8; 3]>,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct RenderOptions {
+    /// Rays stop at this z-depth (m).
+    pub max_depth: f32,
+    /// Compute the shaded colour as well.
+    pub shade: bool,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self {
+            max_depth: 20.0,
+            shade: true,
+        }
+    }
+}
+
+/// Per-frame, per-primitive data in the camera's terms.
+struct FramePrim {
+    /// Camera origin in the primitive's local frame.
+    origin: Vector,
+    /// Camera-to-local rotation (applied to camera-frame ray directions).
+    cam_to_local: Matrix,
+    /// Local-to-camera rotation (for normals).
+    local_to_cam: Matrix,
+}
+
+/// Gamma-2 encoding through a table (a square root per channel per pixel is measurable).
+fn srgb_table() -> &'static [u8; 1025] {
+    static T: std::sync::OnceLock<[u8; 1025]> = std::sync::OnceLock::new();
+    T.get_or_init(|| {
+        let mut t = [0u8; 1025];
+        for (i, v) in t.iter_mut().enumerate() {
+            *v = ((i as f32 / 1024.0).sqrt() * 255.0 + 0.5) as u8;
+        }
+        t
+    })
+}
+
+#[inline]
+fn srgb(c: f32) -> u8 {
+    srgb_table()[(c.clamp(0.0, 1.0) * 1024.0) as usize]
+}
+
+/// Renders `geo` from a camera at `cam_pose` (optical frame: x right, y down, z forward).
+pub fn render(
+    geo: &SceneGeometry,
+    cam_pose: &Pose,
+    intr: &Intrinsics,
+    opts: &RenderOptions,
+) -> RenderOutput {
+    let (w, h) = (intr.width as usize, intr.height as usize);
+    let cam_rot = Matrix::from_quat(cam_pose.rotation);
+    let cam_inv = cam_pose.inverse();
+    let tiles_x = w.div_ceil(TILE);
+    let tiles_y = h.div_ceil(TILE);
+
+    // Project every primitive into the tiles it may cover.
+    let mut frame_prims = Vec::with_capacity(geo.prims.len());
+    let mut covers: Vec<(usize, usize, usize, usize, f32)> = Vec::with_capacity(geo.prims.len());
+    for p in &geo.prims {
+        let cam_to_local = p.inv_rot * cam_rot;
+        frame_prims.push(FramePrim {
+            origin: p.inv_rot * (cam_pose.translation - p.pose.translation),
+            cam_to_local,
+            local_to_cam: cam_to_local.transpose(),
+        });
+        let he = p.local_half_extents();
+        // Camera-frame corners of the primitive's box; the part in front of the near plane is the
+        // convex hull of the front corners and the points where box edges cross the plane.
+        let mut corners = [Vector::ZERO; 8];
+        for (k, c) in corners.iter_mut().enumerate() {
+            let local = Vector::new(
+                if k & 1 == 0 { -he.x } else { he.x },
+                if k & 2 == 0 { -he.y } else { he.y },
+                if k & 4 == 0 { -he.z } else { he.z },
+            );
+            *c = cam_inv.transform_point(p.pose.transform_point(local));
+        }
+        let (mut umin, mut umax, mut vmin, mut vmax, mut zmin, mut zmax) =
+            (f32::MAX, f32::MIN, f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+        let mut add = |pc: Vector| {
+            let (u, v) = (
+                intr.fx * pc.x / pc.z + intr.cx,
+                intr.fy * pc.y / pc.z + intr.cy,
+            );
+            umin = umin.min(u);
+            umax = umax.max(u);
+            vmin = vmin.min(v);
+            vmax = vmax.max(v);
+        };
+        for c in &corners {
+            zmin = zmin.min(c.z);
+            zmax = zmax.max(c.z);
+            if c.z >= NEAR {
+                add(*c);
+            }
+        }
+        if zmin < NEAR && zmax > NEAR {
+            for a in 0..8usize {
+                for bit in [1usize, 2, 4] {
+                    let b = a | bit;
+                    if b == a {
+                        continue;
+                    }
+                    let (ca, cb) = (corners[a], corners[b]);
+                    if (ca.z < NEAR) != (cb.z < NEAR) {
+                        let t = (NEAR - ca.z) / (cb.z - ca.z);
+                        add(ca + (cb - ca) * t);
+                    }
+                }
+            }
+        }
+        zmin = zmin.max(NEAR);
+        if zmax <= NEAR || zmin >= opts.max_depth {
+            covers.push((1, 0, 1, 0, 0.0));
+            continue;
+        }
+        if umax < -1.0 || vmax < -1.0 || umin > w as f32 + 1.0 || vmin > h as f32 + 1.0 {
+            covers.push((1, 0, 1, 0, 0.0));
+            continue;
+        }
+        let tx0 = ((umin - 1.0).max(0.0) as usize / TILE).min(tiles_x - 1);
+        let tx1 = ((umax + 1.0).max(0.0) as usize / TILE).min(tiles_x - 1);
+        let ty0 = ((vmin - 1.0).max(0.0) as usize / TILE).min(tiles_y - 1);
+        let ty1 = ((vmax + 1.0).max(0.0) as usize / TILE).min(tiles_y - 1);
+        covers.push((tx0, tx1, ty0, ty1, zmin));
+    }
+    // Tile lists in compressed rows: counts, offsets, then entries sorted by nearest depth.
+    let n_tiles = tiles_x * tiles_y;
+    let mut offsets = vec![0u32; n_tiles + 1];
+    for &(tx0, tx1, ty0, ty1, _) in &covers {
+        for ty in ty0..=ty1.min(tiles_y.saturating_sub(1)) {
+            if tx0 > tx1 || ty0 > ty1 {
+                break;
+            }
+            for tx in tx0..=tx1 {
+                offsets[ty * tiles_x + tx + 1] += 1;
+            }
+        }
+    }
+    for i in 0..n_tiles {
+        offsets[i + 1] += offsets[i];
+    }
+    let mut fill = offsets.clone();
+    let mut entries = vec![(0.0f32, 0u32); offsets[n_tiles] as usize];
+    for (pi, &(tx0, tx1, ty0, ty1, zmin)) in covers.iter().enumerate() {
+        if tx0 > tx1 || ty0 > ty1 {
+            continue;
+        }
+        for ty in ty0..=ty1 {
+            for tx in tx0..=tx1 {
+                let t = ty * tiles_x + tx;
+                entries[fill[t] as usize] = (zmin, pi as u32);
+                fill[t] += 1;
+            }
+        }
+    }
+    for t in 0..n_tiles {
+        entries[offsets[t] as usize..offsets[t + 1] as usize]
+            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    }
+
+    let mut depth = vec![0.0f32; w * h];
+    let mut cos_incidence = vec![0.0f32; w * h];
+    let mut material = vec![NO_HIT; w * h];
+    let mut color = if opts.shade {
+        vec![[0u8; 3]; w * h]
+    } else {
+        Vec::new()
+    };
+    let band = TILE * w;
+    let light = Vector::new(0.3, 0.2, 0.93).normalize();
+    let light_cam = cam_inv.rotation * light;
+    let up_cam = cam_inv.rotation * Vector::Z;
+    let cam_origin = cam_pose.translation;
+    // Ray directions per column and row (z = 1), so no division per pixel.
+    let xs: Vec<f32> = (0..w).map(|u| (u as f32 - intr.cx) / intr.fx).collect();
+    let ys: Vec<f32> = (0..h).map(|v| (v as f32 - intr.cy) / intr.fy).collect();
+
+    let shade_band = |ty: usize,
+                      d_band: &mut [f32],
+                      c_band: &mut [f32],
+                      m_band: &mut [u16],
+                      col_band: Option<&mut [[u8; 3]]>| {
+        let mut col_band = col_band;
+        let rows = d_band.len() / w;
+        for tx in 0..tiles_x {
+            let list = &entries
+                [offsets[ty * tiles_x + tx] as usize..offsets[ty * tiles_x + tx + 1] as usize];
+            if list.is_empty() {
+                continue;
+            }
+            for r in 0..rows {
+                let v = ty * TILE + r;
+                let y = ys[v];
+                let u0 = tx * TILE;
+                for (u, &x) in xs
+                    .iter()
+                    .enumerate()
+                    .take(((tx + 1) * TILE).min(w))
+                    .skip(u0)
+                {
+                    let d = Vector::new(x, y, 1.0);
+                    let mut best_t = opts.max_depth;
+                    let mut best: Option<(u32, Vector)> = None;
+                    for &(zmin, pi) in list {
+                        if zmin >= best_t {
+                            break;
+                        }
+                        let fp = &frame_prims[pi as usize];
+                        let dl = fp.cam_to_local * d;
+                        if let Some((t, n)) =
+                            geo.prims[pi as usize].intersect_local(fp.origin, dl, NEAR, best_t)
+                        {
+                            best_t = t;
+                            best = Some((pi, n));
+                        }
+                    }
+                    let i = r * w + u;
+                    if let Some((pi, n_local)) = best {
+                        let n = frame_prims[pi as usize].local_to_cam * n_local;
+                        let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
+                        d_band[i] = best_t;
+                        c_band[i] = cos;
+                        let mat = geo.prims[pi as usize].material;
+                        m_band[i] = mat;
+                        if let Some(col) = col_band.as_deref_mut() {
+                            let m = &geo.materials[mat as usize];
+                            let mut k = 1.0;
+                            if m.checker {
+                                let p = cam_origin + cam_rot * (d * best_t);
+                                let (a, b) =
+                                    ((p.x * 4.0).floor() as i64, (p.y * 4.0).floor() as i64);
+                                k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
+                            }
+                            // Make the normal face the camera, then a headlight plus a key light from above.
+                            let nf = if n.dot(d) > 0.0 { -n } else { n };
+                            let key = nf.dot(light_cam).max(0.0);
+                            let s = k * (0.25 + 0.45 * cos + 0.3 * key);
+                            col[i] = [
+                                srgb(m.color[0] * s),
+                                srgb(m.color[1] * s),
+                                srgb(m.color[2] * s),
+                            ];
+                        }
+                    } else if let Some(col) = col_band.as_deref_mut() {
+                        // Nothing hit: a dim background that brightens towards the world's up direction.
+                        let up = (d.normalize().dot(up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
+                        col[i] = [
+                            srgb(0.35 + 0.2 * up),
+                            srgb(0.37 + 0.2 * up),
+                            srgb(0.4 + 0.25 * up),
+                        ];
+                    }
+                }
+            }
+        }
+    };
+
+    if opts.shade {
+        depth
+            .par_chunks_mut(band)
+            .zip(cos_incidence.par_chunks_mut(band))
+            .zip(material.par_chunks_mut(band))
+            .zip(color.par_chunks_mut(band))
+            .enumerate()
+            .for_each(|(ty, (((d, c), m), col))| shade_band(ty, d, c, m, Some(col)));
+    } else {
+        depth
+            .par_chunks_mut(band)
+            .zip(cos_incidence.par_chunks_mut(band))
+            .zip(material.par_chunks_mut(band))
+            .enumerate()
+            .for_each(|(ty, ((d, c), m))| shade_band(ty, d, c, m, None));
+    }
+    // Misses are reported as 0 (no return), as the L515 does.
+    RenderOutput {
+        intrinsics: *intr,
+        depth,
+        cos_incidence,
+        material,
+        color,
+    }
+}
+
+/// The shape kinds present, for reports.
+pub fn shape_counts(geo: &SceneGeometry) -> [usize; 4] {
+    let mut c = [0; 4];
+    for p in &geo.prims {
+        c[match p.shape {
+            PrimShape::Cuboid { .. } => 0,
+            PrimShape::Ball { .. } => 1,
+            PrimShape::Capsule { .. } => 2,
+            PrimShape::Cylinder { .. } => 3,
+        }] += 1;
+    }
+    c
+}
