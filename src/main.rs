@@ -276,7 +276,9 @@ fn cmd_bench_render(a: BenchRenderArgs) -> Result<()> {
             }
             Err(e) => out["embree"] = serde_json::json!({"available": false, "reason": e}),
         }
-        let _ = std::fs::remove_dir_all(&dir);
+        if std::env::var_os("IDP3_KEEP_BENCH_DIR").is_none() {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);

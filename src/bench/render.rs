@@ -161,10 +161,13 @@ pub fn run_embree_peer(
         }
     }
     let mut ray_bytes = Vec::with_capacity(intr.pixels() * 24);
-    let o = pose.translation;
+    // Rays start where ours do, at the 1 mm near plane (the camera's own housing ends at its optical
+    // origin, and Open3D has no ray t_min); the peer's t is then shorter by `NEAR`.
+    const NEAR: f32 = 1e-3;
     for v in 0..intr.height {
         for u in 0..intr.width {
             let d = pose.rotation * intr.ray_dir(u, v);
+            let o = pose.translation + d * NEAR;
             for c in [o.x, o.y, o.z, d.x, d.y, d.z] {
                 ray_bytes.extend_from_slice(&c.to_le_bytes());
             }
