@@ -374,6 +374,20 @@ fn voxel_grid_keeps_the_first_point_per_voxel_in_key_order() {
     a.sort();
     b.sort();
     assert_eq!(a, b);
+    // Also when the points spread too far for the dense grid (the hash-set path).
+    let mut spread = pts.clone();
+    spread.push([400.0, -300.0, 900.0, 5000.0, 0.0, 0.0]);
+    let mut a: Vec<usize> = voxel_grid_first_unordered(&spread, VOXEL)
+        .iter()
+        .map(|p| p[3] as usize)
+        .collect();
+    let mut b: Vec<usize> = voxel_grid_first(&spread, VOXEL)
+        .iter()
+        .map(|p| p[3] as usize)
+        .collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b);
     // iDP3's key formula.
     assert_eq!(
         voxel_key(&[0.0126, -0.0051, 0.5, 0.0, 0.0, 0.0], 0.005),

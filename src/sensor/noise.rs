@@ -165,13 +165,16 @@ impl RangeTable {
     }
 }
 
-/// Counter-based random numbers: independent of thread scheduling.
+/// The per-frame, per-stream part of the counter-based hash.
 #[inline]
-fn hash3(seed: u64, frame: u64, pixel: u64, stream: u64) -> u64 {
-    let mut z = seed
-        ^ frame.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        ^ pixel.wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
-        ^ stream.wrapping_mul(0x1656_67B1_9E37_79F9);
+fn stream_base(seed: u64, frame: u64, stream: u64) -> u64 {
+    seed ^ frame.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ stream.wrapping_mul(0x1656_67B1_9E37_79F9)
+}
+
+/// Counter-based random numbers (a SplitMix64 finaliser): independent of thread scheduling.
+#[inline]
+fn hash_pixel(base: u64, pixel: u64) -> u64 {
+    let mut z = base ^ pixel.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
@@ -285,6 +288,10 @@ pub fn apply_noise(
         .collect();
     let depth = &frame.depth;
     let far = cfg.max_distance;
+    let (flying_base, return_base) = (
+        stream_base(seed, frame_index, 1),
+        stream_base(seed, frame_index, 2),
+    );
     let inv_unit = if cfg.depth_unit > 0.0 {
         1.0 / cfg.depth_unit
     } else {
@@ -314,13 +321,13 @@ pub fn apply_noise(
                     .or_else(|| if v + 1 < h { other(i + w) } else { None })
                     .or_else(|| if v > 0 { other(i - w) } else { None });
                 if let Some(zn) = neighbour {
-                    let (p, a) = units(hash3(seed, frame_index, i as u64, 1));
+                    let (p, a) = units(hash_pixel(flying_base, i as u64));
                     if p < cfg.flying_prob {
                         zm = z + (zn - z) * a;
                     }
                 }
             }
-            let (u_drop, u_normal) = units(hash3(seed, frame_index, i as u64, 2));
+            let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
             if u_drop < cfg.dropout_probability(zm, frame.cos_incidence[i], rho) {
                 continue;
             }

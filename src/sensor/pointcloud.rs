@@ -150,18 +150,51 @@ pub fn voxel_grid_first(points: &[Point], size: f32) -> Vec<Point> {
 /// uses it: the next stage samples uniformly with replacement and shuffles, so the order of its
 /// input does not change the distribution of the result.
 pub fn voxel_grid_first_unordered(points: &[Point], size: f32) -> Vec<Point> {
+    let cell = |x: f32| {
+        let q = x / size;
+        let t = q as i64;
+        if (t as f32) > q {
+            t - 1
+        } else {
+            t
+        }
+    };
+    let cells: Vec<[i64; 3]> = points
+        .iter()
+        .map(|p| [cell(p[0]), cell(p[1]), cell(p[2])])
+        .collect();
+    let mut lo = [i64::MAX; 3];
+    let mut hi = [i64::MIN; 3];
+    for c in &cells {
+        for k in 0..3 {
+            lo[k] = lo[k].min(c[k]);
+            hi[k] = hi[k].max(c[k]);
+        }
+    }
+    let dims: Vec<u64> = (0..3).map(|k| (hi[k] - lo[k] + 1).max(1) as u64).collect();
+    let volume = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
+    let mut out = Vec::with_capacity(points.len() / 2);
+    if !points.is_empty() && volume <= 1 << 28 {
+        // A dense bit grid over the occupied box: neighbouring pixels touch neighbouring bits, so
+        // this stays in cache where a hash table would not (an egocentric cloud's box is ~1 MB).
+        let mut bits = vec![0u64; volume.div_ceil(64) as usize];
+        for (p, c) in points.iter().zip(&cells) {
+            let idx = ((c[2] - lo[2]) as u64 * dims[1] + (c[1] - lo[1]) as u64) * dims[0]
+                + (c[0] - lo[0]) as u64;
+            let (w, b) = ((idx >> 6) as usize, 1u64 << (idx & 63));
+            if bits[w] & b == 0 {
+                bits[w] |= b;
+                out.push(*p);
+            }
+        }
+        return out;
+    }
     let cap = (points.len() * 2).next_power_of_two().max(16);
     let mask = cap - 1;
     const EMPTY: i64 = i64::MIN;
     let mut table = vec![EMPTY; cap];
-    let mut out = Vec::with_capacity(points.len() / 2);
-    let mut prev = EMPTY;
     for p in points {
         let k = voxel_key(p, size);
-        if k == prev {
-            continue;
-        }
-        prev = k;
         let mut slot = ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 20) as usize & mask;
         loop {
             let e = table[slot];

@@ -71,8 +71,8 @@ fn srgb_table() -> &'static [u8; 1025] {
 }
 
 #[inline]
-fn srgb(c: f32) -> u8 {
-    srgb_table()[(c.clamp(0.0, 1.0) * 1024.0) as usize]
+fn srgb(table: &[u8; 1025], c: f32) -> u8 {
+    table[(c.clamp(0.0, 1.0) * 1024.0) as usize]
 }
 
 /// Renders `geo` from a camera at `cam_pose` (optical frame: x right, y down, z forward).
@@ -207,6 +207,7 @@ pub fn render(
     let light_cam = cam_inv.rotation * light;
     let up_cam = cam_inv.rotation * Vector::Z;
     let cam_origin = cam_pose.translation;
+    let gamma = srgb_table();
     // Ray directions per column and row (z = 1), so no division per pixel.
     let xs: Vec<f32> = (0..w).map(|u| (u as f32 - intr.cx) / intr.fx).collect();
     let ys: Vec<f32> = (0..h).map(|v| (v as f32 - intr.cy) / intr.fy).collect();
@@ -272,18 +273,18 @@ pub fn render(
                             let key = nf.dot(light_cam).max(0.0);
                             let s = k * (0.25 + 0.45 * cos + 0.3 * key);
                             col[i] = [
-                                srgb(m.color[0] * s),
-                                srgb(m.color[1] * s),
-                                srgb(m.color[2] * s),
+                                srgb(gamma, m.color[0] * s),
+                                srgb(gamma, m.color[1] * s),
+                                srgb(gamma, m.color[2] * s),
                             ];
                         }
                     } else if let Some(col) = col_band.as_deref_mut() {
                         // Nothing hit: a dim background that brightens towards the world's up direction.
                         let up = (d.normalize().dot(up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
                         col[i] = [
-                            srgb(0.35 + 0.2 * up),
-                            srgb(0.37 + 0.2 * up),
-                            srgb(0.4 + 0.25 * up),
+                            srgb(gamma, 0.35 + 0.2 * up),
+                            srgb(gamma, 0.37 + 0.2 * up),
+                            srgb(gamma, 0.4 + 0.25 * up),
                         ];
                     }
                 }
