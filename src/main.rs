@@ -297,6 +297,10 @@ fn cmd_bench_render(a: BenchRenderArgs) -> Result<()> {
                 "ego cloud    {hz:.1} clouds/s per core at {mode} (4096 points, whole pipeline)"
             );
         }
+        println!(
+            "world cloud  {:.1} clouds/s per core (DP3: third person, qvga, crop, FPS to 1024; FPS {:.2} ms from {} points)",
+            bench.world_cloud_hz_per_core, bench.fps_ms, bench.fps_input_points
+        );
         match out
             .get("embree_rays_per_s_per_core")
             .and_then(|v| v.as_f64())

@@ -35,6 +35,11 @@ pub struct RenderBench {
     pub cloud_hz_per_core: f64,
     pub cloud_mode: String,
     pub cloud_hz_per_core_by_mode: Vec<(String, f64)>,
+    /// DP3's world-frame 1024-point cloud from the third-person camera at 320 x 240, whole pipeline,
+    /// on one thread; and the farthest-point sampling alone (ms) with its input size.
+    pub world_cloud_hz_per_core: f64,
+    pub fps_ms: f64,
+    pub fps_input_points: usize,
 }
 
 fn best_of<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
@@ -105,6 +110,35 @@ pub fn run(
         });
         by_mode.push((name.to_string(), frames as f64 / t));
     }
+    let mut third = SimCamera::third_person(scene, L515Mode::Qvga, NoiseConfig::idp3(), 0)
+        .map_err(|e| SimError::Model(e.to_string()))?;
+    let workspace = crate::sensor::snapshot::workspace_box(scene);
+    let frames = 10;
+    let (t_world, _) = one.install(|| {
+        best_of(reps, || {
+            for _ in 0..frames {
+                let f = third.capture(&sim);
+                std::hint::black_box(crate::sensor::pointcloud::world_cloud(
+                    &f.depth,
+                    Some(&f.color),
+                    &f.intrinsics,
+                    &f.pose,
+                    workspace,
+                    1024,
+                ));
+            }
+        })
+    });
+    let f = third.capture(&sim);
+    let mut pts = crate::sensor::pointcloud::back_project(&f.depth, Some(&f.color), &f.intrinsics);
+    pts.retain(|p| p[2] > 0.0);
+    crate::sensor::pointcloud::transform_points(&mut pts, &f.pose);
+    crate::sensor::pointcloud::crop_box(&mut pts, workspace.0, workspace.1);
+    let (t_fps, _) = one.install(|| {
+        best_of(reps, || {
+            crate::sensor::pointcloud::farthest_point_sample(&pts, 1024)
+        })
+    });
     let cloud_mode = "qvga".to_string();
     let cloud_hz_per_core = by_mode
         .iter()
@@ -123,6 +157,9 @@ pub fn run(
             cloud_hz_per_core,
             cloud_mode,
             cloud_hz_per_core_by_mode: by_mode,
+            world_cloud_hz_per_core: frames as f64 / t_world,
+            fps_ms: t_fps * 1e3,
+            fps_input_points: pts.len(),
         },
         sim,
     ))

@@ -261,36 +261,144 @@ pub fn crop_box(points: &mut Vec<Point>, lo: [f32; 3], hi: [f32; 3]) {
     points.retain(|p| (0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]));
 }
 
-/// Farthest-point sampling to `n` points, starting from the first point (deterministic). Returns all
-/// points, zero-padded to `n`, when there are fewer than `n`.
+/// Farthest-point sampling to `n` points, starting from the first point (deterministic; ties go to
+/// the lower index). Returns all points, zero-padded to `n`, when there are fewer than `n`.
+///
+/// Exact, but fast: the points are bucketed in a uniform grid. A new sample can only lower the
+/// distance of points closer to it than the current sampling radius, so each step visits only
+/// the grid cells within that radius, and each cell keeps its maximum so the next farthest point
+/// is found without scanning every point.
 pub fn farthest_point_sample(points: &[Point], n: usize) -> Vec<Point> {
     if points.len() <= n {
         let mut v = points.to_vec();
         v.resize(n, [0.0; 6]);
         return v;
     }
-    // Structure of arrays keeps the inner loop vectorisable.
-    let xs: Vec<f32> = points.iter().map(|p| p[0]).collect();
-    let ys: Vec<f32> = points.iter().map(|p| p[1]).collect();
-    let zs: Vec<f32> = points.iter().map(|p| p[2]).collect();
+    let m = points.len();
+    let mut lo = [f32::MAX; 3];
+    let mut hi = [f32::MIN; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    // About 32 points per cell.
+    let g = ((m as f64 / 32.0).cbrt().ceil() as usize).clamp(1, 64);
+    let size: Vec<f32> = (0..3)
+        .map(|k| ((hi[k] - lo[k]) / g as f32).max(1e-9))
+        .collect();
+    let cell_of = |p: &Point| -> [usize; 3] {
+        [0, 1, 2].map(|k| (((p[k] - lo[k]) / size[k]) as usize).min(g - 1))
+    };
+    let cell_index = |c: [usize; 3]| (c[2] * g + c[1]) * g + c[0];
+    let n_cells = g * g * g;
+    // Counting sort of the points by cell (stable, so indices ascend within a cell).
+    let mut start = vec![0usize; n_cells + 1];
+    let cells: Vec<usize> = points.iter().map(|p| cell_index(cell_of(p))).collect();
+    for &c in &cells {
+        start[c + 1] += 1;
+    }
+    for c in 0..n_cells {
+        start[c + 1] += start[c];
+    }
+    let mut fill = start.clone();
+    let mut order = vec![0u32; m];
+    for (i, &c) in cells.iter().enumerate() {
+        order[fill[c]] = i as u32;
+        fill[c] += 1;
+    }
+    let xs: Vec<f32> = order.iter().map(|&i| points[i as usize][0]).collect();
+    let ys: Vec<f32> = order.iter().map(|&i| points[i as usize][1]).collect();
+    let zs: Vec<f32> = order.iter().map(|&i| points[i as usize][2]).collect();
+    let mut dist = vec![f32::INFINITY; m];
+    // Per cell: the largest distance and the (sorted) position of the point holding it.
+    let mut cell_max = vec![(f32::NEG_INFINITY, usize::MAX); n_cells];
+    for c in 0..n_cells {
+        if start[c] < start[c + 1] {
+            cell_max[c] = (f32::INFINITY, start[c]);
+        }
+    }
+    let better = |a: (f32, usize), b: (f32, usize), order: &[u32]| {
+        a.0 > b.0
+            || (a.0 == b.0 && a.1 != usize::MAX && (b.1 == usize::MAX || order[a.1] < order[b.1]))
+    };
+    let mut out = Vec::with_capacity(n);
+    let mut current = order
+        .iter()
+        .position(|&i| i == 0)
+        .expect("point 0 is in the grid");
+    let mut radius2 = f32::INFINITY;
+    for _ in 0..n {
+        out.push(points[order[current] as usize]);
+        let (cx, cy, cz) = (xs[current], ys[current], zs[current]);
+        // Cells within the sampling radius of the new sample.
+        let r = radius2.sqrt();
+        let range = |k: usize, v: f32| -> (usize, usize) {
+            if !r.is_finite() {
+                return (0, g - 1);
+            }
+            let a = (((v - r - lo[k]) / size[k]).floor().max(0.0) as usize).min(g - 1);
+            let b = (((v + r - lo[k]) / size[k]).floor().max(0.0) as usize).min(g - 1);
+            (a, b)
+        };
+        let ((x0, x1), (y0, y1), (z0, z1)) = (range(0, cx), range(1, cy), range(2, cz));
+        for gz in z0..=z1 {
+            for gy in y0..=y1 {
+                for gx in x0..=x1 {
+                    let c = cell_index([gx, gy, gz]);
+                    let (s0, s1) = (start[c], start[c + 1]);
+                    if s0 == s1 {
+                        continue;
+                    }
+                    let mut best = (f32::NEG_INFINITY, usize::MAX);
+                    for i in s0..s1 {
+                        let (dx, dy, dz) = (xs[i] - cx, ys[i] - cy, zs[i] - cz);
+                        let v = (dx * dx + dy * dy + dz * dz).min(dist[i]);
+                        dist[i] = v;
+                        if v > best.0 {
+                            best = (v, i);
+                        }
+                    }
+                    cell_max[c] = best;
+                }
+            }
+        }
+        let mut best = (f32::NEG_INFINITY, usize::MAX);
+        for &cm in &cell_max {
+            if better(cm, best, &order) {
+                best = cm;
+            }
+        }
+        current = best.1;
+        radius2 = best.0;
+    }
+    out
+}
+
+/// The textbook O(n m) farthest-point sampling, kept as the reference the fast one is tested against.
+pub fn farthest_point_sample_reference(points: &[Point], n: usize) -> Vec<Point> {
+    if points.len() <= n {
+        let mut v = points.to_vec();
+        v.resize(n, [0.0; 6]);
+        return v;
+    }
     let mut dist = vec![f32::INFINITY; points.len()];
     let mut out = Vec::with_capacity(n);
     let mut current = 0usize;
     for _ in 0..n {
         out.push(points[current]);
-        let (cx, cy, cz) = (xs[current], ys[current], zs[current]);
-        let mut best = 0usize;
-        let mut best_d = -1.0f32;
-        for i in 0..xs.len() {
-            let (dx, dy, dz) = (xs[i] - cx, ys[i] - cy, zs[i] - cz);
-            let d = (dx * dx + dy * dy + dz * dz).min(dist[i]);
+        let c = points[current];
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (i, p) in points.iter().enumerate() {
+            let d = ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2))
+                .min(dist[i]);
             dist[i] = d;
-            if d > best_d {
-                best_d = d;
-                best = i;
+            if d > best.0 {
+                best = (d, i);
             }
         }
-        current = best;
+        current = best.1;
     }
     out
 }
