@@ -3,3 +3,37 @@
 
 pub mod render;
 pub mod sim;
+
+use std::path::Path;
+use std::process::Command;
+
+/// Runs a Python peer script and returns the last JSON object it printed. `Ok(None)` when Python is
+/// missing or the script reports `"available": false` (its library is not installed).
+pub fn run_python_peer(
+    script: &Path,
+    args: &[&std::ffi::OsStr],
+    name: &str,
+) -> Result<Option<serde_json::Value>, String> {
+    let out = match Command::new("python3").arg(script).args(args).output() {
+        Ok(o) => o,
+        Err(_) => return Ok(None),
+    };
+    if !out.status.success() {
+        return Err(format!(
+            "{name} peer failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        ));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .ok_or(format!("{name} peer printed no JSON"))?;
+    let v: serde_json::Value =
+        serde_json::from_str(line).map_err(|e| format!("{name} peer printed bad JSON: {e}"))?;
+    if v.get("available") == Some(&serde_json::Value::Bool(false)) {
+        return Ok(None);
+    }
+    Ok(Some(v))
+}

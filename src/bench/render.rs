@@ -2,7 +2,6 @@
 //! pipeline, and Embree (Open3D or embreex) casting the same rays at the same scene as triangles.
 
 use std::path::Path;
-use std::process::Command;
 use std::time::Instant;
 
 use serde::Serialize;
@@ -217,36 +216,19 @@ pub fn run_embree_peer(
     write("rays.f32", &ray_bytes)?;
     write("meta.json", serde_json::json!({"triangles": tris.len(), "rays": intr.pixels(), "width": intr.width, "height": intr.height}).to_string().as_bytes())?;
     write("embree_peer.py", EMBREE_PEER.as_bytes())?;
-    let out = match Command::new("python3")
-        .arg(work_dir.join("embree_peer.py"))
-        .arg("--dir")
-        .arg(work_dir)
-        .arg("--reps")
-        .arg(reps.max(1).to_string())
-        .arg("--threads")
-        .arg("1")
-        .output()
-    {
-        Ok(o) => o,
-        Err(_) => return Ok(None),
-    };
-    if !out.status.success() {
-        return Err(format!(
-            "Embree peer failed: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        ));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.trim_start().starts_with('{'))
-        .ok_or("Embree peer printed no JSON")?;
-    let mut v: serde_json::Value =
-        serde_json::from_str(line).map_err(|e| format!("Embree peer printed bad JSON: {e}"))?;
-    if v.get("available") == Some(&serde_json::Value::Bool(false)) {
+    let reps = reps.max(1).to_string();
+    let args: [&std::ffi::OsStr; 6] = [
+        "--dir".as_ref(),
+        work_dir.as_os_str(),
+        "--reps".as_ref(),
+        reps.as_ref(),
+        "--threads".as_ref(),
+        "1".as_ref(),
+    ];
+    let Some(mut v) = super::run_python_peer(&work_dir.join("embree_peer.py"), &args, "Embree")?
+    else {
         return Ok(None);
-    }
+    };
     // Agreement of the two depth images (the peer sees tessellated curved shapes).
     let bytes = std::fs::read(work_dir.join("t_hit.f32"))
         .map_err(|e| format!("cannot read the peer's t_hit.f32: {e}"))?;

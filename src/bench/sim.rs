@@ -2,7 +2,6 @@
 //! moving, optionally against MuJoCo on the same URDF and joint-target sequence.
 
 use std::path::Path;
-use std::process::Command;
 use std::time::Instant;
 
 use serde::Serialize;
@@ -253,33 +252,11 @@ pub fn run_mujoco_peer(
     .map_err(|e| format!("cannot write {}: {e}", spec_path.display()))?;
     std::fs::write(&script, MUJOCO_PEER)
         .map_err(|e| format!("cannot write {}: {e}", script.display()))?;
-    let out = match Command::new("python3")
-        .arg(&script)
-        .arg("--spec")
-        .arg(&spec_path)
-        .output()
-    {
-        Ok(o) => o,
-        Err(_) => return Ok(None),
-    };
-    if !out.status.success() {
-        return Err(format!(
-            "MuJoCo peer failed: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        ));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.trim_start().starts_with('{'))
-        .ok_or("MuJoCo peer printed no JSON")?;
-    let v: serde_json::Value =
-        serde_json::from_str(line).map_err(|e| format!("MuJoCo peer printed bad JSON: {e}"))?;
-    if v.get("available") == Some(&serde_json::Value::Bool(false)) {
-        return Ok(None);
-    }
-    Ok(Some(v))
+    super::run_python_peer(
+        &script,
+        &["--spec".as_ref(), spec_path.as_os_str()],
+        "MuJoCo",
+    )
 }
 
 /// Whether a peer result shows a diverged simulation (non-finite or radian-scale tracking error).

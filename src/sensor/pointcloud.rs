@@ -24,6 +24,22 @@ pub const CROP_FAR: f32 = 1.0;
 /// iDP3's voxel size (m).
 pub const VOXEL: f32 = 0.005;
 
+/// The camera-frame point of pixel `i` at depth `z`, with its colour.
+#[inline]
+fn pixel_point(i: usize, z: f32, color: Option<&[[u8; 3]]>, intr: &Intrinsics) -> Point {
+    let w = intr.width as usize;
+    let (u, v) = ((i % w) as f32, (i / w) as f32);
+    let c = color.map(|c| c[i]).unwrap_or([0, 0, 0]);
+    [
+        (u - intr.cx) * z / intr.fx,
+        (v - intr.cy) * z / intr.fy,
+        z,
+        c[0] as f32,
+        c[1] as f32,
+        c[2] as f32,
+    ]
+}
+
 /// Stage 1: clips depth in place (invalid zeros become `lo`, as in iDP3, and are cropped later).
 pub fn clip_depth(depth: &mut [f32], lo: f32, hi: f32) {
     for z in depth {
@@ -33,21 +49,11 @@ pub fn clip_depth(depth: &mut [f32], lo: f32, hi: f32) {
 
 /// Stage 2: back-projection in the camera frame (x right, y down, z forward), with colour when given.
 pub fn back_project(depth: &[f32], color: Option<&[[u8; 3]]>, intr: &Intrinsics) -> Vec<Point> {
-    let w = intr.width as usize;
-    let mut out = Vec::with_capacity(depth.len());
-    for (i, &z) in depth.iter().enumerate() {
-        let (u, v) = ((i % w) as f32, (i / w) as f32);
-        let c = color.map(|c| c[i]).unwrap_or([0, 0, 0]);
-        out.push([
-            (u - intr.cx) * z / intr.fx,
-            (v - intr.cy) * z / intr.fy,
-            z,
-            c[0] as f32,
-            c[1] as f32,
-            c[2] as f32,
-        ]);
-    }
-    out
+    depth
+        .iter()
+        .enumerate()
+        .map(|(i, &z)| pixel_point(i, z, color, intr))
+        .collect()
 }
 
 /// Stage 3: keeps points with near < z < far.
@@ -62,23 +68,12 @@ pub fn depth_to_camera_points(
     color: Option<&[[u8; 3]]>,
     intr: &Intrinsics,
 ) -> Vec<Point> {
-    let w = intr.width as usize;
     let mut out = Vec::with_capacity(depth.len() / 2);
     for (i, &raw) in depth.iter().enumerate() {
         let z = raw.clamp(CLIP_MIN, CLIP_MAX);
-        if !(z > CROP_NEAR && z < CROP_FAR) {
-            continue;
+        if z > CROP_NEAR && z < CROP_FAR {
+            out.push(pixel_point(i, z, color, intr));
         }
-        let (u, v) = ((i % w) as f32, (i / w) as f32);
-        let c = color.map(|c| c[i]).unwrap_or([0, 0, 0]);
-        out.push([
-            (u - intr.cx) * z / intr.fx,
-            (v - intr.cy) * z / intr.fy,
-            z,
-            c[0] as f32,
-            c[1] as f32,
-            c[2] as f32,
-        ]);
     }
     out
 }
