@@ -78,20 +78,22 @@ pub fn depth_to_camera_points(
     out
 }
 
+/// floor(x / size) without a libm call: truncate, then step down for negative non-integers.
+#[inline]
+fn voxel_cell(x: f32, size: f32) -> i64 {
+    let q = x / size;
+    let t = q as i64;
+    if (t as f32) > q {
+        t - 1
+    } else {
+        t
+    }
+}
+
 /// The voxel key iDP3 uses: g = floor(xyz / size), key = gx + gy * 10^4 + gz * 10^8.
 #[inline]
 pub fn voxel_key(p: &Point, size: f32) -> i64 {
-    // floor without a libm call: truncate, then step down for negative non-integers.
-    let g = |x: f32| {
-        let q = x / size;
-        let t = q as i64;
-        if (t as f32) > q {
-            t - 1
-        } else {
-            t
-        }
-    };
-    g(p[0]) + g(p[1]) * 10_000 + g(p[2]) * 100_000_000
+    voxel_cell(p[0], size) + voxel_cell(p[1], size) * 10_000 + voxel_cell(p[2], size) * 100_000_000
 }
 
 /// Stage 4: voxel grid sampling, the first point of each voxel, in ascending key order (as
@@ -141,19 +143,12 @@ pub fn voxel_grid_first(points: &[Point], size: f32) -> Vec<Point> {
 }
 
 /// The same points as [`voxel_grid_first`] (the first point of every voxel) in first-occurrence
-/// order instead of key order, found with a hash set rather than a sort. The egocentric pipeline
+/// order instead of key order, found with a dense bit grid (or a hash set for widely spread
+/// points) rather than a sort. The egocentric pipeline
 /// uses it: the next stage samples uniformly with replacement and shuffles, so the order of its
 /// input does not change the distribution of the result.
 pub fn voxel_grid_first_unordered(points: &[Point], size: f32) -> Vec<Point> {
-    let cell = |x: f32| {
-        let q = x / size;
-        let t = q as i64;
-        if (t as f32) > q {
-            t - 1
-        } else {
-            t
-        }
-    };
+    let cell = |x: f32| voxel_cell(x, size);
     let cells: Vec<[i64; 3]> = points
         .iter()
         .map(|p| [cell(p[0]), cell(p[1]), cell(p[2])])
