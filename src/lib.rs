@@ -7,6 +7,7 @@
 pub mod bench;
 pub mod control;
 pub mod hardware;
+pub mod policy;
 pub mod robot;
 pub mod scene;
 pub mod sensor;

@@ -32,6 +32,9 @@ enum Cmd {
     /// Benchmarks that print JSON.
     #[command(subcommand)]
     Bench(BenchCmd),
+    /// Policy tools.
+    #[command(subcommand)]
+    Policy(PolicyCmd),
 }
 
 #[derive(Args)]
@@ -135,6 +138,30 @@ struct BenchSimArgs {
     no_peer: bool,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Subcommand)]
+enum PolicyCmd {
+    /// Parameter count of each module of the iDP3 policy.
+    Describe(DescribeArgs),
+}
+
+#[derive(Args)]
+struct DescribeArgs {
+    /// A policy config (TOML with the fields of `Idp3Config`); default: the profile's.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Built-in profile when no config is given: the published sizes or the CPU profile.
+    #[arg(long, value_enum, default_value_t = ProfileArg::Paper)]
+    profile: ProfileArg,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ProfileArg {
+    Paper,
+    Cpu,
 }
 
 #[derive(Args)]
@@ -320,6 +347,56 @@ fn cmd_bench_render(a: BenchRenderArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
+    use burn::module::Module;
+    use idp3::policy::diffusion::{Idp3Config, Idp3Model};
+    let cfg = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read policy config {}", p.display()))?;
+            toml::from_str::<Idp3Config>(&text).map_err(|e| {
+                anyhow::anyhow!(
+                    "malformed policy config {}: {}",
+                    p.display(),
+                    e.to_string().trim_end()
+                )
+            })?
+        }
+        None => match a.profile {
+            ProfileArg::Paper => Idp3Config::paper(),
+            ProfileArg::Cpu => Idp3Config::cpu(),
+        },
+    };
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("invalid policy config: {e}"))?;
+    let model = Idp3Model::<burn::backend::Flex>::new(&cfg, &Default::default());
+    let (points, state, unet) = (
+        model.points.num_params(),
+        model.state.num_params(),
+        model.unet.num_params(),
+    );
+    let out = serde_json::json!({
+        "policy": "idp3",
+        "point_encoder": points,
+        "state_mlp": state,
+        "encoder": points + state,
+        "unet": unet,
+        "total": points + state + unet,
+        "global_cond_dim": cfg.global_cond_dim(),
+        "config": cfg,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("point encoder  {points:>12}");
+        println!("state MLP      {state:>12}");
+        println!("encoder        {:>12}", points + state);
+        println!("U-Net          {unet:>12}");
+        println!("total          {:>12}", points + state + unet);
+    }
+    Ok(())
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
     v[v.len() / 2]
@@ -472,6 +549,7 @@ fn main() -> Result<()> {
     match cli.command {
         Cmd::Sim(a) => cmd_sim(a),
         Cmd::Render(a) => cmd_render(a),
+        Cmd::Policy(PolicyCmd::Describe(a)) => cmd_policy_describe(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
     }

@@ -1,0 +1,131 @@
+//! The diffusion policy trains on CPU: it overfits a tiny synthetic dataset, deterministically.
+
+use burn::backend::{Autodiff, Flex};
+use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::tensor::backend::Backend;
+use burn::tensor::{Tensor, TensorData};
+use idp3::policy::diffusion::{Idp3Config, Idp3Model};
+use idp3::util::rng::Rng;
+
+type B = Autodiff<Flex>;
+
+fn tiny() -> Idp3Config {
+    Idp3Config {
+        horizon: 8,
+        n_action_steps: 7,
+        action_dim: 4,
+        state_dim: 3,
+        num_points: 32,
+        encoder_hidden: 8,
+        encoder_out: 8,
+        encoder_stages: 2,
+        state_hidden: 8,
+        state_out: 8,
+        down_dims: vec![16, 32],
+        n_groups: 4,
+        step_embed_dim: 8,
+        ..Idp3Config::paper()
+    }
+}
+
+struct Batch<Bk: Backend> {
+    points: Tensor<Bk, 4>,
+    state: Tensor<Bk, 3>,
+    actions: Tensor<Bk, 3>,
+}
+
+fn dataset<Bk: Backend>(cfg: &Idp3Config, device: &Bk::Device) -> Batch<Bk> {
+    let mut rng = Rng::new(11);
+    let n = 4;
+    let pts: Vec<f32> = (0..n * 2 * cfg.num_points * 3)
+        .map(|_| rng.range(-0.5, 0.5) as f32)
+        .collect();
+    let state: Vec<f32> = (0..n * 2 * cfg.state_dim)
+        .map(|_| rng.range(-1.0, 1.0) as f32)
+        .collect();
+    // Actions: a smooth function of the sample's state, in [-1, 1].
+    let mut actions = Vec::new();
+    for s in 0..n {
+        for h in 0..cfg.horizon {
+            for a in 0..cfg.action_dim {
+                let x = state[s * 2 * cfg.state_dim + a % cfg.state_dim] * 2.0 + 0.3 * h as f32;
+                actions.push(0.8 * x.sin());
+            }
+        }
+    }
+    Batch {
+        points: Tensor::from_data(TensorData::new(pts, [n, 2, cfg.num_points, 3]), device),
+        state: Tensor::from_data(TensorData::new(state, [n, 2, cfg.state_dim]), device),
+        actions: Tensor::from_data(
+            TensorData::new(actions, [n, cfg.horizon, cfg.action_dim]),
+            device,
+        ),
+    }
+}
+
+/// Trains for `steps` and returns the loss curve and one sampled action sequence.
+fn train(steps: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let cfg = tiny();
+    cfg.validate().unwrap();
+    let device = Default::default();
+    let mut model = Idp3Model::<B>::new_seeded(&cfg, &device, seed);
+    let sched = cfg.scheduler();
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.95)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(1e-6)
+        .init();
+    let data = dataset::<B>(&cfg, &device);
+    let mut rng = Rng::new(seed);
+    let mut losses = Vec::new();
+    for _ in 0..steps {
+        let cond = model.global_cond(data.points.clone(), data.state.clone());
+        let loss = model.loss(&sched, cond, data.actions.clone(), &mut rng);
+        losses.push(loss.clone().into_scalar());
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(3e-3, model, grads);
+    }
+    let cond = model.global_cond(data.points.clone(), data.state.clone());
+    let sample = model.sample(
+        &sched,
+        cfg.inference_steps,
+        cond,
+        cfg.horizon,
+        cfg.action_dim,
+        &mut Rng::new(1),
+    );
+    (losses, sample.into_data().to_vec::<f32>().unwrap())
+}
+
+#[test]
+fn a_small_policy_overfits_a_tiny_dataset() {
+    let (losses, sample) = train(400, 0);
+    let start: f32 = losses[..20].iter().sum::<f32>() / 20.0;
+    let end: f32 = losses[losses.len() - 20..].iter().sum::<f32>() / 20.0;
+    assert!(end < 0.05 && end < start / 5.0, "loss {start} -> {end}");
+    // Sampling reproduces the training actions.
+    let cfg = tiny();
+    let data = dataset::<B>(&cfg, &Default::default())
+        .actions
+        .into_data()
+        .to_vec::<f32>()
+        .unwrap();
+    let err: f32 = sample
+        .iter()
+        .zip(&data)
+        .map(|(a, b)| (a - b).abs())
+        .sum::<f32>()
+        / data.len() as f32;
+    assert!(err < 0.15, "mean abs error of sampled actions {err}");
+}
+
+#[test]
+fn training_is_deterministic_for_a_seed() {
+    let (a, sa) = train(15, 3);
+    let (b, sb) = train(15, 3);
+    assert_eq!(a, b);
+    assert_eq!(sa, sb);
+    let (c, _) = train(15, 4);
+    assert_ne!(a, c);
+}
