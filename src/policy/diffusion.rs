@@ -135,7 +135,12 @@ pub struct Idp3Model<B: Backend> {
 }
 
 impl<B: Backend> Idp3Model<B> {
+    /// A model with the initial weights of seed 0 (see [`Self::new_seeded`]).
     pub fn new(cfg: &Idp3Config, device: &B::Device) -> Self {
+        Self::new_seeded(cfg, device, 0)
+    }
+
+    fn build(cfg: &Idp3Config, device: &B::Device) -> Self {
         Self {
             points: PyramidPointEncoder::new(
                 cfg.encoder_hidden,
@@ -163,7 +168,7 @@ impl<B: Backend> Idp3Model<B> {
         static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
         let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
         B::seed(device, seed);
-        let model = Self::new(cfg, device);
+        let model = Self::build(cfg, device);
         // Parameters are initialised lazily on first use: force every draw while the lock is held.
         struct Touch;
         impl<B: Backend> burn::module::ModuleVisitor<B> for Touch {
