@@ -118,6 +118,8 @@ enum BenchCmd {
     Sim(BenchSimArgs),
     /// Ray-casting and point-cloud speed; with Python's `open3d` or `embreex`, Embree on the same rays.
     Render(BenchRenderArgs),
+    /// iDP3 training and inference speed on CPU; with Python's `torch`, PyTorch on the same network.
+    Policy(BenchPolicyArgs),
 }
 
 #[derive(Args)]
@@ -162,6 +164,23 @@ struct DescribeArgs {
 enum ProfileArg {
     Paper,
     Cpu,
+}
+
+#[derive(Args)]
+struct BenchPolicyArgs {
+    /// The published sizes or the CPU profile.
+    #[arg(long, value_enum, default_value_t = ProfileArg::Cpu)]
+    profile: ProfileArg,
+    /// Training batch size.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Timed iterations (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    iters: usize,
+    #[arg(long)]
+    no_peer: bool,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -342,6 +361,63 @@ fn cmd_bench_render(a: BenchRenderArgs) -> Result<()> {
                 "embree       not run: {}",
                 out["embree"]["reason"].as_str().unwrap_or("--no-peer")
             ),
+        }
+    }
+    Ok(())
+}
+
+fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
+    use idp3::policy::diffusion::Idp3Config;
+    let (name, cfg) = match a.profile {
+        ProfileArg::Paper => ("paper", Idp3Config::paper()),
+        ProfileArg::Cpu => ("cpu", Idp3Config::cpu()),
+    };
+    if !a.json {
+        eprintln!(
+            "burn (flex): training batch {} and inference, {name} profile",
+            a.batch
+        );
+    }
+    let bench =
+        idp3::bench::policy::run(name, &cfg, a.batch, a.iters).map_err(|e| anyhow::anyhow!(e))?;
+    let mut out = serde_json::to_value(&bench)?;
+    out["benchmark"] = serde_json::json!("policy");
+    if !a.no_peer {
+        if !a.json {
+            eprintln!("running the PyTorch peer");
+        }
+        let dir = std::env::temp_dir().join(format!("idp3-bench-policy-{}", std::process::id()));
+        match idp3::bench::policy::run_torch_peer(&cfg, a.batch, a.iters, &dir) {
+            Ok(Some(peer)) => {
+                let tt = peer
+                    .get("torch_train_samples_per_s")
+                    .and_then(|v| v.as_f64())
+                    .unwrap_or(f64::NAN);
+                let ti = peer
+                    .get("torch_infer_ms")
+                    .and_then(|v| v.as_f64())
+                    .unwrap_or(f64::NAN);
+                out["torch_train_samples_per_s"] = serde_json::json!(tt);
+                out["torch_infer_ms"] = serde_json::json!(ti);
+                // Above 1 means burn is faster.
+                out["train_ratio"] = serde_json::json!(bench.train_samples_per_s / tt);
+                out["infer_ratio"] = serde_json::json!(ti / bench.infer_ms);
+                out["torch"] = peer;
+            }
+            Ok(None) => {
+                out["torch"] = serde_json::json!({"available": false, "reason": "python3 with torch was not found (pip install torch)"})
+            }
+            Err(e) => out["torch"] = serde_json::json!({"available": false, "reason": e}),
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("burn    {:>8.2} train samples/s   {:>8.1} ms inference ({:.1} ms with the frame cache)", bench.train_samples_per_s, bench.infer_ms, bench.infer_cached_ms);
+        match (out.get("torch_train_samples_per_s").and_then(|v| v.as_f64()), out.get("torch_infer_ms").and_then(|v| v.as_f64())) {
+            (Some(tt), Some(ti)) => println!("torch   {tt:>8.2} train samples/s   {ti:>8.1} ms inference   (burn/torch: training {:.2}, inference speed {:.2})", bench.train_samples_per_s / tt, ti / bench.infer_ms),
+            _ => println!("torch   not run: {}", out["torch"]["reason"].as_str().unwrap_or("--no-peer")),
         }
     }
     Ok(())
@@ -552,5 +628,6 @@ fn main() -> Result<()> {
         Cmd::Policy(PolicyCmd::Describe(a)) => cmd_policy_describe(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
+        Cmd::Bench(BenchCmd::Policy(a)) => cmd_bench_policy(a),
     }
 }

@@ -1,6 +1,7 @@
 //! Benchmarks that print JSON: the simulator against MuJoCo on the same model and trajectory.
 //! (Speed is measured here, never asserted in tests.)
 
+pub mod policy;
 pub mod render;
 pub mod sim;
 

@@ -13,46 +13,45 @@ fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B>
     Conv1dConfig::new(cin, cout, 1).init(device)
 }
 
-/// iDP3's multi-stage ("pyramid") point encoder: 1x1 convolutions, four stages of local features
-/// concatenated with their max-pooled global feature, the four stage outputs concatenated,
-/// projected and max-pooled. ReLU, no normalisation.
+/// iDP3's multi-stage ("pyramid") point encoder: per-point linear layers (the reference's 1x1
+/// convolutions, same parameters), four stages of local features concatenated with their
+/// max-pooled global feature, the four stage outputs concatenated, projected and max-pooled.
+/// ReLU, no normalisation. Points stay in [batch, n, channels] layout so every layer is one matrix
+/// product (a 1x1 convolution through the generic convolution path is several times slower).
 #[derive(Module, Debug)]
 pub struct PyramidPointEncoder<B: Backend> {
-    conv_in: Conv1d<B>,
-    layers: Vec<Conv1d<B>>,
-    global_layers: Vec<Conv1d<B>>,
-    conv_out: Conv1d<B>,
+    conv_in: Linear<B>,
+    layers: Vec<Linear<B>>,
+    global_layers: Vec<Linear<B>>,
+    conv_out: Linear<B>,
 }
 
 impl<B: Backend> PyramidPointEncoder<B> {
     pub fn new(hidden: usize, out: usize, stages: usize, device: &B::Device) -> Self {
+        let lin = |i: usize, o: usize| LinearConfig::new(i, o).init(device);
         Self {
-            conv_in: conv1x1(3, hidden, device),
-            layers: (0..stages)
-                .map(|_| conv1x1(hidden, hidden, device))
-                .collect(),
-            global_layers: (0..stages)
-                .map(|_| conv1x1(2 * hidden, hidden, device))
-                .collect(),
-            conv_out: conv1x1(stages * hidden, out, device),
+            conv_in: lin(3, hidden),
+            layers: (0..stages).map(|_| lin(hidden, hidden)).collect(),
+            global_layers: (0..stages).map(|_| lin(2 * hidden, hidden)).collect(),
+            conv_out: lin(stages * hidden, out),
         }
     }
 
     /// `points`: [batch, n, 3] (camera frame, metres) -> [batch, out].
     pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
         let [b, n, _] = points.dims();
-        let mut y = relu(self.conv_in.forward(points.swap_dims(1, 2)));
+        let mut y = relu(self.conv_in.forward(points));
         let mut stages = Vec::with_capacity(self.layers.len());
         for (local, global) in self.layers.iter().zip(&self.global_layers) {
             y = relu(local.forward(y));
-            let c = y.dims()[1];
-            let g = y.clone().max_dim(2).expand([b, c, n]);
-            y = relu(global.forward(Tensor::cat(vec![y, g], 1)));
+            let c = y.dims()[2];
+            let g = y.clone().max_dim(1).expand([b, n, c]);
+            y = relu(global.forward(Tensor::cat(vec![y, g], 2)));
             stages.push(y.clone());
         }
-        let x = self.conv_out.forward(Tensor::cat(stages, 1));
-        let c = x.dims()[1];
-        x.max_dim(2).reshape([b, c])
+        let x = self.conv_out.forward(Tensor::cat(stages, 2));
+        let c = x.dims()[2];
+        x.max_dim(1).reshape([b, c])
     }
 }
 

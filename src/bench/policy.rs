@@ -1,0 +1,214 @@
+//! `idp3 bench policy`: iDP3 training throughput and inference latency on the CPU backend, and
+//! PyTorch (`bench/torch_peer.py`) on the same network and shapes in the same run.
+
+use std::path::Path;
+use std::time::Instant;
+
+use burn::backend::{Autodiff, Flex};
+use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::tensor::{Tensor, TensorData};
+use serde::Serialize;
+
+use crate::policy::diffusion::{Idp3Config, Idp3Model};
+use crate::policy::runtime::{Idp3Policy, Observation, Policy};
+use crate::policy::Normalizer;
+use crate::util::rng::Rng;
+
+/// The PyTorch peer, embedded so the benchmark works from any directory.
+pub const TORCH_PEER: &str = include_str!("../../bench/torch_peer.py");
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PolicyBench {
+    pub profile: String,
+    pub params: usize,
+    pub train_batch: usize,
+    /// Training samples per second (median step), AdamW step included.
+    pub train_samples_per_s: f64,
+    pub train_s_per_batch: f64,
+    /// One action chunk at batch 1: two frames encoded plus the denoising steps (the peer's work).
+    pub infer_ms: f64,
+    /// The same with the previous frame's features cached (what evaluation and deployment run).
+    pub infer_cached_ms: f64,
+    pub inference_steps: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn random(n: usize, lo: f64, hi: f64, rng: &mut Rng) -> Vec<f32> {
+    (0..n).map(|_| rng.range(lo, hi) as f32).collect()
+}
+
+pub fn run(
+    profile: &str,
+    cfg: &Idp3Config,
+    train_batch: usize,
+    iters: usize,
+) -> Result<PolicyBench, String> {
+    cfg.validate()?;
+    type B = Autodiff<Flex>;
+    let device = Default::default();
+    let mut rng = Rng::new(0);
+    let b = train_batch.max(1);
+    let points = Tensor::<B, 4>::from_data(
+        TensorData::new(
+            random(
+                b * cfg.n_obs_steps * cfg.num_points * 3,
+                -0.5,
+                0.5,
+                &mut rng,
+            ),
+            [b, cfg.n_obs_steps, cfg.num_points, 3],
+        ),
+        &device,
+    );
+    let state = Tensor::<B, 3>::from_data(
+        TensorData::new(
+            random(b * cfg.n_obs_steps * cfg.state_dim, -1.0, 1.0, &mut rng),
+            [b, cfg.n_obs_steps, cfg.state_dim],
+        ),
+        &device,
+    );
+    let actions = Tensor::<B, 3>::from_data(
+        TensorData::new(
+            random(b * cfg.horizon * cfg.action_dim, -1.0, 1.0, &mut rng),
+            [b, cfg.horizon, cfg.action_dim],
+        ),
+        &device,
+    );
+    let mut model = Idp3Model::<B>::new(cfg, &device);
+    let params = burn::module::Module::num_params(&model);
+    let sched = cfg.scheduler();
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.95)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(1e-6)
+        .init();
+    let mut times = Vec::new();
+    for i in 0..=iters.max(1) {
+        let t = Instant::now();
+        let cond = model.global_cond(points.clone(), state.clone());
+        let loss = model.loss(&sched, cond, actions.clone(), &mut rng);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(1e-4, model, grads);
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let train_s = median(times);
+
+    let infer_model = Idp3Model::<Flex>::new(cfg, &device);
+    let obs = |rng: &mut Rng| Observation {
+        points: (0..cfg.num_points)
+            .map(|_| {
+                [
+                    rng.range(-0.3, 0.3) as f32,
+                    rng.range(-0.3, 0.3) as f32,
+                    rng.range(0.2, 0.9) as f32,
+                ]
+            })
+            .collect(),
+        state: random(cfg.state_dim, -1.0, 1.0, rng),
+    };
+    let mut policy = Idp3Policy::new(
+        infer_model,
+        cfg.clone(),
+        Normalizer::identity(cfg.action_dim),
+        device,
+        0,
+    )
+    .map_err(|e| e.to_string())?;
+    let frames: Vec<Observation> = (0..iters.max(1) + 2).map(|_| obs(&mut rng)).collect();
+    let mut uncached = Vec::new();
+    let mut cached = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        // Uncached: a fresh episode, so both frames are encoded.
+        policy.reset();
+        let t = Instant::now();
+        for _ in 1..cfg.n_obs_steps {
+            std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
+        }
+        let _ = t;
+        let t = Instant::now();
+        std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
+        let cached_ms = t.elapsed().as_secs_f64() * 1e3;
+        if i > 0 {
+            cached.push(cached_ms);
+        }
+    }
+    // Two frames encoded and the denoising loop, as the peer does.
+    for f in frames.iter().skip(1) {
+        let t = Instant::now();
+        let n = f.points.len();
+        let two: Vec<f32> = f
+            .points
+            .iter()
+            .flatten()
+            .copied()
+            .chain(f.points.iter().flatten().copied())
+            .collect();
+        let pts = Tensor::<Flex, 4>::from_data(TensorData::new(two, [1, 2, n, 3]), &device);
+        let st = Tensor::<Flex, 3>::from_data(
+            TensorData::new(
+                [f.state.clone(), f.state.clone()].concat(),
+                [1, 2, cfg.state_dim],
+            ),
+            &device,
+        );
+        let cond = policy.model.global_cond(pts, st);
+        let x = policy.model.sample(
+            &sched,
+            cfg.inference_steps,
+            cond,
+            cfg.horizon,
+            cfg.action_dim,
+            &mut rng,
+        );
+        std::hint::black_box(x.into_data());
+        uncached.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(PolicyBench {
+        profile: profile.to_string(),
+        params,
+        train_batch: b,
+        train_samples_per_s: b as f64 / train_s,
+        train_s_per_batch: train_s,
+        infer_ms: median(uncached),
+        infer_cached_ms: median(cached),
+        inference_steps: cfg.inference_steps,
+    })
+}
+
+/// Runs the PyTorch peer on the same config. `Ok(None)` when Python or torch is missing.
+pub fn run_torch_peer(
+    cfg: &Idp3Config,
+    train_batch: usize,
+    iters: usize,
+    work_dir: &Path,
+) -> Result<Option<serde_json::Value>, String> {
+    std::fs::create_dir_all(work_dir)
+        .map_err(|e| format!("cannot create {}: {e}", work_dir.display()))?;
+    let config = work_dir.join("policy_config.json");
+    std::fs::write(&config, serde_json::to_vec(cfg).map_err(|e| e.to_string())?)
+        .map_err(|e| format!("cannot write {}: {e}", config.display()))?;
+    let script = work_dir.join("torch_peer.py");
+    std::fs::write(&script, TORCH_PEER)
+        .map_err(|e| format!("cannot write {}: {e}", script.display()))?;
+    let (batch, iters) = (train_batch.to_string(), iters.max(1).to_string());
+    let args: [&std::ffi::OsStr; 10] = [
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--threads".as_ref(),
+        "2".as_ref(),
+        "--train-batch".as_ref(),
+        batch.as_ref(),
+        "--train-iters".as_ref(),
+        iters.as_ref(),
+        "--infer-iters".as_ref(),
+        iters.as_ref(),
+    ];
+    super::run_python_peer(&script, &args, "PyTorch")
+}
