@@ -15,6 +15,7 @@ pub mod normalizer;
 pub mod runtime;
 pub mod sampler;
 pub mod scheduler;
+pub mod train;
 
 pub use normalizer::Normalizer;
 pub use scheduler::{DdimScheduler, DdimVariant, Prediction};

@@ -2,7 +2,7 @@
 //! random draw in the harness is reproducible from a seed on any machine and library version.
 
 /// Deterministic random number generator. Same seed, same sequence, everywhere.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Rng {
     s: [u64; 4],
 }

@@ -1,0 +1,391 @@
+//! Training: the reference's recipe (AdamW, cosine schedule with warm-up, EMA of the weights) on a
+//! dataset of episodes, in a run directory that holds the resolved config, JSON-lines metrics and
+//! checkpoints, and resumes from its last checkpoint with the same result as an uninterrupted run.
+//!
+//! Run directory:
+//! - `train_config.json`, `policy/config.json`: the resolved configs.
+//! - `metrics.jsonl`: one line per logged step (`step`, `loss`, `lr`, `ema_decay`).
+//! - `checkpoint/`: the EMA policy (`model.mpk`, `config.json`, `normalizer.json`), the only one
+//!   used for evaluation and deployment, and the training state (`train_model.mpk`,
+//!   `optimizer.mpk`, `state.json`) for `--resume`. A checkpoint is written into a fresh directory
+//!   and renamed into place, so an interrupted write leaves the previous one intact.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use burn::module::AutodiffModule;
+use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::record::{BinFileRecorder, FullPrecisionSettings, Recorder};
+use burn::tensor::backend::AutodiffBackend;
+use burn::tensor::{ElementConversion, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use super::diffusion::{Idp3Config, Idp3Model};
+use super::ema::Ema;
+use super::normalizer::Normalizer;
+use super::runtime::{load_checkpoint, save_checkpoint, PolicyError};
+use super::sampler::{window_frames, windows, Window};
+use super::scheduler::cosine_with_warmup;
+use crate::util::rng::Rng;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub weight_decay: f32,
+    pub checkpoint_every: usize,
+    pub log_every: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    /// The reference's hyper-parameters (batch 64, lr 1e-4, 500 warm-up steps).
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            batch_size: 64,
+            lr: 1e-4,
+            warmup_steps: 500,
+            beta1: 0.95,
+            beta2: 0.999,
+            weight_decay: 1e-6,
+            checkpoint_every: 100,
+            log_every: 10,
+            seed: 0,
+        }
+    }
+}
+
+/// Episodes in memory, in the training zarr's layout (`../shared/reference/idp3-reference.md` 3.2).
+#[derive(Clone, Debug)]
+pub struct EpisodeData {
+    /// [frames, points_per_frame, 3] camera-frame xyz.
+    pub points: Vec<f32>,
+    pub points_per_frame: usize,
+    /// [frames, state_dim].
+    pub state: Vec<f32>,
+    /// [frames, action_dim] absolute joint targets.
+    pub action: Vec<f32>,
+    /// Cumulative exclusive end index of each episode.
+    pub episode_ends: Vec<usize>,
+}
+
+impl EpisodeData {
+    pub fn frames(&self) -> usize {
+        self.episode_ends.last().copied().unwrap_or(0)
+    }
+
+    /// Checks every width against the policy config, naming what is wrong.
+    pub fn validate(&self, cfg: &Idp3Config) -> Result<(), PolicyError> {
+        let bad = |m: String| PolicyError::Config(format!("dataset: {m}"));
+        let t = self.frames();
+        if t == 0 {
+            return Err(bad("no frames".into()));
+        }
+        if self.episode_ends.windows(2).any(|w| w[0] >= w[1]) || self.episode_ends[0] == 0 {
+            return Err(bad(format!(
+                "episode_ends {:?} must strictly increase from above 0",
+                self.episode_ends
+            )));
+        }
+        if self.state.len() != t * cfg.state_dim {
+            return Err(bad(format!(
+                "state has {} values for {t} frames: width {} expected",
+                self.state.len(),
+                cfg.state_dim
+            )));
+        }
+        if self.action.len() != t * cfg.action_dim {
+            return Err(bad(format!(
+                "action has {} values for {t} frames: width {} expected",
+                self.action.len(),
+                cfg.action_dim
+            )));
+        }
+        if self.points.len() != t * self.points_per_frame * 3 {
+            return Err(bad(format!(
+                "point_cloud has {} values for {t} frames of {} points",
+                self.points.len(),
+                self.points_per_frame
+            )));
+        }
+        if let Some(i) = self
+            .action
+            .iter()
+            .chain(&self.state)
+            .position(|v| !v.is_finite())
+        {
+            return Err(bad(format!(
+                "a non-finite action or state value (index {i})"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What `train` reports at the end.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub resumed_from: usize,
+    pub final_loss: f32,
+    pub run_dir: PathBuf,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    rng: Rng,
+    loss: f32,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Io {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// One batch: points [b, n_obs, num_points, 3], state [b, n_obs, d], normalised actions [b, h, a].
+fn batch<B: burn::tensor::backend::Backend>(
+    data: &EpisodeData,
+    wins: &[Window],
+    cfg: &Idp3Config,
+    norm: &Normalizer,
+    size: usize,
+    rng: &mut Rng,
+    device: &B::Device,
+) -> (Tensor<B, 4>, Tensor<B, 3>, Tensor<B, 3>) {
+    let (n_obs, np, h) = (cfg.n_obs_steps, cfg.num_points, cfg.horizon);
+    let mut pts = Vec::with_capacity(size * n_obs * np * 3);
+    let mut st = Vec::with_capacity(size * n_obs * cfg.state_dim);
+    let mut act = Vec::with_capacity(size * h * cfg.action_dim);
+    for _ in 0..size {
+        let w = &wins[rng.below(wins.len())];
+        let frames = window_frames(w, h);
+        // One random subset of points per sample, shared by its frames (zero-padded when short).
+        let mut idx: Vec<usize> = (0..data.points_per_frame).collect();
+        crate::sensor::pointcloud::shuffle(&mut idx, rng);
+        for &f in &frames[..n_obs] {
+            let base = f * data.points_per_frame * 3;
+            for k in 0..np {
+                match idx.get(k) {
+                    Some(&i) => pts.extend_from_slice(&data.points[base + i * 3..base + i * 3 + 3]),
+                    None => pts.extend_from_slice(&[0.0; 3]),
+                }
+            }
+            st.extend_from_slice(&data.state[f * cfg.state_dim..(f + 1) * cfg.state_dim]);
+        }
+        for &f in &frames {
+            act.extend_from_slice(&data.action[f * cfg.action_dim..(f + 1) * cfg.action_dim]);
+        }
+    }
+    norm.normalize(&mut act);
+    (
+        Tensor::from_data(TensorData::new(pts, [size, n_obs, np, 3]), device),
+        Tensor::from_data(TensorData::new(st, [size, n_obs, cfg.state_dim]), device),
+        Tensor::from_data(TensorData::new(act, [size, h, cfg.action_dim]), device),
+    )
+}
+
+/// Trains (or, with `resume`, continues) a policy in `run_dir`. `progress` sees (step, loss) after
+/// every step and returns false to stop early (as an interruption would; resume continues).
+pub fn train<B: AutodiffBackend>(
+    policy: &Idp3Config,
+    tc: &TrainConfig,
+    data: &EpisodeData,
+    run_dir: &Path,
+    resume: bool,
+    device: &B::Device,
+    mut progress: impl FnMut(usize, f32) -> bool,
+) -> Result<TrainSummary, PolicyError> {
+    policy.validate().map_err(PolicyError::Config)?;
+    data.validate(policy)?;
+    if tc.batch_size == 0 || tc.steps == 0 {
+        return Err(PolicyError::Config(
+            "train: steps and batch_size must be positive".into(),
+        ));
+    }
+    let ckpt = run_dir.join("checkpoint");
+    std::fs::create_dir_all(run_dir).map_err(|e| io(run_dir, e))?;
+    let normalizer = Normalizer::fit_limits(&data.action, policy.action_dim)
+        .ok_or_else(|| PolicyError::Config("dataset: no actions".into()))?;
+    let wins = windows(
+        &data.episode_ends,
+        policy.horizon,
+        policy.n_obs_steps - 1,
+        policy.n_action_steps - 1,
+    );
+    let sched = policy.scheduler();
+    let recorder = BinFileRecorder::<FullPrecisionSettings>::new();
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(tc.beta1)
+        .with_beta_2(tc.beta2)
+        .with_epsilon(1e-8)
+        .with_weight_decay(tc.weight_decay)
+        .init::<B, Idp3Model<B>>();
+
+    let (mut model, mut ema, mut state) = if resume && ckpt.join("state.json").exists() {
+        let st: TrainState = serde_json::from_slice(
+            &std::fs::read(ckpt.join("state.json")).map_err(|e| io(&ckpt, e))?,
+        )
+        .map_err(|e| io(&ckpt.join("state.json"), e))?;
+        let (ema_model, saved_cfg, _) = load_checkpoint::<B::InnerBackend>(&ckpt, device)?;
+        if &saved_cfg != policy {
+            return Err(PolicyError::Checkpoint {
+                file: ckpt.join("config.json").display().to_string(),
+                message: "the run was started with another policy config".into(),
+            });
+        }
+        let model = burn::module::Module::load_file(
+            Idp3Model::<B>::new(policy, device),
+            ckpt.join("train_model"),
+            &recorder,
+            device,
+        )
+        .map_err(|e| io(&ckpt.join("train_model.bin"), format!("{e:?}")))?;
+        let record = recorder
+            .load(ckpt.join("optimizer"), device)
+            .map_err(|e| io(&ckpt.join("optimizer.bin"), format!("{e:?}")))?;
+        optim = optim.load_record(record);
+        (model, Ema::new(ema_model), st)
+    } else {
+        let model = Idp3Model::<B>::new_seeded(policy, device, tc.seed);
+        let ema = Ema::new(model.valid());
+        (
+            model,
+            ema,
+            TrainState {
+                step: 0,
+                rng: Rng::derive(tc.seed, "train"),
+                loss: f32::NAN,
+            },
+        )
+    };
+    let resumed_from = state.step;
+    write_json(&run_dir.join("train_config.json"), tc)?;
+    write_json(&run_dir.join("policy_config.json"), policy)?;
+    let metrics_path = run_dir.join("metrics.jsonl");
+    truncate_metrics(&metrics_path, state.step)?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|e| io(&metrics_path, e))?;
+
+    while state.step < tc.steps {
+        let (pts, st, act) = batch::<B>(
+            data,
+            &wins,
+            policy,
+            &normalizer,
+            tc.batch_size,
+            &mut state.rng,
+            device,
+        );
+        let cond = model.global_cond(pts, st);
+        let loss = model.loss(&sched, cond, act, &mut state.rng);
+        let value: f32 = loss.clone().into_scalar().elem();
+        if !value.is_finite() {
+            return Err(PolicyError::Config(format!(
+                "train: the loss is {value} at step {}",
+                state.step + 1
+            )));
+        }
+        let lr = tc.lr * cosine_with_warmup(state.step, tc.warmup_steps, tc.steps);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(lr, model, grads);
+        state.step += 1;
+        state.loss = value;
+        let decay = ema.update(&model.valid(), state.step);
+        if state.step % tc.log_every.max(1) == 0 || state.step == tc.steps {
+            writeln!(
+                metrics,
+                "{}",
+                serde_json::json!({"step": state.step, "loss": value, "lr": lr, "ema_decay": decay})
+            )
+            .map_err(|e| io(&metrics_path, e))?;
+            metrics.flush().map_err(|e| io(&metrics_path, e))?;
+        }
+        if state.step % tc.checkpoint_every.max(1) == 0 || state.step == tc.steps {
+            write_checkpoint(
+                &ckpt,
+                &model,
+                &ema.model,
+                &optim,
+                policy,
+                &normalizer,
+                &state,
+                &recorder,
+            )?;
+        }
+        if !progress(state.step, value) {
+            break;
+        }
+    }
+    Ok(TrainSummary {
+        steps: state.step,
+        resumed_from,
+        final_loss: state.loss,
+        run_dir: run_dir.to_path_buf(),
+    })
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyError> {
+    let bytes = serde_json::to_vec_pretty(v).map_err(|e| io(path, e))?;
+    crate::util::write_atomic(path, &bytes).map_err(|e| io(path, e))
+}
+
+/// Drops metric lines past `step` (a resumed run rewrites them), atomically.
+fn truncate_metrics(path: &Path, step: usize) -> Result<(), PolicyError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    crate::util::write_atomic(path, kept.as_bytes()).map_err(|e| io(path, e))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn write_checkpoint<B: AutodiffBackend, O: Optimizer<Idp3Model<B>, B>>(
+    dir: &Path,
+    model: &Idp3Model<B>,
+    ema: &Idp3Model<B::InnerBackend>,
+    optim: &O,
+    cfg: &Idp3Config,
+    norm: &Normalizer,
+    state: &TrainState,
+    recorder: &BinFileRecorder<FullPrecisionSettings>,
+) -> Result<(), PolicyError> {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    let tmp = parent.join(".checkpoint-partial");
+    let _ = std::fs::remove_dir_all(&tmp);
+    save_checkpoint(ema, cfg, norm, &tmp)?;
+    burn::module::Module::save_file(model.clone(), tmp.join("train_model"), recorder)
+        .map_err(|e| io(&tmp, format!("{e:?}")))?;
+    recorder
+        .record(optim.to_record(), tmp.join("optimizer"))
+        .map_err(|e| io(&tmp, format!("{e:?}")))?;
+    write_json(&tmp.join("state.json"), state)?;
+    let old = parent.join(".checkpoint-old");
+    let _ = std::fs::remove_dir_all(&old);
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(|e| io(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| io(dir, e))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
