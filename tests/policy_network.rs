@@ -31,3 +31,42 @@ fn shapes_flow_through_encoder_and_unet() {
     let cond = Tensor::<B, 2>::random([2, 64], Distribution::Normal(0.0, 1.0), &d);
     assert_eq!(unet.forward(x, t, cond).dims(), [2, 16, 25]);
 }
+
+#[test]
+fn encoder_ablation_variants_have_their_documented_sizes() {
+    use idp3::policy::diffusion::{EncoderKind, Idp3Config, Idp3Model};
+    use idp3::policy::network::MlpPointEncoder;
+    let d = Default::default();
+    // DP3's encoder with 64 outputs plus DP3's 24-d state MLP: the logged 0.0648 M obs encoder.
+    let dp3 = MlpPointEncoder::<B>::new(&[64, 128, 256], 64, false, &d);
+    assert_eq!(
+        dp3.num_params() + StateMlp::<B>::new(24, 64, 64, &d).num_params(),
+        64_832
+    );
+    let count = |kind| {
+        let cfg = Idp3Config {
+            encoder: kind,
+            down_dims: vec![16, 32, 64],
+            step_embed_dim: 16,
+            ..Idp3Config::paper()
+        };
+        let m = Idp3Model::<B>::new(&cfg, &d);
+        let cloud = Tensor::<B, 3>::random([2, 64, 3], Distribution::Uniform(-1.0, 1.0), &d);
+        assert_eq!(m.points.forward(cloud).dims(), [2, 128]);
+        m.points.num_params()
+    };
+    assert_eq!(count(EncoderKind::ConvPyramid), 263_808);
+    assert_eq!(
+        count(EncoderKind::Conv),
+        263_808 - 3 * 128 * 128,
+        "the projection sees one stage"
+    );
+    assert_eq!(
+        count(EncoderKind::Linear),
+        256 + 128 + 8_320 + 256 + 33_024 + 512 + (256 * 128 + 128) + 256
+    );
+    assert_eq!(
+        count(EncoderKind::LinearPyramid),
+        256 + 128 + 8_320 + 256 + 33_024 + 512 + (448 * 128 + 128) + 256
+    );
+}

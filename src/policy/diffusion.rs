@@ -9,9 +9,35 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use super::network::{ConditionalUnet1d, PyramidPointEncoder, StateMlp};
+use super::network::{
+    ConditionalUnet1d, MlpPointEncoder, PointEncoder, PyramidPointEncoder, StateMlp,
+};
 use super::scheduler::{DdimScheduler, DdimVariant, Prediction};
 use crate::util::rng::Rng;
+
+/// The point encoder, as in the paper's encoder ablation.
+///
+/// - `conv_pyramid` (iDP3): per-point layers without normalisation, each stage's features joined
+///   with their max-pooled global feature, all stage outputs concatenated, projected, max-pooled.
+/// - `conv`: the same stages, but only the last one is projected (no pyramid).
+/// - `linear` (DP3): per-point Linear + LayerNorm + ReLU layers of 64, 128 and 256 channels,
+///   max-pooled, projected with LayerNorm; no per-stage global features.
+/// - `linear_pyramid`: DP3's layers with all their outputs concatenated before pooling.
+///
+/// (The reference's "convolutions" are 1x1, i.e. per-point linear maps: what tells the variants
+/// apart is normalisation, the per-stage global features and the pyramid.)
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderKind {
+    #[default]
+    ConvPyramid,
+    Conv,
+    Linear,
+    LinearPyramid,
+}
+
+/// DP3's MLP widths.
+pub const DP3_ENCODER_DIMS: [usize; 3] = [64, 128, 256];
 
 /// Sizes of the iDP3 policy. `paper()` is the published configuration; `cpu()` the scaled-down
 /// profile that trains in minutes on two cores (same code, smaller numbers).
@@ -24,6 +50,8 @@ pub struct Idp3Config {
     pub action_dim: usize,
     pub state_dim: usize,
     pub num_points: usize,
+    #[serde(default)]
+    pub encoder: EncoderKind,
     pub encoder_hidden: usize,
     pub encoder_out: usize,
     pub encoder_stages: usize,
@@ -47,6 +75,7 @@ impl Idp3Config {
             action_dim: 25,
             state_dim: 32,
             num_points: 4096,
+            encoder: EncoderKind::ConvPyramid,
             encoder_hidden: 128,
             encoder_out: 128,
             encoder_stages: 4,
@@ -129,7 +158,7 @@ impl Idp3Config {
 
 #[derive(Module, Debug)]
 pub struct Idp3Model<B: Backend> {
-    pub points: PyramidPointEncoder<B>,
+    pub points: PointEncoder<B>,
     pub state: StateMlp<B>,
     pub unet: ConditionalUnet1d<B>,
 }
@@ -142,12 +171,36 @@ impl<B: Backend> Idp3Model<B> {
 
     fn build(cfg: &Idp3Config, device: &B::Device) -> Self {
         Self {
-            points: PyramidPointEncoder::new(
-                cfg.encoder_hidden,
-                cfg.encoder_out,
-                cfg.encoder_stages,
-                device,
-            ),
+            points: match cfg.encoder {
+                EncoderKind::ConvPyramid => {
+                    PointEncoder::MultiStage(PyramidPointEncoder::with_pyramid(
+                        cfg.encoder_hidden,
+                        cfg.encoder_out,
+                        cfg.encoder_stages,
+                        true,
+                        device,
+                    ))
+                }
+                EncoderKind::Conv => PointEncoder::MultiStage(PyramidPointEncoder::with_pyramid(
+                    cfg.encoder_hidden,
+                    cfg.encoder_out,
+                    cfg.encoder_stages,
+                    false,
+                    device,
+                )),
+                EncoderKind::Linear => PointEncoder::Mlp(MlpPointEncoder::new(
+                    &DP3_ENCODER_DIMS,
+                    cfg.encoder_out,
+                    false,
+                    device,
+                )),
+                EncoderKind::LinearPyramid => PointEncoder::Mlp(MlpPointEncoder::new(
+                    &DP3_ENCODER_DIMS,
+                    cfg.encoder_out,
+                    true,
+                    device,
+                )),
+            },
             state: StateMlp::new(cfg.state_dim, cfg.state_hidden, cfg.state_out, device),
             unet: ConditionalUnet1d::new(
                 cfg.action_dim,

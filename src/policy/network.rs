@@ -4,7 +4,9 @@
 
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
+use burn::nn::{
+    GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig1d,
+};
 use burn::tensor::activation::{mish, relu};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
@@ -18,22 +20,36 @@ fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B>
 /// max-pooled global feature, the four stage outputs concatenated, projected and max-pooled.
 /// ReLU, no normalisation. Points stay in [batch, n, channels] layout so every layer is one matrix
 /// product (a 1x1 convolution through the generic convolution path is several times slower).
+///
+/// With `pyramid` false (the "Conv" ablation) only the last stage reaches the projection.
 #[derive(Module, Debug)]
 pub struct PyramidPointEncoder<B: Backend> {
     conv_in: Linear<B>,
     layers: Vec<Linear<B>>,
     global_layers: Vec<Linear<B>>,
     conv_out: Linear<B>,
+    pyramid: bool,
 }
 
 impl<B: Backend> PyramidPointEncoder<B> {
     pub fn new(hidden: usize, out: usize, stages: usize, device: &B::Device) -> Self {
+        Self::with_pyramid(hidden, out, stages, true, device)
+    }
+
+    pub fn with_pyramid(
+        hidden: usize,
+        out: usize,
+        stages: usize,
+        pyramid: bool,
+        device: &B::Device,
+    ) -> Self {
         let lin = |i: usize, o: usize| LinearConfig::new(i, o).init(device);
         Self {
             conv_in: lin(3, hidden),
             layers: (0..stages).map(|_| lin(hidden, hidden)).collect(),
             global_layers: (0..stages).map(|_| lin(2 * hidden, hidden)).collect(),
-            conv_out: lin(stages * hidden, out),
+            conv_out: lin(if pyramid { stages } else { 1 } * hidden, out),
+            pyramid,
         }
     }
 
@@ -47,11 +63,87 @@ impl<B: Backend> PyramidPointEncoder<B> {
             let c = y.dims()[2];
             let g = y.clone().max_dim(1).expand([b, n, c]);
             y = relu(global.forward(Tensor::cat(vec![y, g], 2)));
-            stages.push(y.clone());
+            if self.pyramid {
+                stages.push(y.clone());
+            }
+        }
+        if !self.pyramid {
+            stages.push(y);
         }
         let x = self.conv_out.forward(Tensor::cat(stages, 2));
         let c = x.dims()[2];
         x.max_dim(1).reshape([b, c])
+    }
+}
+
+/// DP3's point encoder ("Linear" in the ablation): per-point Linear -> LayerNorm -> ReLU layers
+/// (64, 128, 256), max-pooled, then Linear -> LayerNorm to `out`. With `pyramid` ("Linear+Pyramid")
+/// every layer's output is kept and concatenated before the max-pool and projection.
+#[derive(Module, Debug)]
+pub struct MlpPointEncoder<B: Backend> {
+    layers: Vec<Linear<B>>,
+    norms: Vec<LayerNorm<B>>,
+    projection: Linear<B>,
+    projection_norm: LayerNorm<B>,
+    pyramid: bool,
+}
+
+impl<B: Backend> MlpPointEncoder<B> {
+    pub fn new(dims: &[usize], out: usize, pyramid: bool, device: &B::Device) -> Self {
+        let mut layers = Vec::new();
+        let mut norms = Vec::new();
+        let mut prev = 3;
+        for &d in dims {
+            layers.push(LinearConfig::new(prev, d).init(device));
+            norms.push(LayerNormConfig::new(d).init(device));
+            prev = d;
+        }
+        let width = if pyramid { dims.iter().sum() } else { prev };
+        Self {
+            layers,
+            norms,
+            projection: LinearConfig::new(width, out).init(device),
+            projection_norm: LayerNormConfig::new(out).init(device),
+            pyramid,
+        }
+    }
+
+    pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
+        let b = points.dims()[0];
+        let mut y = points;
+        let mut kept = Vec::new();
+        for (l, n) in self.layers.iter().zip(&self.norms) {
+            y = relu(n.forward(l.forward(y)));
+            if self.pyramid {
+                kept.push(y.clone());
+            }
+        }
+        let y = if self.pyramid {
+            Tensor::cat(kept, 2)
+        } else {
+            y
+        };
+        let c = y.dims()[2];
+        self.projection_norm
+            .forward(self.projection.forward(y.max_dim(1).reshape([b, c])))
+    }
+}
+
+/// The four encoders of the paper's ablation behind one type.
+#[derive(Module, Debug)]
+pub enum PointEncoder<B: Backend> {
+    /// iDP3's multi-stage encoder (Conv+Pyramid; Conv without the pyramid).
+    MultiStage(PyramidPointEncoder<B>),
+    /// DP3's MLP encoder (Linear; Linear+Pyramid).
+    Mlp(MlpPointEncoder<B>),
+}
+
+impl<B: Backend> PointEncoder<B> {
+    pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
+        match self {
+            PointEncoder::MultiStage(e) => e.forward(points),
+            PointEncoder::Mlp(e) => e.forward(points),
+        }
     }
 }
 
