@@ -26,7 +26,11 @@ fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B>
 pub struct PyramidPointEncoder<B: Backend> {
     conv_in: Linear<B>,
     layers: Vec<Linear<B>>,
-    global_layers: Vec<Linear<B>>,
+    /// The reference's `global_layers[i]` (2h -> h on [local, global]) as its two halves: the
+    /// local half with the bias, and the global half applied once per cloud and broadcast, which
+    /// is the same map without materialising the expanded global feature (same parameters).
+    global_local: Vec<Linear<B>>,
+    global_global: Vec<Linear<B>>,
     conv_out: Linear<B>,
     pyramid: bool,
 }
@@ -47,7 +51,14 @@ impl<B: Backend> PyramidPointEncoder<B> {
         Self {
             conv_in: lin(3, hidden),
             layers: (0..stages).map(|_| lin(hidden, hidden)).collect(),
-            global_layers: (0..stages).map(|_| lin(2 * hidden, hidden)).collect(),
+            global_local: (0..stages).map(|_| lin(hidden, hidden)).collect(),
+            global_global: (0..stages)
+                .map(|_| {
+                    LinearConfig::new(hidden, hidden)
+                        .with_bias(false)
+                        .init(device)
+                })
+                .collect(),
             conv_out: lin(if pyramid { stages } else { 1 } * hidden, out),
             pyramid,
         }
@@ -55,14 +66,18 @@ impl<B: Backend> PyramidPointEncoder<B> {
 
     /// `points`: [batch, n, 3] (camera frame, metres) -> [batch, out].
     pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
-        let [b, n, _] = points.dims();
+        let b = points.dims()[0];
         let mut y = relu(self.conv_in.forward(points));
         let mut stages = Vec::with_capacity(self.layers.len());
-        for (local, global) in self.layers.iter().zip(&self.global_layers) {
-            y = relu(local.forward(y));
-            let c = y.dims()[2];
-            let g = y.clone().max_dim(1).expand([b, n, c]);
-            y = relu(global.forward(Tensor::cat(vec![y, g], 2)));
+        for ((layer, local), global) in self
+            .layers
+            .iter()
+            .zip(&self.global_local)
+            .zip(&self.global_global)
+        {
+            y = relu(layer.forward(y));
+            let g = global.forward(y.clone().max_dim(1));
+            y = relu(local.forward(y) + g);
             if self.pyramid {
                 stages.push(y.clone());
             }
