@@ -125,13 +125,12 @@ pub fn run(
     let mut uncached = Vec::new();
     let mut cached = Vec::new();
     for (i, f) in frames.iter().enumerate() {
-        // Uncached: a fresh episode, so both frames are encoded.
+        // A fresh episode: the first call fills the history, the timed one encodes only its new
+        // frame and reuses the cached features.
         policy.reset();
-        let t = Instant::now();
         for _ in 1..cfg.n_obs_steps {
             std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
         }
-        let _ = t;
         let t = Instant::now();
         std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
         let cached_ms = t.elapsed().as_secs_f64() * 1e3;

@@ -212,8 +212,8 @@ impl<B: super::DepthCamera> super::DepthCamera for SafetyLayer<B> {
     }
 }
 
-/// The last target the layer let through, if any.
 impl<B> SafetyLayer<B> {
+    /// The last target the layer let through, if any.
     pub fn last_target(&self) -> Option<&[f32]> {
         self.last_target.as_deref()
     }
