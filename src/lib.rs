@@ -6,6 +6,7 @@
 
 pub mod bench;
 pub mod control;
+pub mod data;
 pub mod hardware;
 pub mod policy;
 pub mod robot;

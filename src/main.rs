@@ -35,6 +35,8 @@ enum Cmd {
     /// Policy tools.
     #[command(subcommand)]
     Policy(PolicyCmd),
+    /// Train an iDP3 policy on a zarr training store into a run directory.
+    Train(TrainArgs),
 }
 
 #[derive(Args)]
@@ -140,6 +142,34 @@ struct BenchSimArgs {
     no_peer: bool,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Policy config (TOML with the fields of `Idp3Config`); default: the profile's.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = ProfileArg::Cpu)]
+    profile: ProfileArg,
+    /// Training store in the iDP3 zarr layout (data/state, data/action, data/point_cloud, meta/episode_ends).
+    #[arg(long)]
+    data: PathBuf,
+    /// Run directory (configs, metrics.jsonl, checkpoint/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimizer steps (default: the training config's).
+    #[arg(long)]
+    steps: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue from the run directory's last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Backend: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
+    #[arg(long, default_value = "cpu")]
+    backend: String,
 }
 
 #[derive(Subcommand)]
@@ -423,10 +453,12 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
     Ok(())
 }
 
-fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
-    use burn::module::Module;
-    use idp3::policy::diffusion::{Idp3Config, Idp3Model};
-    let cfg = match &a.config {
+fn policy_config(
+    config: Option<&Path>,
+    profile: ProfileArg,
+) -> Result<idp3::policy::diffusion::Idp3Config> {
+    use idp3::policy::diffusion::Idp3Config;
+    let cfg = match config {
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read policy config {}", p.display()))?;
@@ -438,13 +470,63 @@ fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
                 )
             })?
         }
-        None => match a.profile {
+        None => match profile {
             ProfileArg::Paper => Idp3Config::paper(),
             ProfileArg::Cpu => Idp3Config::cpu(),
         },
     };
     cfg.validate()
         .map_err(|e| anyhow::anyhow!("invalid policy config: {e}"))?;
+    Ok(cfg)
+}
+
+fn cmd_train(a: TrainArgs) -> Result<()> {
+    use idp3::policy::train::{train, TrainConfig};
+    if a.backend != "cpu" {
+        anyhow::bail!("--backend {}: this build trains on the CPU backend only; build with `--features {}` for it", a.backend, a.backend);
+    }
+    let cfg = policy_config(a.config.as_deref(), a.profile)?;
+    let data = idp3::data::read_episodes(&a.data)?;
+    let mut tc = TrainConfig {
+        seed: a.seed,
+        ..TrainConfig::default()
+    };
+    if let Some(s) = a.steps {
+        tc.steps = s;
+    }
+    if let Some(b) = a.batch_size {
+        tc.batch_size = b;
+    }
+    let pb = ProgressBar::new(tc.steps as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {per_sec} {msg}",
+        )
+        .expect("valid template"),
+    );
+    let device = Default::default();
+    let summary = train::<burn::backend::Autodiff<burn::backend::Flex>>(
+        &cfg,
+        &tc,
+        &data,
+        &a.out,
+        a.resume,
+        &device,
+        |step, loss| {
+            pb.set_position(step as u64);
+            pb.set_message(format!("loss {loss:.4}"));
+            true
+        },
+    )?;
+    pb.finish_and_clear();
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
+    use burn::module::Module;
+    use idp3::policy::diffusion::Idp3Model;
+    let cfg = policy_config(a.config.as_deref(), a.profile)?;
     let model = Idp3Model::<burn::backend::Flex>::new(&cfg, &Default::default());
     let (points, state, unet) = (
         model.points.num_params(),
@@ -626,6 +708,7 @@ fn main() -> Result<()> {
         Cmd::Sim(a) => cmd_sim(a),
         Cmd::Render(a) => cmd_render(a),
         Cmd::Policy(PolicyCmd::Describe(a)) => cmd_policy_describe(a),
+        Cmd::Train(a) => cmd_train(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
         Cmd::Bench(BenchCmd::Policy(a)) => cmd_bench_policy(a),
