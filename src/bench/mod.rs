@@ -15,7 +15,12 @@ pub fn run_python_peer(
     args: &[&std::ffi::OsStr],
     name: &str,
 ) -> Result<Option<serde_json::Value>, String> {
-    let out = match Command::new("python3").arg(script).args(args).output() {
+    // Run inside the script's (temporary) folder: MuJoCo writes MUJOCO_LOG.TXT into the working directory.
+    let mut cmd = Command::new("python3");
+    if let Some(dir) = script.parent() {
+        cmd.current_dir(dir);
+    }
+    let out = match cmd.arg(script).args(args).output() {
         Ok(o) => o,
         Err(_) => return Ok(None),
     };
