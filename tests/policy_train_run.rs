@@ -7,25 +7,12 @@ use idp3::policy::runtime::{Idp3Policy, Observation, Policy};
 use idp3::policy::train::{train, EpisodeData, TrainConfig};
 use idp3::util::rng::Rng;
 
+mod common;
+
 type B = Autodiff<Flex>;
 
 fn tiny() -> Idp3Config {
-    Idp3Config {
-        horizon: 8,
-        n_action_steps: 7,
-        action_dim: 4,
-        state_dim: 3,
-        num_points: 32,
-        encoder_hidden: 8,
-        encoder_out: 8,
-        encoder_stages: 2,
-        state_hidden: 8,
-        state_out: 8,
-        down_dims: vec![16, 32],
-        n_groups: 4,
-        step_embed_dim: 8,
-        ..Idp3Config::paper()
-    }
+    common::tiny_policy()
 }
 
 fn data(cfg: &Idp3Config) -> EpisodeData {

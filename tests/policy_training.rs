@@ -1,31 +1,19 @@
 //! The diffusion policy trains on CPU: it overfits a tiny synthetic dataset, deterministically.
 
 use burn::backend::{Autodiff, Flex};
-use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::optim::{GradientsParams, Optimizer};
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use idp3::policy::diffusion::{Idp3Config, Idp3Model};
+use idp3::policy::train::TrainConfig;
 use idp3::util::rng::Rng;
+
+mod common;
 
 type B = Autodiff<Flex>;
 
 fn tiny() -> Idp3Config {
-    Idp3Config {
-        horizon: 8,
-        n_action_steps: 7,
-        action_dim: 4,
-        state_dim: 3,
-        num_points: 32,
-        encoder_hidden: 8,
-        encoder_out: 8,
-        encoder_stages: 2,
-        state_hidden: 8,
-        state_out: 8,
-        down_dims: vec![16, 32],
-        n_groups: 4,
-        step_embed_dim: 8,
-        ..Idp3Config::paper()
-    }
+    common::tiny_policy()
 }
 
 struct Batch<Bk: Backend> {
@@ -70,12 +58,7 @@ fn train(steps: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
     let device = Default::default();
     let mut model = Idp3Model::<B>::new_seeded(&cfg, &device, seed);
     let sched = cfg.scheduler();
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(0.95)
-        .with_beta_2(0.999)
-        .with_epsilon(1e-8)
-        .with_weight_decay(1e-6)
-        .init();
+    let mut optim = TrainConfig::default().optimizer().init();
     let data = dataset::<B>(&cfg, &device);
     let mut rng = Rng::new(seed);
     let mut losses = Vec::new();

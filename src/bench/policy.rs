@@ -5,12 +5,13 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::backend::{Autodiff, Flex};
-use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::optim::{GradientsParams, Optimizer};
 use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
 
 use crate::policy::diffusion::{Idp3Config, Idp3Model};
 use crate::policy::runtime::{Idp3Policy, Observation, Policy};
+use crate::policy::train::TrainConfig;
 use crate::policy::Normalizer;
 use crate::util::rng::Rng;
 
@@ -81,12 +82,7 @@ pub fn run(
     let mut model = Idp3Model::<B>::new(cfg, &device);
     let params = burn::module::Module::num_params(&model);
     let sched = cfg.scheduler();
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(0.95)
-        .with_beta_2(0.999)
-        .with_epsilon(1e-8)
-        .with_weight_decay(1e-6)
-        .init();
+    let mut optim = TrainConfig::default().optimizer().init();
     let mut times = Vec::new();
     for i in 0..=iters.max(1) {
         let t = Instant::now();

@@ -43,6 +43,17 @@ pub struct TrainConfig {
     pub seed: u64,
 }
 
+impl TrainConfig {
+    /// The reference's AdamW (eps 1e-8) with this config's betas and weight decay.
+    pub fn optimizer(&self) -> AdamWConfig {
+        AdamWConfig::new()
+            .with_beta_1(self.beta1)
+            .with_beta_2(self.beta2)
+            .with_epsilon(1e-8)
+            .with_weight_decay(self.weight_decay)
+    }
+}
+
 impl Default for TrainConfig {
     /// The reference's hyper-parameters (batch 64, lr 1e-4, 500 warm-up steps).
     fn default() -> Self {
@@ -223,12 +234,7 @@ pub fn train<B: AutodiffBackend>(
     );
     let sched = policy.scheduler();
     let recorder = BinFileRecorder::<FullPrecisionSettings>::new();
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(tc.beta1)
-        .with_beta_2(tc.beta2)
-        .with_epsilon(1e-8)
-        .with_weight_decay(tc.weight_decay)
-        .init::<B, Idp3Model<B>>();
+    let mut optim = tc.optimizer().init::<B, Idp3Model<B>>();
 
     let (mut model, mut ema, mut state) = if resume && ckpt.join("state.json").exists() {
         let st: TrainState = serde_json::from_slice(
