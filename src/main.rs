@@ -192,8 +192,12 @@ struct DescribeArgs {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum ProfileArg {
+    /// iDP3 at the published sizes.
     Paper,
+    /// iDP3 scaled down to train in minutes on two cores.
     Cpu,
+    /// DP3's network (MLP encoder, U-Net [512, 1024, 2048], horizon 4).
+    Dp3,
 }
 
 #[derive(Args)]
@@ -401,6 +405,7 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
     let (name, cfg) = match a.profile {
         ProfileArg::Paper => ("paper", Idp3Config::paper()),
         ProfileArg::Cpu => ("cpu", Idp3Config::cpu()),
+        ProfileArg::Dp3 => ("dp3", Idp3Config::dp3()),
     };
     if !a.json {
         eprintln!(
@@ -412,7 +417,9 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
         idp3::bench::policy::run(name, &cfg, a.batch, a.iters).map_err(|e| anyhow::anyhow!(e))?;
     let mut out = serde_json::to_value(&bench)?;
     out["benchmark"] = serde_json::json!("policy");
-    if !a.no_peer {
+    if !a.no_peer && cfg.encoder != idp3::policy::diffusion::EncoderKind::ConvPyramid {
+        out["torch"] = serde_json::json!({"available": false, "reason": "the PyTorch peer implements iDP3's encoder only"});
+    } else if !a.no_peer {
         if !a.json {
             eprintln!("running the PyTorch peer");
         }
@@ -473,6 +480,7 @@ fn policy_config(
         None => match profile {
             ProfileArg::Paper => Idp3Config::paper(),
             ProfileArg::Cpu => Idp3Config::cpu(),
+            ProfileArg::Dp3 => Idp3Config::dp3(),
         },
     };
     cfg.validate()

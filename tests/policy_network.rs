@@ -70,3 +70,12 @@ fn encoder_ablation_variants_have_their_documented_sizes() {
         256 + 128 + 8_320 + 256 + 33_024 + 512 + (448 * 128 + 128) + 256
     );
 }
+
+#[test]
+fn dp3_sizes_match_its_logged_parameter_counts() {
+    // DP3 issue #33 (adroit_hammer: agent 24, action 26): obs encoder 0.0648 M, U-Net 255.1533 M.
+    let d = Default::default();
+    let unet = ConditionalUnet1d::<B>::new(26, 2 * (64 + 64), 128, &[512, 1024, 2048], 5, 8, &d);
+    let n = unet.num_params();
+    assert!((n as f64 / 1e6 - 255.1533).abs() < 5e-5, "{n}");
+}

@@ -91,6 +91,22 @@ impl Idp3Config {
         }
     }
 
+    /// DP3's network as the paper compared against: the MLP encoder with 64 outputs, U-Net
+    /// [512, 1024, 2048], 100 training steps, horizon 4 with 2 observation and 3 action steps.
+    /// (DP3 also normalises observations and uses world-frame clouds; those belong to its data path.)
+    pub fn dp3() -> Self {
+        Self {
+            horizon: 4,
+            n_action_steps: 3,
+            num_points: 1024,
+            encoder: EncoderKind::Linear,
+            encoder_out: 64,
+            down_dims: vec![512, 1024, 2048],
+            train_timesteps: 100,
+            ..Self::paper()
+        }
+    }
+
     pub fn cpu() -> Self {
         Self {
             num_points: 1024,
