@@ -6,18 +6,20 @@ fn idp3() -> Command {
     Command::new(env!("CARGO_BIN_EXE_idp3"))
 }
 
-#[test]
-fn sim_prints_the_documented_json_fields() {
-    let out = idp3()
-        .args(["sim", "--seconds", "2", "--seed", "3", "--json"])
-        .output()
-        .unwrap();
+/// Runs the tool, requires success, and parses its JSON output.
+fn run_json(args: &[&str]) -> serde_json::Value {
+    let out = idp3().args(args).output().unwrap();
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn sim_prints_the_documented_json_fields() {
+    let v = run_json(&["sim", "--seconds", "2", "--seed", "3", "--json"]);
     for field in [
         "sim_seconds",
         "wall_seconds",
@@ -63,25 +65,16 @@ fn sim_with_a_bad_scene_fails_cleanly_naming_the_problem() {
 
 #[test]
 fn bench_sim_without_peer_prints_json() {
-    let out = idp3()
-        .args([
-            "bench",
-            "sim",
-            "--reps",
-            "1",
-            "--seconds",
-            "1",
-            "--no-peer",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = run_json(&[
+        "bench",
+        "sim",
+        "--reps",
+        "1",
+        "--seconds",
+        "1",
+        "--no-peer",
+        "--json",
+    ]);
     assert!(v["steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["realtime_factor"].as_f64().unwrap() > 0.0);
 }

@@ -36,21 +36,7 @@ fn normalizer(cfg: &Idp3Config) -> Normalizer {
 }
 
 fn obs(cfg: &Idp3Config, seed: u64) -> Observation {
-    let mut rng = Rng::new(seed);
-    Observation {
-        points: (0..cfg.num_points)
-            .map(|_| {
-                [
-                    rng.range(-0.3, 0.3) as f32,
-                    rng.range(-0.3, 0.3) as f32,
-                    rng.range(0.2, 0.9) as f32,
-                ]
-            })
-            .collect(),
-        state: (0..cfg.state_dim)
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect(),
-    }
+    Observation::random(cfg.num_points, cfg.state_dim, &mut Rng::new(seed))
 }
 
 fn temp(name: &str) -> std::path::PathBuf {

@@ -97,18 +97,6 @@ pub fn run(
     let train_s = median(times);
 
     let infer_model = Idp3Model::<Flex>::new(cfg, &device);
-    let obs = |rng: &mut Rng| Observation {
-        points: (0..cfg.num_points)
-            .map(|_| {
-                [
-                    rng.range(-0.3, 0.3) as f32,
-                    rng.range(-0.3, 0.3) as f32,
-                    rng.range(0.2, 0.9) as f32,
-                ]
-            })
-            .collect(),
-        state: random(cfg.state_dim, -1.0, 1.0, rng),
-    };
     let mut policy = Idp3Policy::new(
         infer_model,
         cfg.clone(),
@@ -117,7 +105,9 @@ pub fn run(
         0,
     )
     .map_err(|e| e.to_string())?;
-    let frames: Vec<Observation> = (0..iters.max(1) + 2).map(|_| obs(&mut rng)).collect();
+    let frames: Vec<Observation> = (0..iters.max(1) + 2)
+        .map(|_| Observation::random(cfg.num_points, cfg.state_dim, &mut rng))
+        .collect();
     let mut uncached = Vec::new();
     let mut cached = Vec::new();
     for (i, f) in frames.iter().enumerate() {

@@ -36,6 +36,26 @@ pub struct Observation {
     pub state: Vec<f32>,
 }
 
+impl Observation {
+    /// A random frame of the given sizes (points in front of the camera), for benchmarks and tests.
+    pub fn random(num_points: usize, state_dim: usize, rng: &mut Rng) -> Self {
+        Self {
+            points: (0..num_points)
+                .map(|_| {
+                    [
+                        rng.range(-0.3, 0.3) as f32,
+                        rng.range(-0.3, 0.3) as f32,
+                        rng.range(0.2, 0.9) as f32,
+                    ]
+                })
+                .collect(),
+            state: (0..state_dim)
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect(),
+        }
+    }
+}
+
 /// What evaluation and deployment drive: reset per episode, then an action chunk per observation.
 pub trait Policy {
     fn reset(&mut self);
