@@ -7,10 +7,13 @@
 pub mod bench;
 pub mod control;
 pub mod data;
+pub mod demos;
 pub mod hardware;
 pub mod policy;
+pub mod record;
 pub mod robot;
 pub mod scene;
 pub mod sensor;
 pub mod sim;
+pub mod teleop;
 pub mod util;

@@ -10,6 +10,7 @@ use idp3::bench::sim::{reaching_run, run_mujoco_peer, SimReport};
 use idp3::robot::RobotModel;
 use idp3::scene::Scene;
 use idp3::sensor::{L515Mode, NoiseConfig, View};
+use idp3::sim::task::TaskKind;
 use idp3::sim::SimConfig;
 
 #[derive(Parser)]
@@ -37,6 +38,68 @@ enum Cmd {
     Policy(PolicyCmd),
     /// Train an iDP3 policy on a zarr training store into a run directory.
     Train(TrainArgs),
+    /// Generate synthetic demonstrations with the scripted teleoperator, one MCAP file each.
+    Demos(DemosArgs),
+    /// Convert recordings to other formats.
+    #[command(subcommand)]
+    Export(ExportCmd),
+}
+
+#[derive(Subcommand)]
+enum ExportCmd {
+    /// A directory of MCAP demonstrations to iDP3's zarr layout (Blosc zstd), readable by the
+    /// reference Python training code.
+    Zarr(ExportZarrArgs),
+}
+
+#[derive(Args)]
+struct ExportZarrArgs {
+    /// Directory of `*.mcap` demonstrations.
+    dir: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// Which recorded cloud becomes `data/point_cloud`: the egocentric one (iDP3), the
+    /// third-person camera's, or DP3's world-frame one.
+    #[arg(long, value_enum, default_value_t = CloudArg::Ego)]
+    cloud: CloudArg,
+    /// Leave out `data/img`.
+    #[arg(long)]
+    no_img: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum CloudArg {
+    Ego,
+    Third,
+    World,
+}
+
+#[derive(Args)]
+struct DemosArgs {
+    #[arg(long, value_enum, default_value_t = TaskKind::PickPlace)]
+    task: TaskKind,
+    /// Scene file (TOML); default: the embedded lab scene.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Which view is recorded besides the egocentric cloud (third adds the third-person clouds).
+    #[arg(long, value_enum, default_value_t = View::Ego)]
+    view: View,
+    /// Number of demonstrations (each 20 successful rounds unless --rounds says otherwise).
+    #[arg(long, default_value_t = 1)]
+    demos: usize,
+    /// Successful rounds per demonstration (the paper: 20).
+    #[arg(long, default_value_t = 20)]
+    rounds: u32,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Configuration file (TOML, the `DemoConfig` fields) overriding the defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print a JSON summary.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -706,6 +769,157 @@ fn cmd_bench_sim(a: BenchSimArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_demos(a: DemosArgs) -> Result<()> {
+    let (scene, scene_file) = match &a.scene {
+        Some(p) => (Scene::load(p)?, p.display().to_string()),
+        None => (Scene::lab(), "scenes/lab.toml (embedded)".to_string()),
+    };
+    let mut config: idp3::demos::DemoConfig = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read demo config {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("invalid demo config {}", p.display()))?
+        }
+        None => Default::default(),
+    };
+    config.rounds = a.rounds;
+    let pb = ProgressBar::new(a.demos as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} demo {pos}/{len} {msg}",
+        )
+        .expect("valid template"),
+    );
+    if a.json {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut ticks = 0u64;
+    let summary = idp3::demos::generate(
+        &scene,
+        &scene_file,
+        a.task,
+        a.view,
+        a.demos,
+        a.seed,
+        &config,
+        &a.out,
+        |index, stats| {
+            ticks += 1;
+            if ticks % 15 == 0 {
+                pb.set_position(index as u64);
+                pb.set_message(format!(
+                    "{}/{} rounds ok, {} attempts, {:.0} s simulated",
+                    stats.successes,
+                    config.rounds,
+                    stats.attempts,
+                    ticks as f64 * config.sim.control_period
+                ));
+            }
+        },
+    )?;
+    pb.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{} demonstrations in {}: {} rounds, {} successful grasps / {} attempts, {:.1} s simulated in {:.1} s ({:.2}x real time per core){}",
+            summary.files.len(),
+            a.out.display(),
+            summary.rounds,
+            summary.successes,
+            summary.attempts,
+            summary.sim_seconds,
+            summary.wall_seconds,
+            summary.realtime_per_core,
+            if summary.resumed > 0 { format!(", {} resumed from disk", summary.resumed) } else { String::new() }
+        );
+    }
+    Ok(())
+}
+
+fn cmd_export_zarr(a: ExportZarrArgs) -> Result<()> {
+    let ds = idp3::record::Dataset::load(&a.dir)?;
+    let mut store = idp3::data::ReplayStore {
+        state: Vec::new(),
+        action: Vec::new(),
+        point_cloud: Vec::new(),
+        points_per_frame: 0,
+        img: None,
+        episode_ends: ds.episode_ends(),
+    };
+    let mut img: Option<idp3::data::ReplayImages> = None;
+    for ep in ds.episodes() {
+        for f in &ep.frames {
+            let cloud = match a.cloud {
+                CloudArg::Ego => Some(&f.ego_cloud),
+                CloudArg::Third => f.third_cloud.as_ref(),
+                CloudArg::World => f.world_cloud.as_ref(),
+            }
+            .with_context(|| {
+                format!(
+                    "{}: tick {} has no {} cloud (record with --view third)",
+                    ep.path.display(),
+                    f.tick,
+                    match a.cloud {
+                        CloudArg::Ego => "egocentric",
+                        CloudArg::Third => "third-person",
+                        CloudArg::World => "world-frame",
+                    }
+                )
+            })?;
+            if store.points_per_frame == 0 {
+                store.points_per_frame = cloud.len();
+            }
+            anyhow::ensure!(
+                cloud.len() == store.points_per_frame,
+                "{}: tick {} has {} points, earlier frames {}",
+                ep.path.display(),
+                f.tick,
+                cloud.len(),
+                store.points_per_frame
+            );
+            store.state.extend_from_slice(&f.state);
+            store.action.extend_from_slice(&f.action);
+            store.point_cloud.extend(cloud.iter().flatten());
+            if !a.no_img {
+                let rgb = f.rgb.as_ref().with_context(|| {
+                    format!(
+                        "{}: tick {} has no RGB image (use --no-img)",
+                        ep.path.display(),
+                        f.tick
+                    )
+                })?;
+                let im = img.get_or_insert_with(|| idp3::data::ReplayImages {
+                    height: rgb.height as usize,
+                    width: rgb.width as usize,
+                    rgb: Vec::new(),
+                });
+                anyhow::ensure!(
+                    im.height == rgb.height as usize && im.width == rgb.width as usize,
+                    "{}: tick {} image is {}x{}, earlier frames {}x{}",
+                    ep.path.display(),
+                    f.tick,
+                    rgb.width,
+                    rgb.height,
+                    im.width,
+                    im.height
+                );
+                im.rgb.extend(rgb.pixels.iter().flatten());
+            }
+        }
+    }
+    store.img = img;
+    idp3::data::write_replay_store(&a.out, &store)
+        .with_context(|| format!("cannot write {}", a.out.display()))?;
+    println!(
+        "{} frames from {} episodes written to {}",
+        ds.num_frames(),
+        ds.num_episodes(),
+        a.out.display()
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
@@ -717,6 +931,8 @@ fn main() -> Result<()> {
         Cmd::Render(a) => cmd_render(a),
         Cmd::Policy(PolicyCmd::Describe(a)) => cmd_policy_describe(a),
         Cmd::Train(a) => cmd_train(a),
+        Cmd::Demos(a) => cmd_demos(a),
+        Cmd::Export(ExportCmd::Zarr(a)) => cmd_export_zarr(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
         Cmd::Bench(BenchCmd::Policy(a)) => cmd_bench_policy(a),

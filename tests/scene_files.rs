@@ -83,7 +83,7 @@ fn missing_file_and_bad_values_are_named() {
         matches!(e, SceneError::Io { .. }) && e.to_string().contains("/nonexistent/scene.toml"),
         "{e}"
     );
-    let msg = parse_err(&lab_text().replace("lift = 0.90 ", "lift = 1.90 "));
+    let msg = parse_err(&lab_text().replace("lift = 0.80 ", "lift = 1.90 "));
     assert!(msg.contains("cart.lift") && msg.contains("1.9"), "{msg}");
     let msg =
         parse_err(&lab_text().replace("color = [0.85, 0.20, 0.15]", "color = [1.85, 0.20, 0.15]"));

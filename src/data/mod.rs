@@ -1,6 +1,18 @@
-//! Datasets on disk. `zarr`: the training store in iDP3's zarr layout (`data/state`,
-//! `data/action`, `data/point_cloud`, `meta/episode_ends`; reference section 3.2).
+//! Datasets on disk.
+//!
+//! - `zarr`: Zarr v2 stores in iDP3's `ReplayBuffer` layout (`data/state`, `data/action`,
+//!   `data/point_cloud`, optional `data/img`, `meta/episode_ends`; reference section 2c).
+//!   [`write_episodes`]/[`read_episodes`] feed `idp3 train`; [`write_replay_store`]/
+//!   [`read_replay_store`] export and import the reference's exact form (500-frame chunks,
+//!   Blosc zstd clevel 3 byte shuffle) that iDP3's Python training code loads.
+//! - `blosc`: the Blosc1 chunk codec those stores use, written here (zstd inside) so no C
+//!   library has to be linked.
 
+pub mod blosc;
 pub mod zarr;
 
-pub use zarr::{read_episodes, write_episodes};
+pub use blosc::{BloscError, BloscOptions, Shuffle};
+pub use zarr::{
+    read_episodes, read_replay_store, write_episodes, write_replay_store, write_replay_store_with,
+    Compression, ReplayImages, ReplayStore, ZarrError,
+};

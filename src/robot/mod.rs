@@ -7,6 +7,33 @@ pub mod model;
 pub use layout::{Channel, ChannelUnit, JointLayout};
 pub use model::{Geometry, JointId, JointKind, JointLimits, JointSpec, LinkId, RobotModel};
 
+/// Which arm or hand.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Side {
+    Left,
+    Right,
+}
+
+impl Side {
+    pub const BOTH: [Side; 2] = [Side::Left, Side::Right];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Side::Left => "left",
+            Side::Right => "right",
+        }
+    }
+
+    /// 0 for left, 1 for right.
+    pub fn index(self) -> usize {
+        match self {
+            Side::Left => 0,
+            Side::Right => 1,
+        }
+    }
+}
+
 /// Errors from reading or querying a robot description.
 #[derive(Debug, thiserror::Error)]
 pub enum RobotError {

@@ -151,6 +151,8 @@ pub enum Shape {
     },
     /// A box, e.g. a sponge: full sizes x, y, z.
     Box { size: [f64; 3] },
+    /// A ball, e.g. one of the Pour task's particles.
+    Ball { radius: f64 },
 }
 
 fn default_wall() -> f64 {
@@ -170,6 +172,7 @@ impl Shape {
                 ..
             } => height + neck_height,
             Shape::Box { size } => size[2],
+            Shape::Ball { radius } => 2.0 * radius,
         }
     }
 
@@ -181,6 +184,7 @@ impl Shape {
             | Shape::Bottle { radius, .. } => *radius,
             Shape::Mug { radius, .. } => radius * 1.6,
             Shape::Box { size } => 0.5 * (size[0] * size[0] + size[1] * size[1]).sqrt(),
+            Shape::Ball { radius } => *radius,
         }
     }
 }
@@ -491,6 +495,7 @@ impl Scene {
                         positive(f(&format!("shape.size[{k}]")), *s)?;
                     }
                 }
+                Shape::Ball { radius } => positive(f("shape.radius"), *radius)?,
             }
             let s = &o.spawn;
             finite(&f("spawn.center[0]"), s.center[0])?;

@@ -5,7 +5,9 @@
 //! by a first-order hold. Given the same scene instance, configuration and command sequence, the
 //! state is bit-identical run to run (single-threaded Rapier is deterministic).
 
+pub mod grasp;
 pub mod robot;
+pub mod task;
 pub mod world;
 
 use std::collections::HashMap;
@@ -14,9 +16,10 @@ use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::robot::{JointLayout, LinkId, RobotError, RobotModel};
+use crate::robot::{JointLayout, LinkId, RobotError, RobotModel, Side};
 use crate::scene::{Scene, SceneInstance};
 
+pub use grasp::{GraspConfig, Held};
 pub use world::{EnvObject, SurfaceMaterial};
 
 /// Collision groups: robot links touch the environment only; the cart touches loose objects only.
@@ -67,6 +70,8 @@ pub struct SimConfig {
     pub hand_saturation_error: f32,
     /// Gravity feed-forward in the arm servos (as the real robot's servo controller does).
     pub gravity_compensation: bool,
+    /// How closed hands hold objects (see [`grasp`]).
+    pub grasp: GraspConfig,
 }
 
 impl Default for SimConfig {
@@ -79,6 +84,7 @@ impl Default for SimConfig {
             trunk_omega: 60.0,
             hand_saturation_error: 0.3,
             gravity_compensation: true,
+            grasp: GraspConfig::default(),
         }
     }
 }
@@ -117,6 +123,9 @@ impl SimConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(f, v.to_string(), "must be positive");
             }
+        }
+        if let Err(reason) = self.grasp.validate() {
+            return Err(SimError::Model(reason));
         }
         Ok(())
     }
@@ -203,6 +212,7 @@ pub struct Simulator {
     contact_sum: u64,
     robot_contact_sum: u64,
     contact_samples: u64,
+    grasp: grasp::GraspState,
 }
 
 impl Simulator {
@@ -234,6 +244,7 @@ impl Simulator {
             &config,
             &mut collider_links,
         )?;
+        let grasp = grasp::GraspState::new(&robot.model, config.grasp.clone())?;
         let env = world::Environment::build(&mut world, scene, instance);
         let n = robot.model.joints.len();
         let tracked = robot.servoed_joints().collect();
@@ -254,6 +265,7 @@ impl Simulator {
             contact_sum: 0,
             robot_contact_sum: 0,
             contact_samples: 0,
+            grasp,
         })
     }
 
@@ -324,6 +336,7 @@ impl Simulator {
         let dt = self.config.dt();
         let t_end = self.time + dt;
         self.robot.pre_step(&mut self.world, t_end, dt as f32);
+        self.update_grasps();
         self.world.step();
         self.robot.read_arm_state(&self.world);
         self.time = t_end;
@@ -451,6 +464,14 @@ impl Simulator {
 
     /// Moves a loose object to a new resting pose (respawn after a round).
     pub fn place_object(&mut self, index: usize, position: [f64; 3], yaw: f64) {
+        for slot in &mut self.grasp.hands {
+            if slot.held.map(|h| h.object) == Some(index) {
+                slot.held = None;
+                let o = &self.env.objects[index];
+                self.world.bodies[o.body].set_body_type(RigidBodyType::Dynamic, true);
+                self.world.colliders[o.collider].set_collision_groups(world::env_groups());
+            }
+        }
         let b = &mut self.world.bodies[self.env.objects[index].body];
         b.set_position(
             Pose::from_parts(
@@ -465,6 +486,148 @@ impl Simulator {
         );
         b.set_linvel(Vector::ZERO, true);
         b.set_angvel(Vector::ZERO, true);
+    }
+
+    /// The hand's commanded closure now (0 open, 1 closed): the mean commanded flexion of its four
+    /// fingers, which is what the grasp assist and the task monitors read.
+    pub fn hand_closure(&self, side: Side) -> f32 {
+        let slot = &self.grasp.hands[side.index()];
+        slot.closure(|j| self.robot.reference.at(j, self.time).0)
+    }
+
+    /// World position of a hand's grasp point ([`grasp::grasp_offset`]).
+    pub fn grasp_point(&self, side: Side) -> Vector {
+        let slot = &self.grasp.hands[side.index()];
+        self.link_pose(slot.link)
+            .transform_point(grasp::grasp_offset(side))
+    }
+
+    /// What a hand holds.
+    pub fn held(&self, side: Side) -> Option<Held> {
+        self.grasp.hands[side.index()].held
+    }
+
+    /// Distance (m) from a world point to a loose object's surface (0 inside).
+    pub fn distance_to_object(&self, index: usize, point: Vector) -> f32 {
+        let o = &self.env.objects[index];
+        // From the body's pose: a collider's own pose is only synchronised during a step, and
+        // an object placed since then must be measured where it now is.
+        let collider = &self.world.colliders[o.collider];
+        let pose = *self.world.bodies[o.body].position()
+            * collider
+                .position_wrt_parent()
+                .copied()
+                .unwrap_or(Pose::IDENTITY);
+        grasp::distance_to(collider, pose, point)
+    }
+
+    /// Adds a loose object (a task prop) standing with its base at `position`; returns its index.
+    pub fn add_object(&mut self, object: &crate::scene::Object, position: [f32; 3]) -> usize {
+        let pose = Pose::from_translation(Vector::new(position[0], position[1], position[2]));
+        self.env.add_object(&mut self.world, object, pose)
+    }
+
+    /// Adds a visual-only marker box (seen by the sensor, touched by nothing).
+    pub fn add_marker(
+        &mut self,
+        material: SurfaceMaterial,
+        pose: Pose,
+        half: Vector,
+    ) -> ColliderHandle {
+        self.env.add_marker(&mut self.world, material, pose, half)
+    }
+
+    /// Removes a marker added by [`Self::add_marker`].
+    pub fn remove_marker(&mut self, marker: ColliderHandle) {
+        self.world.colliders.remove(
+            marker,
+            &mut self.world.islands,
+            &mut self.world.bodies,
+            &mut self.world.soft_bodies,
+            false,
+        );
+    }
+
+    /// Lets go of whatever the hands hold (before a respawn).
+    pub fn release_all(&mut self) {
+        for k in 0..2 {
+            if let Some(h) = self.grasp.hands[k].held.take() {
+                let o = &self.env.objects[h.object];
+                self.world.colliders[o.collider].set_collision_groups(world::env_groups());
+                let b = &mut self.world.bodies[o.body];
+                b.set_body_type(RigidBodyType::Dynamic, true);
+                b.set_linvel(Vector::ZERO, true);
+                b.set_angvel(Vector::ZERO, true);
+            }
+        }
+    }
+
+    /// The grasp assist, once per physics step (see [`grasp`]): captures, releases and moves held
+    /// objects with their hands.
+    fn update_grasps(&mut self) {
+        if !self.grasp.config.enabled {
+            return;
+        }
+        let t = self.time;
+        for k in 0..2 {
+            let slot = &self.grasp.hands[k];
+            let closure = slot.closure(|j| self.robot.reference.at(j, t).0);
+            let hand = self.robot.link_pose(&self.world.bodies, slot.link);
+            match slot.held {
+                Some(h) if closure < self.grasp.config.release_at => {
+                    let o = &self.env.objects[h.object];
+                    let hand_vel = self.world.bodies[o.body].linvel();
+                    let b = &mut self.world.bodies[o.body];
+                    b.set_body_type(RigidBodyType::Dynamic, true);
+                    b.set_linvel(hand_vel, true);
+                    self.world.colliders[o.collider].set_collision_groups(world::env_groups());
+                    self.grasp.hands[k].held = None;
+                }
+                Some(h) => {
+                    let b = &mut self.world.bodies[self.env.objects[h.object].body];
+                    let next = if self.grasp.config.follow_rotation {
+                        hand * h.relative
+                    } else {
+                        // Level carry: the object keeps its orientation and its world offset
+                        // from the grasp point.
+                        let point = hand.transform_point(grasp::grasp_offset(slot.side));
+                        Pose::from_parts(point + h.offset, b.position().rotation)
+                    };
+                    b.set_next_kinematic_position(next);
+                }
+                None if closure >= self.grasp.config.close_at => {
+                    let point = hand.transform_point(grasp::grasp_offset(slot.side));
+                    let taken: Vec<usize> = self
+                        .grasp
+                        .hands
+                        .iter()
+                        .filter_map(|s| s.held.map(|h| h.object))
+                        .collect();
+                    let best = (0..self.env.objects.len())
+                        .filter(|o| !taken.contains(o))
+                        .map(|o| (o, self.distance_to_object(o, point)))
+                        .filter(|&(_, d)| d <= self.grasp.config.capture_distance)
+                        .min_by(|a, b| a.1.total_cmp(&b.1));
+                    if let Some((o, _)) = best {
+                        let obj = &self.env.objects[o];
+                        let b = &mut self.world.bodies[obj.body];
+                        let relative = hand.inverse() * *b.position();
+                        let offset = b.position().translation - point;
+                        b.set_body_type(RigidBodyType::KinematicPositionBased, true);
+                        // A held object no longer touches the robot: an infinitely stiff
+                        // kinematic body pressing on finger links would blow the arm up.
+                        self.world.colliders[obj.collider]
+                            .set_collision_groups(world::held_groups());
+                        self.grasp.hands[k].held = Some(Held {
+                            object: o,
+                            relative,
+                            offset,
+                        });
+                    }
+                }
+                None => {}
+            }
+        }
     }
 
     /// Tracking statistics since the last reset.

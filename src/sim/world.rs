@@ -5,7 +5,7 @@
 use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::prelude::*;
 
-use crate::scene::{Scene, SceneInstance, Shape};
+use crate::scene::{Object, Scene, SceneInstance, Shape};
 
 use super::{GROUP_CART, GROUP_ENV, GROUP_ROBOT};
 
@@ -118,6 +118,10 @@ pub fn object_pieces(shape: &Shape) -> Vec<(Pose, SharedShape)> {
                 ),
             ]
         }
+        Shape::Ball { radius } => vec![(
+            Pose::from_translation(Vector::new(0.0, 0.0, radius as f32)),
+            SharedShape::ball(radius as f32),
+        )],
         Shape::Box { size } => vec![(
             Pose::from_translation(Vector::new(0.0, 0.0, size[2] as f32 / 2.0)),
             SharedShape::cuboid(
@@ -131,11 +135,7 @@ pub fn object_pieces(shape: &Shape) -> Vec<(Pose, SharedShape)> {
 
 impl Environment {
     pub fn build(world: &mut PhysicsWorld, scene: &Scene, instance: &SceneInstance) -> Self {
-        let env_groups = InteractionGroups::new(
-            GROUP_ENV,
-            GROUP_ROBOT | GROUP_ENV | GROUP_CART,
-            InteractionTestMode::And,
-        );
+        let env_groups = env_groups();
         let mut materials = Vec::new();
         let add_static = |world: &mut PhysicsWorld,
                           materials: &mut Vec<SurfaceMaterial>,
@@ -239,40 +239,83 @@ impl Environment {
             );
         }
 
-        let mut objects = Vec::new();
+        let mut env = Self {
+            objects: Vec::new(),
+            materials,
+        };
         for (o, (p, yaw)) in scene.objects.iter().zip(&instance.object_poses) {
             let pose = Pose::from_parts(
                 Vector::new(p[0] as f32, p[1] as f32, p[2] as f32 + REST_CLEARANCE),
                 Rotation::from_rotation_z(*yaw as f32),
             );
-            let body = world.bodies.insert(
-                RigidBodyBuilder::dynamic()
-                    .pose(pose)
-                    .ccd_enabled(true)
-                    .build(),
-            );
-            let c = ColliderBuilder::compound(object_pieces(&o.shape))
-                .mass(o.mass as f32)
-                .friction(o.friction as f32)
-                .collision_groups(env_groups)
-                .user_data(materials.len() as u128)
-                .build();
-            materials.push(SurfaceMaterial {
-                label: o.name.clone(),
-                color: o.color,
-                reflectivity: o.reflectivity,
-            });
-            let collider = world
-                .colliders
-                .insert_with_parent(c, body, &mut world.bodies);
-            objects.push(EnvObject {
-                name: o.name.clone(),
-                kind: o.kind.clone(),
-                body,
-                collider,
-                shape: o.shape.clone(),
-            });
+            env.add_object(world, o, pose);
         }
-        Self { objects, materials }
+        env
     }
+
+    /// Adds a loose object at `pose` (scene objects at build time, task props such as the Pour
+    /// task's particles later) and returns its index.
+    pub fn add_object(&mut self, world: &mut PhysicsWorld, o: &Object, pose: Pose) -> usize {
+        let body = world.bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .pose(pose)
+                .ccd_enabled(true)
+                .build(),
+        );
+        let c = ColliderBuilder::compound(object_pieces(&o.shape))
+            .mass(o.mass as f32)
+            .friction(o.friction as f32)
+            .collision_groups(env_groups())
+            .user_data(self.materials.len() as u128)
+            .build();
+        self.materials.push(SurfaceMaterial {
+            label: o.name.clone(),
+            color: o.color,
+            reflectivity: o.reflectivity,
+        });
+        let collider = world
+            .colliders
+            .insert_with_parent(c, body, &mut world.bodies);
+        self.objects.push(EnvObject {
+            name: o.name.clone(),
+            kind: o.kind.clone(),
+            body,
+            collider,
+            shape: o.shape.clone(),
+        });
+        self.objects.len() - 1
+    }
+
+    /// Adds a visual-only marker (the Wipe task's dirt): a thin box the sensor sees but nothing
+    /// collides with.
+    pub fn add_marker(
+        &mut self,
+        world: &mut PhysicsWorld,
+        material: SurfaceMaterial,
+        pose: Pose,
+        half: Vector,
+    ) -> ColliderHandle {
+        let c = ColliderBuilder::cuboid(half.x, half.y, half.z)
+            .position(pose)
+            .sensor(true)
+            .collision_groups(InteractionGroups::none())
+            .user_data(self.materials.len() as u128)
+            .build();
+        self.materials.push(material);
+        world.colliders.insert(c)
+    }
+}
+
+/// Collision groups of a held object: the environment, not the robot.
+pub(crate) fn held_groups() -> InteractionGroups {
+    InteractionGroups::new(GROUP_ENV, GROUP_ENV | GROUP_CART, InteractionTestMode::And)
+}
+
+/// Collision groups of environment colliders.
+pub(crate) fn env_groups() -> InteractionGroups {
+    InteractionGroups::new(
+        GROUP_ENV,
+        GROUP_ROBOT | GROUP_ENV | GROUP_CART,
+        InteractionTestMode::And,
+    )
 }

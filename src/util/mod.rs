@@ -25,3 +25,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     }
     std::fs::rename(&tmp, path)
 }
+
+/// CPU time (user + system, seconds) this process has used so far, from `/proc/self/stat` on
+/// Linux; `None` elsewhere. Speeds "per core" divide by this, so work spread over threads is not
+/// counted as free.
+pub fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the 12th and 13th of them.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = f.get(11)?.parse().ok()?;
+    let stime: f64 = f.get(12)?.parse().ok()?;
+    // Linux reports clock ticks of USER_HZ, 100 on every mainstream configuration.
+    Some((utime + stime) / 100.0)
+}

@@ -1,0 +1,272 @@
+//! Tasks and their privileged monitors: the rules that say what happened in a round, read from
+//! the simulator's ground truth (never from the sensor), so demonstrations and evaluation count
+//! the same way.
+//!
+//! - [`pick_place`]: grasp a light cup and move it aside (the paper's metric: successful grasps
+//!   over grasp attempts).
+//! - [`pour`]: pour particles from a held cup into a bowl (fraction in the bowl).
+//! - [`wipe`]: wipe dirt marks off the table with a held sponge (fraction cleaned).
+//!
+//! A round ends when its outcome is known; the task then resets the scene for the next round
+//! (respawning the object at a new sampled pose once the hands are clear of it).
+
+pub mod pick_place;
+pub mod pour;
+pub mod wipe;
+
+use rapier3d::math::Vector;
+use serde::{Deserialize, Serialize};
+
+use crate::robot::Side;
+use crate::scene::{Object, Scene};
+use crate::util::rng::Rng;
+
+use super::Simulator;
+
+/// The three tasks of the paper.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
+pub enum TaskKind {
+    PickPlace,
+    Pour,
+    Wipe,
+}
+
+impl TaskKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskKind::PickPlace => "pick_place",
+            TaskKind::Pour => "pour",
+            TaskKind::Wipe => "wipe",
+        }
+    }
+}
+
+/// How a round ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Pick&Place: the cup was lifted and set down upright, moved aside.
+    Placed,
+    /// The object was released in the air or slipped and fell before it was set down.
+    Dropped,
+    /// The object tipped over (more than 45 degrees from upright).
+    KnockedOver,
+    /// The object left the table.
+    OffTable,
+    /// Pour / Wipe: the round's work is done; `score` says how well.
+    Completed,
+    /// The round took longer than the task's time limit.
+    Timeout,
+}
+
+/// Something a monitor saw, recorded with the tick it happened in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum TaskEvent {
+    /// A hand closed near the task object.
+    GraspAttempt { round: u32, hand: Side },
+    /// The object left the table in a hand.
+    Lifted { round: u32, hand: Side },
+    /// A round ended. `success` is the paper's success (a successful grasp for Pick&Place);
+    /// `score` in [0, 1] is the fraction achieved (1 or 0 for Pick&Place).
+    RoundEnd {
+        round: u32,
+        outcome: Outcome,
+        success: bool,
+        score: f64,
+    },
+    /// The task object was put back at a new pose for the next round.
+    Respawn { round: u32, position: [f32; 3] },
+    /// Wipe: a dirt mark was wiped off.
+    Cleaned { round: u32, mark: usize },
+}
+
+/// Counts over an episode.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskStats {
+    /// Finished rounds.
+    pub rounds: u32,
+    /// Successful rounds (for Pick&Place: successful grasps).
+    pub successes: u32,
+    /// Grasp attempts (the hand closed near the object).
+    pub attempts: u32,
+    /// Sum of the rounds' scores (fractions for Pour and Wipe).
+    pub score_sum: f64,
+}
+
+impl TaskStats {
+    /// Mean score over finished rounds (0 when none).
+    pub fn mean_score(&self) -> f64 {
+        if self.rounds == 0 {
+            0.0
+        } else {
+            self.score_sum / self.rounds as f64
+        }
+    }
+
+    fn end_round(&mut self, success: bool, score: f64) {
+        self.rounds += 1;
+        self.successes += success as u32;
+        self.score_sum += score;
+    }
+}
+
+/// What the scripted operator may know of a task: where its things are now. (The operator reads
+/// these with its perception delay; monitors read them instantly.)
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskScene {
+    /// Index of the object to grasp (cup or sponge).
+    pub object: usize,
+    /// Where the object should go (Pick&Place: the aside position; Pour: above the bowl; Wipe:
+    /// the centre of the dirt region), on the table plane.
+    pub goal: Vector,
+    /// Remaining work points (Wipe: the dirt marks left), on the table plane.
+    pub marks: Vec<Vector>,
+    /// Whether the task waits for the hands to clear the object before the next round.
+    pub resetting: bool,
+    /// Rounds finished so far.
+    pub round: u32,
+}
+
+/// A task: its monitor and its between-round resets.
+pub trait Task: Send {
+    fn kind(&self) -> TaskKind;
+    /// Called once per control tick after the physics advanced; may reset the scene between
+    /// rounds. Returns what happened during the tick.
+    fn update(&mut self, sim: &mut Simulator) -> Vec<TaskEvent>;
+    fn stats(&self) -> &TaskStats;
+    /// The task's things as the operator would see them now.
+    fn scene(&self, sim: &Simulator) -> TaskScene;
+}
+
+/// Errors that make a scene unusable for a task.
+#[derive(Debug, thiserror::Error)]
+pub enum TaskError {
+    #[error("scene '{scene}' has no object of kind {wanted} needed by the {task} task")]
+    MissingObject {
+        scene: String,
+        task: &'static str,
+        wanted: String,
+    },
+}
+
+/// Builds a task on a scene. `seed` drives respawn poses (derived per round).
+pub fn build(kind: TaskKind, scene: &Scene, seed: u64) -> Result<Box<dyn Task>, TaskError> {
+    Ok(match kind {
+        TaskKind::PickPlace => Box::new(pick_place::PickPlace::new(scene, seed)?),
+        TaskKind::Pour => Box::new(pour::Pour::new(scene, seed)?),
+        TaskKind::Wipe => Box::new(wipe::Wipe::new(scene, seed)?),
+    })
+}
+
+/// The first scene object of one of `kinds`.
+fn find_object(
+    scene: &Scene,
+    task: &'static str,
+    kinds: &[&str],
+) -> Result<(usize, Object), TaskError> {
+    scene
+        .objects
+        .iter()
+        .enumerate()
+        .find(|(_, o)| kinds.contains(&o.kind.as_str()))
+        .map(|(i, o)| (i, o.clone()))
+        .ok_or_else(|| TaskError::MissingObject {
+            scene: scene.name.clone(),
+            task,
+            wanted: kinds.join(" or "),
+        })
+}
+
+/// Tilt of an object from upright (rad).
+pub fn tilt(sim: &Simulator, object: usize) -> f32 {
+    let up = sim.object_pose(object).rotation * Vector::Z;
+    up.z.clamp(-1.0, 1.0).acos()
+}
+
+/// Which hand holds `object`, if one does.
+pub fn holder(sim: &Simulator, object: usize) -> Option<Side> {
+    Side::BOTH
+        .into_iter()
+        .find(|&s| sim.held(s).map(|h| h.object) == Some(object))
+}
+
+/// Rising edges of each hand's commanded closure through the grasp threshold.
+#[derive(Clone, Debug, Default)]
+pub struct ClosureEdges {
+    closed: [bool; 2],
+}
+
+impl ClosureEdges {
+    /// Hands that closed during this tick.
+    pub fn update(&mut self, sim: &Simulator) -> Vec<Side> {
+        let at = sim.config().grasp.close_at;
+        let release = sim.config().grasp.release_at;
+        let mut out = Vec::new();
+        for s in Side::BOTH {
+            let c = sim.hand_closure(s);
+            let k = s.index();
+            if !self.closed[k] && c >= at {
+                self.closed[k] = true;
+                out.push(s);
+            } else if self.closed[k] && c < release {
+                self.closed[k] = false;
+            }
+        }
+        out
+    }
+}
+
+/// Between rounds: the object waits to be respawned at `pose` until both hands are clear of it.
+#[derive(Clone, Debug)]
+pub struct Respawner {
+    object: usize,
+    spec: Object,
+    scene: Scene,
+    seed: u64,
+    pending: Option<([f64; 3], f64)>,
+}
+
+/// Hands must be this far (m) from the new pose before the object reappears there.
+const RESPAWN_CLEARANCE: f32 = 0.15;
+
+impl Respawner {
+    fn new(scene: &Scene, object: usize, spec: Object, seed: u64) -> Self {
+        Self {
+            object,
+            spec,
+            scene: scene.clone(),
+            seed,
+            pending: None,
+        }
+    }
+
+    /// Draws the pose for round `round` (seeded by the episode seed and the round number).
+    fn request(&mut self, round: u32) {
+        let mut rng = Rng::derive(self.seed, &format!("respawn-{}-{round}", self.spec.name));
+        self.pending = Some(self.scene.sample_object_pose(&self.spec, &mut rng));
+    }
+
+    fn is_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// Places the object when the hands are clear; returns its new position when it did.
+    fn try_place(&mut self, sim: &mut Simulator) -> Option<[f32; 3]> {
+        let (p, yaw) = self.pending?;
+        let at = Vector::new(p[0] as f32, p[1] as f32, p[2] as f32);
+        let clear = Side::BOTH.into_iter().all(|s| {
+            sim.held(s).is_none()
+                && (sim.grasp_point(s) - at).length() > RESPAWN_CLEARANCE
+                && sim.hand_closure(s) < sim.config().grasp.release_at
+        });
+        if !clear {
+            return None;
+        }
+        sim.place_object(self.object, p, yaw);
+        self.pending = None;
+        Some([at.x, at.y, at.z])
+    }
+}
