@@ -22,7 +22,7 @@ use crate::robot::{JointLayout, RobotModel, Side};
 use crate::scene::Scene;
 use crate::sensor::pointcloud::{egocentric_cloud, world_cloud};
 use crate::sensor::snapshot::workspace_box;
-use crate::sensor::{render_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
+use crate::sensor::{resize_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
 use crate::sim::task::{self, Task, TaskEvent, TaskKind, TaskStats};
 use crate::sim::{SimConfig, Simulator};
 use crate::teleop::operator::{OperatorConfig, Perception, ScriptedOperator};
@@ -41,7 +41,8 @@ pub struct DemoConfig {
     pub points: usize,
     /// Points of DP3's world-frame cloud (third view only).
     pub world_points: usize,
-    /// Side of the recorded RGB image (224 for the image baseline).
+    /// Side of the recorded RGB image (224 for the image baseline), resized from the recorded
+    /// view's colour frame.
     pub rgb_size: u32,
     /// Depth mode of the simulated L515s.
     pub camera_mode: L515Mode,
@@ -175,6 +176,9 @@ pub fn stats_from_frames(frames: &[FrameRecord]) -> TaskStats {
     s
 }
 
+/// Sign of the wrist-yaw command that tips a right-hand side grasp toward its palm.
+const TWIST_SIGN: f32 = -1.0;
+
 /// The operator plus retargeting as a HAL [`Controller`]. The operator's perception is set by the
 /// generator before each tick (it reads the simulator's ground truth, with its own delay).
 struct TeleopController {
@@ -203,7 +207,16 @@ impl Controller for TeleopController {
             .retarget
             .step(time, &human, &self.q_full, self.root)
             .map_err(|e| e.to_string())?;
-        self.last_action = out.action.to_vec();
+        let mut action = out.action;
+        let (side, twist) = self.operator.twist();
+        if twist != 0.0 {
+            let name = format!("{}_wrist_yaw", side.name());
+            if let Some(i) = self.action_layout.index_of(&name) {
+                let c = &self.action_layout.channels()[i];
+                action[i] = (action[i] + TWIST_SIGN * twist).clamp(c.lower, c.upper);
+            }
+        }
+        self.last_action = action.to_vec();
         tracing::trace!(
             time,
             position_error = out.right_ik.position_error,
@@ -215,7 +228,7 @@ impl Controller for TeleopController {
         let mut targets = vec![0.0f32; self.state_layout.len()];
         let _ = state;
         self.action_layout
-            .scatter_into(&out.action, &self.state_layout, &mut targets);
+            .scatter_into(&action, &self.state_layout, &mut targets);
         Ok(targets)
     }
 }
@@ -425,7 +438,7 @@ pub fn generate_one(
             &mut cloud_rng,
         );
         let mut cams = vec![("head_camera_optical_frame", ego_pose)];
-        let (third_cloud, world, rgb_pose, rgb_intr) = match third.as_mut() {
+        let (third_cloud, world, rgb_frame) = match third.as_mut() {
             Some(cam) => {
                 let pose = cam.pose(sim);
                 let f = cam.capture_geometry(&geo, pose);
@@ -445,13 +458,19 @@ pub fn generate_one(
                     workspace,
                     config.world_points,
                 );
-                (Some(c), Some(w), pose, f.intrinsics)
+                (Some(c), Some(w), f)
             }
-            None => (None, None, ego_pose, ego_frame.intrinsics),
+            None => (None, None, ego_frame),
         };
         let t_rgb = Instant::now();
         stages.sensing += (t_rgb - t_sense).as_secs_f64();
-        let rgb = render_rgb(&geo, &rgb_pose, &rgb_intr, config.rgb_size, config.rgb_size);
+        let rgb = resize_rgb(
+            &rgb_frame.color,
+            rgb_frame.intrinsics.width,
+            rgb_frame.intrinsics.height,
+            config.rgb_size,
+            config.rgb_size,
+        );
         let t_control = Instant::now();
         stages.rgb += (t_control - t_rgb).as_secs_f64();
         let poses = world_poses(sim, &cams);

@@ -304,3 +304,50 @@ fn demos_command_prints_the_json_summary() {
     std::fs::remove_dir_all(&out).ok();
     std::fs::remove_file(&cfg).ok();
 }
+
+#[test]
+fn the_operator_wipes_dirt_off_the_table_with_the_sponge() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/lab_wipe.toml");
+    let scene = Scene::load(std::path::Path::new(path)).unwrap();
+    let out = temp("wipe");
+    let s = generate(
+        &scene,
+        path,
+        TaskKind::Wipe,
+        View::Ego,
+        1,
+        0,
+        &quick_config(1),
+        &out,
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(s.successes, 1);
+    let (_, frames) = idp3::record::read_episode(&s.files[0]).unwrap();
+    let cleaned = frames
+        .iter()
+        .flat_map(|f| &f.events)
+        .filter(|e| e["event"] == "cleaned")
+        .count();
+    // A successful round cleans at least three quarters of the 12 marks.
+    assert!(cleaned >= 9, "{cleaned} marks cleaned");
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn resized_rgb_keeps_flat_colours_and_corners() {
+    let (w, h) = (320u32, 240u32);
+    let img: Vec<[u8; 3]> = (0..w * h)
+        .map(|i| {
+            if i % w < w / 2 {
+                [200, 10, 10]
+            } else {
+                [10, 10, 200]
+            }
+        })
+        .collect();
+    let out = idp3::sensor::resize_rgb(&img, w, h, 224, 224);
+    assert_eq!(out.len(), 224 * 224);
+    assert_eq!(out[0], [200, 10, 10]);
+    assert_eq!(out[224 * 224 - 1], [10, 10, 200]);
+}

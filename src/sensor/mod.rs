@@ -229,3 +229,46 @@ pub fn render_rgb(
     )
     .color
 }
+
+/// Resizes a colour image (row-major, `width` x `height`) to `out_w` x `out_h` by bilinear
+/// interpolation, as the image baseline's preprocessing resizes the camera frame to 224 x 224
+/// (the whole frame, aspect ratio not kept). Demonstrations take their RGB image this way from
+/// the depth-aligned colour the sensor already rendered instead of casting a second set of rays.
+pub fn resize_rgb(
+    color: &[[u8; 3]],
+    width: u32,
+    height: u32,
+    out_w: u32,
+    out_h: u32,
+) -> Vec<[u8; 3]> {
+    let (w, h) = (width as usize, height as usize);
+    let mut out = Vec::with_capacity(out_w as usize * out_h as usize);
+    if w == 0 || h == 0 || color.len() < w * h {
+        out.resize(out_w as usize * out_h as usize, [0, 0, 0]);
+        return out;
+    }
+    let sx = w as f32 / out_w as f32;
+    let sy = h as f32 / out_h as f32;
+    for v in 0..out_h {
+        let fy = ((v as f32 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f32);
+        let y0 = fy as usize;
+        let y1 = (y0 + 1).min(h - 1);
+        let ty = fy - y0 as f32;
+        for u in 0..out_w {
+            let fx = ((u as f32 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f32);
+            let x0 = fx as usize;
+            let x1 = (x0 + 1).min(w - 1);
+            let tx = fx - x0 as f32;
+            let mut px = [0u8; 3];
+            for (c, p) in px.iter_mut().enumerate() {
+                let a =
+                    color[y0 * w + x0][c] as f32 * (1.0 - tx) + color[y0 * w + x1][c] as f32 * tx;
+                let b =
+                    color[y1 * w + x0][c] as f32 * (1.0 - tx) + color[y1 * w + x1][c] as f32 * tx;
+                *p = (a * (1.0 - ty) + b * ty).round() as u8;
+            }
+            out.push(px);
+        }
+    }
+    out
+}

@@ -379,7 +379,7 @@ impl ScriptedOperator {
                 TaskKind::Pour => {
                     self.tip = 0.0;
                     let hold = self.segment.to;
-                    self.go(Phase::Work, t, hold, 1.6, (1.0, 1.0));
+                    self.go(Phase::Work, t, hold, 3.0, (1.0, 1.0));
                 }
                 TaskKind::Wipe => {
                     let first = self.sweep.first().copied().unwrap_or(seen.scene.goal);
@@ -392,7 +392,7 @@ impl ScriptedOperator {
                     self.sweep.remove(0);
                     if let Some(&next) = self.sweep.first() {
                         let p = self.pose(next + up * (self.grasp_height - 0.002));
-                        self.go(Phase::Work, t, p, 0.45, (1.0, 1.0));
+                        self.go(Phase::Work, t, p, 1.0, (1.0, 1.0));
                     } else {
                         let p = self.segment.to;
                         self.go(Phase::Lower, t, p, 0.2, (1.0, 1.0));
@@ -475,14 +475,6 @@ impl ScriptedOperator {
                 Phase::Untip => 1.9 * (1.0 - s),
                 _ => 0.0,
             };
-            // Tip about the forearm (the fingers' direction), pouring toward the palm side.
-            let axis = active.rotation * Vector::NEG_Z;
-            let sign = if self.config.hand == Side::Right {
-                1.0
-            } else {
-                -1.0
-            };
-            active.rotation = Rotation::from_axis_angle(axis, sign * self.tip) * active.rotation;
         }
         if matches!(self.phase, Phase::Wait) {
             closure = 0.0;
@@ -541,6 +533,13 @@ impl ScriptedOperator {
             self.head_home.translation,
             Rotation::from_rotation_z(yaw) * Rotation::from_rotation_y(pitch),
         )
+    }
+
+    /// The pouring twist (rad) of the working hand's forearm now: a person pours by rolling the
+    /// forearm, which on the GR1 is the wrist-yaw joint, so the caller adds it to that joint's
+    /// command rather than asking the 5-DoF IK for an orientation it meets only loosely.
+    pub fn twist(&self) -> (Side, f32) {
+        (self.config.hand, self.tip)
     }
 
     /// Whether the operator is idle at home waiting for the task.

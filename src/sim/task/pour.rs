@@ -22,6 +22,8 @@ pub const PARTICLE_MASS: f64 = 0.002;
 pub const ROUND_LIMIT: f64 = 45.0;
 pub const SUCCESS_FRACTION: f64 = 0.5;
 const LIFT_HEIGHT: f32 = 0.02;
+/// Thickness of the cup floor the particles stand on (the scene format's default wall).
+const CUP_FLOOR: f32 = 0.004;
 const REST_SPEED: f32 = 0.05;
 const SETTLE_TIME: f64 = 0.5;
 
@@ -107,7 +109,7 @@ impl Pour {
             let p = [
                 c.x + r * 0.6 * a.cos(),
                 c.y + r * 0.6 * a.sin(),
-                c.z + 0.006 + layer * d,
+                c.z + CUP_FLOOR + PARTICLE_RADIUS as f32 + 0.002 + layer * d,
             ];
             if k < self.particles.len() {
                 sim.place_object(
@@ -141,6 +143,12 @@ impl Pour {
 
     fn end(&mut self, sim: &Simulator, outcome: Outcome, events: &mut Vec<TaskEvent>) {
         let score = self.fraction_in_bowl(sim);
+        if tracing::enabled!(tracing::Level::TRACE) {
+            let b = sim.object_pose(self.bowl).translation;
+            for &i in &self.particles {
+                tracing::trace!(particle = ?(sim.object_pose(i).translation - b), "relative to the bowl");
+            }
+        }
         let success = outcome == Outcome::Completed && score >= SUCCESS_FRACTION;
         self.stats.end_round(success, score);
         events.push(TaskEvent::RoundEnd {
