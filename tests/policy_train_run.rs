@@ -79,6 +79,10 @@ fn an_interrupted_run_resumes_to_the_same_result() {
     assert_eq!(s.steps, 12);
     let metrics = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.lines().count(), 12);
+    // The loss curve is a 640 x 400 PNG.
+    let png = std::fs::read(a.join("loss_curve.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!(u32::from_be_bytes(png[16..20].try_into().unwrap()), 640);
     for f in ["model.mpk", "config.json", "normalizer.json", "state.json"] {
         assert!(a.join("checkpoint").join(f).exists(), "{f}");
     }

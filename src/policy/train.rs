@@ -5,6 +5,7 @@
 //! Run directory:
 //! - `train_config.json`, `policy/config.json`: the resolved configs.
 //! - `metrics.jsonl`: one line per logged step (`step`, `loss`, `lr`, `ema_decay`).
+//! - `loss_curve.png`: the loss against step (log scale), redrawn when training stops.
 //! - `checkpoint/`: the EMA policy (`model.mpk`, `config.json`, `normalizer.json`), the only one
 //!   used for evaluation and deployment, and the training state (`train_model.mpk`,
 //!   `optimizer.mpk`, `state.json`) for `--resume`. A checkpoint is written into a fresh directory
@@ -334,12 +335,34 @@ pub fn train<B: AutodiffBackend>(
             break;
         }
     }
+    write_loss_curve(&metrics_path, &run_dir.join("loss_curve.png"))?;
     Ok(TrainSummary {
         steps: state.step,
         resumed_from,
         final_loss: state.loss,
         run_dir: run_dir.to_path_buf(),
     })
+}
+
+/// Draws `loss_curve.png` (log-scale loss against step) from the metrics file, so a run shows
+/// its training at a glance.
+pub fn write_loss_curve(metrics: &Path, png: &Path) -> Result<(), PolicyError> {
+    let text = std::fs::read_to_string(metrics).map_err(|e| io(metrics, e))?;
+    let points: Vec<(f64, f64)> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_f64()?, v["loss"].as_f64()?)))
+        .collect();
+    let img = crate::util::chart::line_chart(
+        640,
+        400,
+        &[crate::util::chart::Series {
+            points: &points,
+            color: [200, 40, 40],
+        }],
+        true,
+    );
+    crate::sensor::output::write_rgb_png(png, 640, 400, &img).map_err(|e| io(png, e))
 }
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyError> {

@@ -1,5 +1,6 @@
 //! Small shared utilities: a seeded random number generator and atomic file writes.
 
+pub mod chart;
 pub mod rng;
 
 use std::io::Write;
