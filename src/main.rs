@@ -40,9 +40,38 @@ enum Cmd {
     Train(TrainArgs),
     /// Generate synthetic demonstrations with the scripted teleoperator, one MCAP file each.
     Demos(DemosArgs),
+    /// Evaluate a trained policy closed-loop in the simulator (the paper's protocol).
+    Eval(EvalArgs),
     /// Convert recordings to other formats.
     #[command(subcommand)]
     Export(ExportCmd),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// A run directory from `idp3 train` (its `checkpoint/`) or a checkpoint directory.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long, value_enum, default_value_t = TaskKind::PickPlace)]
+    task: TaskKind,
+    /// Scene file (TOML); default: the embedded lab scene.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// The camera the policy sees through.
+    #[arg(long, value_enum, default_value_t = View::Ego)]
+    view: View,
+    #[arg(long, default_value_t = 3)]
+    episodes: usize,
+    /// Action steps per episode (the paper: 1000).
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (default: RUN_DIR/eval-TASK-SCENE-sSEED).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand)]
@@ -837,6 +866,80 @@ fn cmd_demos(a: DemosArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_eval(a: EvalArgs) -> Result<()> {
+    let scene = match &a.scene {
+        Some(p) => Scene::load(p)?,
+        None => Scene::lab(),
+    };
+    let ckpt = if a.checkpoint.join("checkpoint").is_dir() {
+        a.checkpoint.join("checkpoint")
+    } else {
+        a.checkpoint.clone()
+    };
+    let mut policy = idp3::policy::runtime::Idp3Policy::<burn::backend::Flex>::load(
+        &ckpt,
+        Default::default(),
+        a.seed,
+    )
+    .with_context(|| format!("cannot load the policy from {}", ckpt.display()))?;
+    let out = a.out.clone().unwrap_or_else(|| {
+        a.checkpoint
+            .join(format!("eval-{}-{}-s{}", a.task.name(), scene.name, a.seed))
+    });
+    let config = idp3::eval::EvalConfig {
+        episodes: a.episodes,
+        steps: a.steps,
+        ..Default::default()
+    };
+    let pb = ProgressBar::new(a.episodes as u64 * a.steps);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg}",
+        )
+        .expect("valid template"),
+    );
+    if a.json {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let steps = a.steps;
+    let s = idp3::eval::evaluate(
+        &mut policy,
+        &scene,
+        a.task,
+        a.view,
+        a.seed,
+        &config,
+        &out,
+        |episode, tick, stats| {
+            pb.set_position(episode as u64 * steps + tick + 1);
+            if tick % 15 == 0 {
+                pb.set_message(format!(
+                    "episode {episode}: {}/{} grasps",
+                    stats.successes, stats.attempts
+                ));
+            }
+        },
+    )?;
+    pb.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        println!(
+            "{} on {} ({}): {} successful grasps / attempts over {} episodes ({} rounds, mean score {:.2}); policy {:.0} ms per chunk; results in {}",
+            s.task,
+            s.scene,
+            s.view,
+            s.grasps,
+            s.episodes.len(),
+            s.rounds,
+            s.mean_score,
+            s.policy_ms_mean,
+            out.display()
+        );
+    }
+    Ok(())
+}
+
 fn cmd_export_zarr(a: ExportZarrArgs) -> Result<()> {
     let ds = idp3::record::Dataset::load(&a.dir)?;
     let mut store = idp3::data::ReplayStore {
@@ -933,6 +1036,7 @@ fn main() -> Result<()> {
         Cmd::Train(a) => cmd_train(a),
         Cmd::Demos(a) => cmd_demos(a),
         Cmd::Export(ExportCmd::Zarr(a)) => cmd_export_zarr(a),
+        Cmd::Eval(a) => cmd_eval(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
         Cmd::Bench(BenchCmd::Policy(a)) => cmd_bench_policy(a),

@@ -59,6 +59,13 @@ impl Observation {
 /// What evaluation and deployment drive: reset per episode, then an action chunk per observation.
 pub trait Policy {
     fn reset(&mut self);
+    /// Records a frame without predicting (the frames between action chunks), so the next
+    /// [`Policy::act`] conditions on consecutive control ticks as the training windows did.
+    fn observe(&mut self, obs: &Observation) -> Result<(), PolicyError>;
+    /// Observation frames the policy conditions on.
+    fn n_obs_steps(&self) -> usize;
+    /// Points per observation frame the policy takes.
+    fn num_points(&self) -> usize;
     /// The next `n_action_steps` actions (absolute joint targets), each `action_dim` wide.
     fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError>;
 }
@@ -169,7 +176,7 @@ impl<B: Backend> Policy for Idp3Policy<B> {
         self.rng = Rng::derive(self.seed, "policy-sampling");
     }
 
-    fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
+    fn observe(&mut self, obs: &Observation) -> Result<(), PolicyError> {
         self.check(obs)?;
         let f = self.encode(obs);
         // Before n_obs frames exist, the first frame repeats (the training sampler's padding).
@@ -180,6 +187,19 @@ impl<B: Backend> Policy for Idp3Policy<B> {
         while self.history.len() > self.config.n_obs_steps {
             self.history.pop_front();
         }
+        Ok(())
+    }
+
+    fn n_obs_steps(&self) -> usize {
+        self.config.n_obs_steps
+    }
+
+    fn num_points(&self) -> usize {
+        self.config.num_points
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
+        self.observe(obs)?;
         let cond = Tensor::cat(self.history.iter().cloned().collect(), 1);
         let x = self.model.sample(
             &self.scheduler,

@@ -1,0 +1,298 @@
+//! Closed-loop evaluation: a policy drives the simulated GR1 through the HAL control loop, the
+//! safety layer and the noisy egocentric camera (the same path deployment uses), while the task
+//! monitors count what happens. Pick&Place follows the paper's protocol: episodes of
+//! [`EvalConfig::steps`] action steps, the cup respawned after every round, and the result
+//! reported as successful grasps over grasp attempts ("21/38"); Pour and Wipe report their mean
+//! score over rounds.
+//!
+//! Inference time is measured and reported but never advances simulated time, so an evaluation
+//! is deterministic for a seed.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::hardware::{ControlLoop, Controller, JointState, SafetyConfig, SafetyLayer, SimBackend};
+use crate::policy::runtime::{Observation, Policy};
+use crate::robot::{JointLayout, RobotModel};
+use crate::scene::Scene;
+use crate::sensor::pointcloud::egocentric_cloud;
+use crate::sensor::{L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
+use crate::sim::task::{self, TaskKind, TaskStats};
+use crate::sim::{SimConfig, Simulator};
+use crate::util::rng::Rng;
+
+/// How an evaluation runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    pub episodes: usize,
+    /// Action steps (control ticks) per episode; the paper: 1000.
+    pub steps: u64,
+    pub camera_mode: L515Mode,
+    pub noise: NoiseConfig,
+    pub sim: SimConfig,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 3,
+            steps: 1000,
+            camera_mode: L515Mode::Qvga,
+            noise: NoiseConfig::default(),
+            sim: SimConfig::default(),
+        }
+    }
+}
+
+/// One episode's counts.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub episode: usize,
+    pub seed: u64,
+    pub rounds: u32,
+    pub successes: u32,
+    pub attempts: u32,
+    pub score_sum: f64,
+    pub sim_seconds: f64,
+    pub policy_calls: u64,
+    pub policy_ms_mean: f64,
+    pub policy_ms_max: f64,
+    pub safety_events: usize,
+}
+
+/// The aggregate over episodes.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    pub task: String,
+    pub scene: String,
+    pub view: String,
+    pub episodes: Vec<EpisodeResult>,
+    pub rounds: u32,
+    pub successes: u32,
+    pub attempts: u32,
+    /// Pick&Place: successful grasps over grasp attempts as the paper writes it ("21/38").
+    pub grasps: String,
+    /// Successes over attempts (Pick&Place) or the mean round score (Pour, Wipe).
+    pub success_rate: f64,
+    pub mean_score: f64,
+    pub policy_ms_mean: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+    #[error(transparent)]
+    Task(#[from] crate::sim::task::TaskError),
+    #[error(transparent)]
+    Hal(#[from] crate::hardware::HalError),
+    #[error(transparent)]
+    Sensor(#[from] crate::sensor::SensorError),
+    #[error(transparent)]
+    Robot(#[from] crate::robot::RobotError),
+    #[error("cannot write {file}: {message}")]
+    Io { file: String, message: String },
+    #[error("the policy emits {got}-d actions; the robot's action layout has {expected}")]
+    ActionWidth { expected: usize, got: usize },
+}
+
+/// The policy as a HAL controller: it plays its action chunk tick by tick and asks for a new one
+/// when the chunk runs out, conditioning on the camera frames of the last `n_obs_steps` ticks.
+struct PolicyController<'a> {
+    policy: &'a mut dyn Policy,
+    state_layout: JointLayout,
+    action_layout: JointLayout,
+    queue: VecDeque<Vec<f32>>,
+    /// The observation of this tick, set by the evaluator when the policy needs it.
+    frame: Option<Vec<[f32; 3]>>,
+    calls: u64,
+    ms_sum: f64,
+    ms_max: f64,
+}
+
+impl PolicyController<'_> {
+    /// Whether this tick's frame is needed: a chunk is due now or within the observation window.
+    fn needs_frame(&self) -> bool {
+        self.queue.len() < self.policy.n_obs_steps()
+    }
+}
+
+impl Controller for PolicyController<'_> {
+    fn reset(&mut self, _state: &JointState) {
+        self.policy.reset();
+        self.queue.clear();
+    }
+
+    fn act(&mut self, _tick: u64, _time: f64, state: &JointState) -> Result<Vec<f32>, String> {
+        let frame = self.frame.take();
+        if self.queue.is_empty() {
+            let points = frame.ok_or("no camera frame for a policy call")?;
+            let obs = Observation {
+                points,
+                state: state.positions.clone(),
+            };
+            let t0 = Instant::now();
+            let chunk = self.policy.act(&obs).map_err(|e| e.to_string())?;
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            self.calls += 1;
+            self.ms_sum += ms;
+            self.ms_max = self.ms_max.max(ms);
+            if chunk.is_empty() {
+                return Err("the policy returned an empty action chunk".into());
+            }
+            if let Some(a) = chunk.iter().find(|a| a.len() != self.action_layout.len()) {
+                return Err(format!(
+                    "the policy emits {}-d actions; the action layout has {}",
+                    a.len(),
+                    self.action_layout.len()
+                ));
+            }
+            self.queue.extend(chunk);
+        } else if let Some(points) = frame {
+            self.policy
+                .observe(&Observation {
+                    points,
+                    state: state.positions.clone(),
+                })
+                .map_err(|e| e.to_string())?;
+        }
+        let action = self.queue.pop_front().ok_or("empty action queue")?;
+        let mut targets = vec![0.0f32; self.state_layout.len()];
+        self.action_layout
+            .scatter_into(&action, &self.state_layout, &mut targets);
+        Ok(targets)
+    }
+}
+
+/// Evaluates `policy` on `task` in `scene` for `config.episodes` episodes. Per-episode records go
+/// to `out/episodes.jsonl` as they finish and the aggregate to `out/eval.json`.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate(
+    policy: &mut dyn Policy,
+    scene: &Scene,
+    task_kind: TaskKind,
+    view: View,
+    seed: u64,
+    config: &EvalConfig,
+    out: &Path,
+    mut progress: impl FnMut(usize, u64, &TaskStats),
+) -> Result<EvalSummary, EvalError> {
+    let io = |p: &Path, e: std::io::Error| EvalError::Io {
+        file: p.display().to_string(),
+        message: e.to_string(),
+    };
+    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    let records = out.join("episodes.jsonl");
+    let mut lines = String::new();
+    let mut summary = EvalSummary {
+        task: task_kind.name().into(),
+        scene: scene.name.clone(),
+        view: match view {
+            View::Ego => "ego".into(),
+            View::Third => "third".into(),
+        },
+        ..Default::default()
+    };
+    let model = RobotModel::default_gr1()?;
+    for episode in 0..config.episodes {
+        let ep_seed = Rng::derive(seed, &format!("eval-{episode}")).next_u64();
+        let sim = Simulator::new(
+            scene,
+            &scene.sample(ep_seed),
+            model.clone(),
+            config.sim.clone(),
+        )?;
+        let mut camera = match view {
+            View::Ego => {
+                SimCamera::egocentric(&sim, config.camera_mode, config.noise.clone(), ep_seed)?
+            }
+            View::Third => {
+                SimCamera::third_person(scene, config.camera_mode, config.noise.clone(), ep_seed)?
+            }
+        };
+        let mut task = task::build(task_kind, scene, ep_seed)?;
+        let mut controller = PolicyController {
+            state_layout: JointLayout::state32(&model)?,
+            action_layout: JointLayout::action25(&model)?,
+            policy: &mut *policy,
+            queue: VecDeque::new(),
+            frame: None,
+            calls: 0,
+            ms_sum: 0.0,
+            ms_max: 0.0,
+        };
+        let mut backend = SafetyLayer::new(
+            SimBackend::new(sim),
+            &SafetyConfig {
+                period: config.sim.control_period,
+                ..SafetyConfig::default()
+            },
+        )?;
+        let control = ControlLoop::new(config.sim.control_period);
+        let start = control.begin(&mut backend, &mut controller)?;
+        let mut rng = Rng::derive(ep_seed, "eval-cloud");
+        let n = controller.policy.num_points();
+        for tick in 0..config.steps {
+            if controller.needs_frame() {
+                let sim = &backend.inner().sim;
+                let geo = SceneGeometry::from_sim(sim);
+                let f = camera.capture_geometry(&geo, camera.pose(sim));
+                let cloud = egocentric_cloud(&f.depth, None, &f.intrinsics, n, &mut rng);
+                controller.frame = Some(cloud.iter().map(|p| [p[0], p[1], p[2]]).collect());
+            }
+            control.tick(&mut backend, &mut controller, start, tick, &mut |_| {})?;
+            task.update(&mut backend.inner_mut().sim);
+            progress(episode, tick, task.stats());
+        }
+        let st = task.stats().clone();
+        let r = EpisodeResult {
+            episode,
+            seed: ep_seed,
+            rounds: st.rounds,
+            successes: st.successes,
+            attempts: st.attempts,
+            score_sum: st.score_sum,
+            sim_seconds: backend.inner().sim.time(),
+            policy_calls: controller.calls,
+            policy_ms_mean: controller.ms_sum / controller.calls.max(1) as f64,
+            policy_ms_max: controller.ms_max,
+            safety_events: backend.events().len(),
+        };
+        lines.push_str(&serde_json::to_string(&r).unwrap_or_default());
+        lines.push('\n');
+        crate::util::write_atomic(&records, lines.as_bytes()).map_err(|e| io(&records, e))?;
+        summary.episodes.push(r);
+    }
+    let e = &summary.episodes;
+    summary.rounds = e.iter().map(|r| r.rounds).sum();
+    summary.successes = e.iter().map(|r| r.successes).sum();
+    summary.attempts = e.iter().map(|r| r.attempts).sum();
+    summary.grasps = format!("{}/{}", summary.successes, summary.attempts);
+    let score: f64 = e.iter().map(|r| r.score_sum).sum();
+    summary.mean_score = if summary.rounds > 0 {
+        score / summary.rounds as f64
+    } else {
+        0.0
+    };
+    summary.success_rate = match task_kind {
+        TaskKind::PickPlace if summary.attempts > 0 => {
+            summary.successes as f64 / summary.attempts as f64
+        }
+        TaskKind::PickPlace => 0.0,
+        _ => summary.mean_score,
+    };
+    let calls: u64 = e.iter().map(|r| r.policy_calls).sum();
+    summary.policy_ms_mean = e
+        .iter()
+        .map(|r| r.policy_ms_mean * r.policy_calls as f64)
+        .sum::<f64>()
+        / calls.max(1) as f64;
+    let path: PathBuf = out.join("eval.json");
+    let bytes = serde_json::to_vec_pretty(&summary).unwrap_or_default();
+    crate::util::write_atomic(&path, &bytes).map_err(|e| io(&path, e))?;
+    Ok(summary)
+}
