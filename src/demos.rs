@@ -177,7 +177,7 @@ pub fn stats_from_frames(frames: &[FrameRecord]) -> TaskStats {
 }
 
 /// Sign of the wrist-yaw command that tips a right-hand side grasp toward its palm.
-const TWIST_SIGN: f32 = -1.0;
+const TWIST_SIGN: f32 = 1.0;
 
 /// The operator plus retargeting as a HAL [`Controller`]. The operator's perception is set by the
 /// generator before each tick (it reads the simulator's ground truth, with its own delay).

@@ -265,7 +265,13 @@ impl Environment {
         let c = ColliderBuilder::compound(object_pieces(&o.shape))
             .mass(o.mass as f32)
             .friction(o.friction as f32)
-            .collision_groups(env_groups())
+            .collision_groups(if o.kind == "particle" {
+                // Pour's particles never touch the robot: a held cup stops touching the hand, so
+                // its fingers close through the cup's wall and would fling what is inside.
+                held_groups()
+            } else {
+                env_groups()
+            })
             .user_data(self.materials.len() as u128)
             .build();
         self.materials.push(SurfaceMaterial {

@@ -400,7 +400,7 @@ impl ScriptedOperator {
                 }
                 TaskKind::Pour => {
                     let hold = self.segment.to;
-                    self.go(Phase::Untip, t, hold, 1.0, (1.0, 1.0));
+                    self.go(Phase::Untip, t, hold, 2.5, (1.0, 1.0));
                 }
                 _ => {
                     let p = self.segment.to;

@@ -200,6 +200,14 @@ impl Task for Pour {
         }
         let p = sim.object_pose(self.cup).translation;
         let held = holder(sim, self.cup);
+        if tracing::enabled!(tracing::Level::TRACE) {
+            let vmax = self
+                .particles
+                .iter()
+                .map(|&i| sim.object_speed(i))
+                .fold(0.0f32, f32::max);
+            tracing::trace!(time = now, vmax, held = ?held, cup_tilt = tilt(sim, self.cup), "particles");
+        }
         if let (Some(h), false) = (held, self.lifted) {
             if p.z > self.rest_z + LIFT_HEIGHT {
                 self.lifted = true;
