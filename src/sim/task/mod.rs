@@ -219,6 +219,52 @@ impl ClosureEdges {
     }
 }
 
+/// Counts a grasp attempt for every hand that closed this tick within `radius` of `object`.
+pub(crate) fn count_attempts(
+    sim: &Simulator,
+    closed: &[Side],
+    object: usize,
+    radius: f32,
+    round: u32,
+    stats: &mut TaskStats,
+    events: &mut Vec<TaskEvent>,
+) {
+    for &hand in closed {
+        if sim.distance_to_object(object, sim.grasp_point(hand)) <= radius {
+            stats.attempts += 1;
+            events.push(TaskEvent::GraspAttempt { round, hand });
+        }
+    }
+}
+
+/// Attempts count within this distance (m) of the task object's surface.
+pub const ATTEMPT_RADIUS: f32 = 0.05;
+/// An object counts as at rest below this speed (m/s).
+pub const REST_SPEED: f32 = 0.05;
+
+/// Tracks how long an object has been at rest: `settled` is true once it has stayed below
+/// [`REST_SPEED`] for `hold` seconds.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct RestTimer {
+    since: Option<f64>,
+}
+
+impl RestTimer {
+    pub fn settled(&mut self, sim: &Simulator, object: usize, hold: f64) -> bool {
+        let now = sim.time();
+        if sim.object_speed(object) < REST_SPEED {
+            now - *self.since.get_or_insert(now) >= hold
+        } else {
+            self.since = None;
+            false
+        }
+    }
+
+    pub fn reset(&mut self) {
+        self.since = None;
+    }
+}
+
 /// Between rounds: the object waits to be respawned at `pose` until both hands are clear of it.
 #[derive(Clone, Debug)]
 pub struct Respawner {

@@ -19,20 +19,19 @@
 use rapier3d::math::Vector;
 
 use super::{
-    find_object, holder, tilt, ClosureEdges, Outcome, Respawner, Task, TaskError, TaskEvent,
-    TaskKind, TaskScene, TaskStats,
+    count_attempts, find_object, holder, tilt, ClosureEdges, Outcome, Respawner, RestTimer, Task,
+    TaskError, TaskEvent, TaskKind, TaskScene, TaskStats,
 };
+pub use super::{ATTEMPT_RADIUS, REST_SPEED};
 use crate::robot::Side;
 use crate::scene::Scene;
 use crate::sim::Simulator;
 
-pub const ATTEMPT_RADIUS: f32 = 0.05;
 pub const LIFT_HEIGHT: f32 = 0.02;
 pub const ASIDE_DISTANCE: f32 = 0.10;
 pub const DROP_HEIGHT: f32 = 0.04;
 pub const ROUND_LIMIT: f64 = 40.0;
-/// The cup counts as at rest below this speed (m/s) for [`SETTLE_TIME`] seconds.
-pub const REST_SPEED: f32 = 0.05;
+/// The cup must rest (below [`REST_SPEED`]) this long before a release is judged (s).
 pub const SETTLE_TIME: f64 = 0.3;
 /// Where "aside" is: this far along -y (outward, on the right hand's side) from the spawn pose.
 pub const ASIDE_OFFSET: [f32; 2] = [0.0, -0.14];
@@ -54,7 +53,7 @@ pub struct PickPlace {
 #[derive(Clone, Copy, Debug)]
 struct Released {
     height: f32,
-    rest_since: Option<f64>,
+    rest: RestTimer,
 }
 
 impl PickPlace {
@@ -119,15 +118,15 @@ impl Task for PickPlace {
             }
             return events;
         }
-        for hand in closed {
-            if sim.distance_to_object(self.object, sim.grasp_point(hand)) <= ATTEMPT_RADIUS {
-                self.stats.attempts += 1;
-                events.push(TaskEvent::GraspAttempt {
-                    round: self.round,
-                    hand,
-                });
-            }
-        }
+        count_attempts(
+            sim,
+            &closed,
+            self.object,
+            ATTEMPT_RADIUS,
+            self.round,
+            &mut self.stats,
+            &mut events,
+        );
         let p = sim.object_pose(self.object).translation;
         let held = holder(sim, self.object);
         if let (Some(h), None) = (held, self.lifted) {
@@ -153,29 +152,24 @@ impl Task for PickPlace {
             } else {
                 let r = self.released.get_or_insert(Released {
                     height: p.z - self.table_top,
-                    rest_since: None,
+                    rest: RestTimer::default(),
                 });
-                if sim.object_speed(self.object) < REST_SPEED {
-                    let since = *r.rest_since.get_or_insert(now);
-                    if now - since >= SETTLE_TIME {
-                        let r = *r;
-                        let on_table = (p.z - self.table_top).abs() < 0.01;
-                        let aside = ((p.x - self.spawn.x).powi(2) + (p.y - self.spawn.y).powi(2))
-                            .sqrt()
-                            >= ASIDE_DISTANCE;
-                        if r.height > DROP_HEIGHT || !on_table {
-                            self.end(sim, Outcome::Dropped, &mut events);
-                        } else if aside {
-                            self.end(sim, Outcome::Placed, &mut events);
-                        } else {
-                            // Set back down in place: the round goes on.
-                            self.lifted = None;
-                            self.released = None;
-                        }
-                        return events;
+                if r.rest.settled(sim, self.object, SETTLE_TIME) {
+                    let height = r.height;
+                    let on_table = (p.z - self.table_top).abs() < 0.01;
+                    let aside = ((p.x - self.spawn.x).powi(2) + (p.y - self.spawn.y).powi(2))
+                        .sqrt()
+                        >= ASIDE_DISTANCE;
+                    if height > DROP_HEIGHT || !on_table {
+                        self.end(sim, Outcome::Dropped, &mut events);
+                    } else if aside {
+                        self.end(sim, Outcome::Placed, &mut events);
+                    } else {
+                        // Set back down in place: the round goes on.
+                        self.lifted = None;
+                        self.released = None;
                     }
-                } else {
-                    r.rest_since = None;
+                    return events;
                 }
             }
         }

@@ -10,8 +10,8 @@
 use rapier3d::math::Vector;
 
 use super::{
-    find_object, holder, tilt, ClosureEdges, Outcome, Respawner, Task, TaskError, TaskEvent,
-    TaskKind, TaskScene, TaskStats,
+    count_attempts, find_object, holder, tilt, ClosureEdges, Outcome, Respawner, RestTimer, Task,
+    TaskError, TaskEvent, TaskKind, TaskScene, TaskStats, ATTEMPT_RADIUS,
 };
 use crate::scene::{Object, Scene, Shape, Spawn};
 use crate::sim::Simulator;
@@ -24,7 +24,6 @@ pub const SUCCESS_FRACTION: f64 = 0.5;
 const LIFT_HEIGHT: f32 = 0.02;
 /// Thickness of the cup floor the particles stand on (the scene format's default wall).
 const CUP_FLOOR: f32 = 0.004;
-const REST_SPEED: f32 = 0.05;
 const SETTLE_TIME: f64 = 0.5;
 
 pub struct Pour {
@@ -42,7 +41,7 @@ pub struct Pour {
     round_start: f64,
     rest_z: f32,
     lifted: bool,
-    rest_since: Option<f64>,
+    rest: RestTimer,
     needs_fill: bool,
 }
 
@@ -92,7 +91,7 @@ impl Pour {
             round_start: 0.0,
             rest_z: 0.0,
             lifted: false,
-            rest_since: None,
+            rest: RestTimer::default(),
             needs_fill: true,
         })
     }
@@ -159,7 +158,7 @@ impl Pour {
         });
         self.round += 1;
         self.lifted = false;
-        self.rest_since = None;
+        self.rest.reset();
         self.respawner.request(self.round);
         self.needs_fill = true;
     }
@@ -189,15 +188,15 @@ impl Task for Pour {
             self.round_start = now;
             return events;
         }
-        for hand in closed {
-            if sim.distance_to_object(self.cup, sim.grasp_point(hand)) <= 0.05 {
-                self.stats.attempts += 1;
-                events.push(TaskEvent::GraspAttempt {
-                    round: self.round,
-                    hand,
-                });
-            }
-        }
+        count_attempts(
+            sim,
+            &closed,
+            self.cup,
+            ATTEMPT_RADIUS,
+            self.round,
+            &mut self.stats,
+            &mut events,
+        );
         let p = sim.object_pose(self.cup).translation;
         let held = holder(sim, self.cup);
         if tracing::enabled!(tracing::Level::TRACE) {
@@ -220,13 +219,8 @@ impl Task for Pour {
         if held.is_none() && tilt(sim, self.cup) > std::f32::consts::FRAC_PI_4 {
             self.end(sim, Outcome::KnockedOver, &mut events);
         } else if self.lifted && held.is_none() {
-            if sim.object_speed(self.cup) < REST_SPEED {
-                let since = *self.rest_since.get_or_insert(now);
-                if now - since >= SETTLE_TIME {
-                    self.end(sim, Outcome::Completed, &mut events);
-                }
-            } else {
-                self.rest_since = None;
+            if self.rest.settled(sim, self.cup, SETTLE_TIME) {
+                self.end(sim, Outcome::Completed, &mut events);
             }
         } else if now - self.round_start > ROUND_LIMIT {
             self.end(sim, Outcome::Timeout, &mut events);

@@ -12,8 +12,8 @@ use rapier3d::math::{Pose, Vector};
 use rapier3d::prelude::ColliderHandle;
 
 use super::{
-    find_object, holder, ClosureEdges, Outcome, Respawner, Task, TaskError, TaskEvent, TaskKind,
-    TaskScene, TaskStats,
+    count_attempts, find_object, holder, ClosureEdges, Outcome, Respawner, RestTimer, Task,
+    TaskError, TaskEvent, TaskKind, TaskScene, TaskStats, ATTEMPT_RADIUS,
 };
 use crate::scene::{Scene, Shape};
 use crate::sim::{Simulator, SurfaceMaterial};
@@ -26,7 +26,6 @@ pub const WIPE_HEIGHT: f32 = 0.015;
 pub const ROUND_LIMIT: f64 = 60.0;
 pub const SUCCESS_FRACTION: f64 = 0.75;
 const LIFT_HEIGHT: f32 = 0.02;
-const REST_SPEED: f32 = 0.05;
 const SETTLE_TIME: f64 = 0.3;
 
 pub struct Wipe {
@@ -42,7 +41,7 @@ pub struct Wipe {
     round_start: f64,
     rest_z: f32,
     lifted: bool,
-    rest_since: Option<f64>,
+    rest: RestTimer,
     needs_dirt: bool,
 }
 
@@ -78,7 +77,7 @@ impl Wipe {
             round_start: 0.0,
             rest_z: table_top,
             lifted: false,
-            rest_since: None,
+            rest: RestTimer::default(),
             needs_dirt: true,
         })
     }
@@ -129,7 +128,7 @@ impl Wipe {
         });
         self.round += 1;
         self.lifted = false;
-        self.rest_since = None;
+        self.rest.reset();
         self.respawner.request(self.round);
         self.needs_dirt = true;
     }
@@ -158,15 +157,15 @@ impl Task for Wipe {
             self.round_start = now;
             return events;
         }
-        for hand in closed {
-            if sim.distance_to_object(self.sponge, sim.grasp_point(hand)) <= 0.05 {
-                self.stats.attempts += 1;
-                events.push(TaskEvent::GraspAttempt {
-                    round: self.round,
-                    hand,
-                });
-            }
-        }
+        count_attempts(
+            sim,
+            &closed,
+            self.sponge,
+            ATTEMPT_RADIUS,
+            self.round,
+            &mut self.stats,
+            &mut events,
+        );
         let pose = sim.object_pose(self.sponge);
         let held = holder(sim, self.sponge);
         if let (Some(h), false) = (held, self.lifted) {
@@ -200,13 +199,8 @@ impl Task for Wipe {
             }
         }
         if self.lifted && held.is_none() {
-            if sim.object_speed(self.sponge) < REST_SPEED {
-                let since = *self.rest_since.get_or_insert(now);
-                if now - since >= SETTLE_TIME {
-                    self.end(Outcome::Completed, &mut events);
-                }
-            } else {
-                self.rest_since = None;
+            if self.rest.settled(sim, self.sponge, SETTLE_TIME) {
+                self.end(Outcome::Completed, &mut events);
             }
         } else if now - self.round_start > ROUND_LIMIT {
             self.end(Outcome::Timeout, &mut events);
