@@ -189,7 +189,6 @@ struct TeleopController {
     perception: Option<Perception>,
     q_full: Vec<f32>,
     root: Pose,
-    last_action: Vec<f32>,
 }
 
 impl Controller for TeleopController {
@@ -197,7 +196,7 @@ impl Controller for TeleopController {
         self.retarget.reset();
     }
 
-    fn act(&mut self, _tick: u64, time: f64, state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(&mut self, _tick: u64, time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
         let p = self
             .perception
             .take()
@@ -216,7 +215,6 @@ impl Controller for TeleopController {
                 action[i] = (action[i] + TWIST_SIGN * twist).clamp(c.lower, c.upper);
             }
         }
-        self.last_action = action.to_vec();
         tracing::trace!(
             time,
             position_error = out.right_ik.position_error,
@@ -226,7 +224,6 @@ impl Controller for TeleopController {
         // Channels the action does not command (waist yaw and roll, head roll, wrist roll and
         // pitch) are held at zero, as iDP3's deployment does.
         let mut targets = vec![0.0f32; self.state_layout.len()];
-        let _ = state;
         self.action_layout
             .scatter_into(&action, &self.state_layout, &mut targets);
         Ok(targets)
@@ -254,9 +251,7 @@ fn world_poses(sim: &Simulator, cameras: &[(&str, Pose)]) -> Vec<WorldPose> {
         }
     }
     for (i, o) in sim.objects().iter().enumerate() {
-        if o.kind != "particle" || i % 4 == 0 {
-            out.push(wp(&o.name, sim.object_pose(i)));
-        }
+        out.push(wp(&o.name, sim.object_pose(i)));
     }
     out
 }
@@ -382,7 +377,6 @@ pub fn generate_one(
         perception: None,
         q_full: q0,
         root: root0,
-        last_action: Vec::new(),
     };
     let mut backend = SafetyLayer::new(
         SimBackend::new(sim),

@@ -96,8 +96,6 @@ pub enum EvalError {
     Robot(#[from] crate::robot::RobotError),
     #[error("cannot write {file}: {message}")]
     Io { file: String, message: String },
-    #[error("the policy emits {got}-d actions; the robot's action layout has {expected}")]
-    ActionWidth { expected: usize, got: usize },
 }
 
 /// The policy as a HAL controller: it plays its action chunk tick by tick and asks for a new one

@@ -464,12 +464,10 @@ impl Simulator {
 
     /// Moves a loose object to a new resting pose (respawn after a round).
     pub fn place_object(&mut self, index: usize, position: [f64; 3], yaw: f64) {
-        for slot in &mut self.grasp.hands {
-            if slot.held.map(|h| h.object) == Some(index) {
-                slot.held = None;
-                let o = &self.env.objects[index];
-                self.world.bodies[o.body].set_body_type(RigidBodyType::Dynamic, true);
-                self.world.colliders[o.collider].set_collision_groups(world::env_groups());
+        for k in 0..2 {
+            if self.grasp.hands[k].held.map(|h| h.object) == Some(index) {
+                self.grasp.hands[k].held = None;
+                self.let_go(index);
             }
         }
         let b = &mut self.world.bodies[self.env.objects[index].body];
@@ -548,18 +546,12 @@ impl Simulator {
         );
     }
 
-    /// Lets go of whatever the hands hold (before a respawn).
-    pub fn release_all(&mut self) {
-        for k in 0..2 {
-            if let Some(h) = self.grasp.hands[k].held.take() {
-                let o = &self.env.objects[h.object];
-                self.world.colliders[o.collider].set_collision_groups(world::env_groups());
-                let b = &mut self.world.bodies[o.body];
-                b.set_body_type(RigidBodyType::Dynamic, true);
-                b.set_linvel(Vector::ZERO, true);
-                b.set_angvel(Vector::ZERO, true);
-            }
-        }
+    /// Returns a held object to the physics: dynamic again, touching the robot again. It keeps
+    /// the velocity it had as a kinematic body (the hand's), so a released cup moves on as let go.
+    fn let_go(&mut self, object: usize) {
+        let o = &self.env.objects[object];
+        self.world.bodies[o.body].set_body_type(RigidBodyType::Dynamic, true);
+        self.world.colliders[o.collider].set_collision_groups(world::env_groups());
     }
 
     /// The grasp assist, once per physics step (see [`grasp`]): captures, releases and moves held
@@ -575,13 +567,8 @@ impl Simulator {
             let hand = self.robot.link_pose(&self.world.bodies, slot.link);
             match slot.held {
                 Some(h) if closure < self.grasp.config.release_at => {
-                    let o = &self.env.objects[h.object];
-                    let hand_vel = self.world.bodies[o.body].linvel();
-                    let b = &mut self.world.bodies[o.body];
-                    b.set_body_type(RigidBodyType::Dynamic, true);
-                    b.set_linvel(hand_vel, true);
-                    self.world.colliders[o.collider].set_collision_groups(world::env_groups());
                     self.grasp.hands[k].held = None;
+                    self.let_go(h.object);
                 }
                 Some(h) => {
                     let b = &mut self.world.bodies[self.env.objects[h.object].body];

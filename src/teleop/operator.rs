@@ -197,12 +197,11 @@ pub struct ScriptedOperator {
 
 /// Tool-frame orientation of a side grasp: the hand's x axis (along an upright cup's axis, thumb
 /// up) vertical, fingers forward (+x), the right palm facing left (+y), the left one right.
-fn grasp_rotation(side: Side) -> Rotation {
-    let fingers_forward = Rotation::from_rotation_y(-std::f32::consts::FRAC_PI_2);
-    match side {
-        Side::Right => fingers_forward,
-        Side::Left => fingers_forward,
-    }
+///
+/// Both hands use the same rotation: the left hand's frame is the right one's mirror, so its palm
+/// already faces the other way.
+fn grasp_rotation() -> Rotation {
+    Rotation::from_rotation_y(-std::f32::consts::FRAC_PI_2)
 }
 
 /// The direction the palm faces in a side grasp (world).
@@ -293,7 +292,7 @@ impl ScriptedOperator {
     }
 
     fn pose(&self, p: Vector) -> Pose {
-        Pose::from_parts(p, grasp_rotation(self.config.hand))
+        Pose::from_parts(p, grasp_rotation())
     }
 
     /// Decides the next phase from what it perceives.

@@ -106,10 +106,28 @@ impl TaskStats {
         }
     }
 
-    fn end_round(&mut self, success: bool, score: f64) {
+    /// Closes round `*round`: counts it, reports it, moves on to the next round and asks for
+    /// the object to be respawned for it. The one way every task ends a round.
+    fn close_round(
+        &mut self,
+        round: &mut u32,
+        respawner: &mut Respawner,
+        outcome: Outcome,
+        success: bool,
+        score: f64,
+        events: &mut Vec<TaskEvent>,
+    ) {
         self.rounds += 1;
         self.successes += success as u32;
         self.score_sum += score;
+        events.push(TaskEvent::RoundEnd {
+            round: *round,
+            outcome,
+            success,
+            score,
+        });
+        *round += 1;
+        respawner.request(*round);
     }
 }
 

@@ -79,17 +79,16 @@ impl PickPlace {
     fn end(&mut self, sim: &Simulator, outcome: Outcome, events: &mut Vec<TaskEvent>) {
         let success = outcome == Outcome::Placed;
         let score = if success { 1.0 } else { 0.0 };
-        self.stats.end_round(success, score);
-        events.push(TaskEvent::RoundEnd {
-            round: self.round,
+        self.stats.close_round(
+            &mut self.round,
+            &mut self.respawner,
             outcome,
             success,
             score,
-        });
-        self.round += 1;
+            events,
+        );
         self.lifted = None;
         self.released = None;
-        self.respawner.request(self.round);
         self.round_start = sim.time();
     }
 }

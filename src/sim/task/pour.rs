@@ -149,17 +149,16 @@ impl Pour {
             }
         }
         let success = outcome == Outcome::Completed && score >= SUCCESS_FRACTION;
-        self.stats.end_round(success, score);
-        events.push(TaskEvent::RoundEnd {
-            round: self.round,
+        self.stats.close_round(
+            &mut self.round,
+            &mut self.respawner,
             outcome,
             success,
             score,
-        });
-        self.round += 1;
+            events,
+        );
         self.lifted = false;
         self.rest.reset();
-        self.respawner.request(self.round);
         self.needs_fill = true;
     }
 }

@@ -119,17 +119,16 @@ impl Wipe {
     fn end(&mut self, outcome: Outcome, events: &mut Vec<TaskEvent>) {
         let score = self.cleaned() as f64 / self.marks.len().max(1) as f64;
         let success = outcome == Outcome::Completed && score >= SUCCESS_FRACTION;
-        self.stats.end_round(success, score);
-        events.push(TaskEvent::RoundEnd {
-            round: self.round,
+        self.stats.close_round(
+            &mut self.round,
+            &mut self.respawner,
             outcome,
             success,
             score,
-        });
-        self.round += 1;
+            events,
+        );
         self.lifted = false;
         self.rest.reset();
-        self.respawner.request(self.round);
         self.needs_dirt = true;
     }
 }
