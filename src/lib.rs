@@ -9,6 +9,7 @@ pub mod control;
 pub mod data;
 pub mod demos;
 pub mod eval;
+pub mod experiment;
 pub mod hardware;
 pub mod policy;
 pub mod record;

@@ -1,5 +1,7 @@
 //! The `idp3` command-line tool. A thin layer: it parses arguments, calls the library and prints.
 
+mod sweep_cli;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
@@ -45,6 +47,9 @@ enum Cmd {
     /// Convert recordings to other formats.
     #[command(subcommand)]
     Export(ExportCmd),
+    /// Run an experiment grid (demonstrations, training, evaluation, the paper's table), locally
+    /// or as a Slurm job array; default: the embedded quick grid.
+    Sweep(sweep_cli::SweepArgs),
 }
 
 #[derive(Args)]
@@ -1037,6 +1042,7 @@ fn main() -> Result<()> {
         Cmd::Demos(a) => cmd_demos(a),
         Cmd::Export(ExportCmd::Zarr(a)) => cmd_export_zarr(a),
         Cmd::Eval(a) => cmd_eval(a),
+        Cmd::Sweep(a) => sweep_cli::cmd_sweep(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
         Cmd::Bench(BenchCmd::Policy(a)) => cmd_bench_policy(a),

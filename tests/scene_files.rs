@@ -38,6 +38,35 @@ fn shipped_scenes_parse() {
     );
 }
 
+/// Every shipped scene file is embedded under its file stem, with the same content, and its
+/// `name` is that stem, so experiments can name scenes from any directory.
+#[test]
+fn every_shipped_scene_is_embedded_by_name() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes");
+    let mut stems = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "toml") {
+            let stem = p.file_stem().unwrap().to_string_lossy().into_owned();
+            let embedded = Scene::builtin(&stem)
+                .unwrap_or_else(|| panic!("{stem} is not in BUILTIN_SCENES"))
+                .unwrap();
+            assert_eq!(embedded, Scene::load(&p).unwrap(), "{stem}");
+            assert_eq!(embedded.name, stem);
+            stems.push(stem);
+        }
+    }
+    assert_eq!(stems.len(), idp3::scene::BUILTIN_SCENES.len());
+    let base = std::path::Path::new(dir);
+    assert_eq!(Scene::resolve("kitchen", base).unwrap().name, "kitchen");
+    assert_eq!(Scene::resolve("office.toml", base).unwrap().name, "office");
+    let msg = Scene::resolve("garage", base).unwrap_err().to_string();
+    assert!(
+        msg.contains("garage") && msg.contains("meeting_room"),
+        "{msg}"
+    );
+}
+
 #[test]
 fn unknown_key_is_named() {
     let text = lab_text().replace("height = 0.72", "height = 0.72\nheigth = 0.7");

@@ -15,6 +15,38 @@ use crate::util::rng::Rng;
 pub const LAB_SCENE: &str = include_str!("../../scenes/lab.toml");
 pub const LAB_SCENE_NAME: &str = "scenes/lab.toml (embedded)";
 
+/// Every scene shipped in `scenes/`, embedded by name, so experiment files and commands can name a
+/// scene (`kitchen`) and run from any directory with no files.
+pub const BUILTIN_SCENES: &[(&str, &str)] = &[
+    ("lab", LAB_SCENE),
+    ("lab_pour", include_str!("../../scenes/lab_pour.toml")),
+    ("lab_wipe", include_str!("../../scenes/lab_wipe.toml")),
+    ("lab_mug", include_str!("../../scenes/lab_mug.toml")),
+    ("lab_bottle", include_str!("../../scenes/lab_bottle.toml")),
+    (
+        "lab_new_view",
+        include_str!("../../scenes/lab_new_view.toml"),
+    ),
+    (
+        "lab_pour_mug",
+        include_str!("../../scenes/lab_pour_mug.toml"),
+    ),
+    (
+        "lab_pour_new_view",
+        include_str!("../../scenes/lab_pour_new_view.toml"),
+    ),
+    ("kitchen", include_str!("../../scenes/kitchen.toml")),
+    (
+        "kitchen_pour",
+        include_str!("../../scenes/kitchen_pour.toml"),
+    ),
+    ("office", include_str!("../../scenes/office.toml")),
+    (
+        "meeting_room",
+        include_str!("../../scenes/meeting_room.toml"),
+    ),
+];
+
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     #[error("cannot read scene file {file}: {message}")]
@@ -279,6 +311,37 @@ impl Scene {
     /// The embedded lab scene.
     pub fn lab() -> Self {
         Self::parse(LAB_SCENE, LAB_SCENE_NAME).expect("the embedded lab scene is valid")
+    }
+
+    /// A shipped scene by name (see [`BUILTIN_SCENES`]); `None` for an unknown name.
+    pub fn builtin(name: &str) -> Option<Result<Self, SceneError>> {
+        BUILTIN_SCENES
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(n, text)| Self::parse(text, &format!("scenes/{n}.toml (embedded)")))
+    }
+
+    /// A scene named by a shipped name (`kitchen`) or a file path (anything with a `/` or ending in
+    /// `.toml`), relative paths resolved against `base`.
+    pub fn resolve(reference: &str, base: &Path) -> Result<Self, SceneError> {
+        let is_path = reference.contains('/') || reference.ends_with(".toml");
+        match Self::builtin(reference) {
+            Some(scene) if !is_path => scene,
+            _ if is_path => Self::load(&base.join(reference)),
+            _ => Err(SceneError::Invalid {
+                file: reference.to_string(),
+                field: "scene".into(),
+                value: format!("'{reference}'"),
+                reason: format!(
+                    "neither a file path nor a shipped scene ({})",
+                    BUILTIN_SCENES
+                        .iter()
+                        .map(|(n, _)| *n)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            }),
+        }
     }
 
     /// Reads and validates a scene file.

@@ -1,0 +1,424 @@
+//! Experiments: the paper's tables as typed grids of methods x settings x replicates, run headless
+//! on one machine or as a Slurm job array.
+//!
+//! - this module: the experiment file format (`experiments/*.toml`) and its validation; every
+//!   error names the file, the field and the value.
+//! - [`plan`]: expands a file and a profile into stages (demonstrations per setting, training per
+//!   method and setting) and cells (one evaluation each), keyed by content hashes; seeds derive
+//!   from those keys, never from a position in the grid.
+//! - [`run`]: runs stages and cells into a sweep directory, each finished exactly once: a stage is
+//!   computed under a lock and marked done atomically, so a killed sweep resumes where it stopped.
+//! - [`report`]: collects finished cells into `report.md`, `results.csv`, `results.json` and
+//!   charts, beside the paper's numbers, with 95% confidence intervals where replicates repeat.
+//! - [`slurm`]: the sbatch file for a job array over the planned cells.
+
+pub mod plan;
+pub mod report;
+pub mod run;
+pub mod slurm;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::policy::diffusion::EncoderKind;
+use crate::scene::Scene;
+use crate::sensor::View;
+use crate::sim::task::TaskKind;
+
+/// The tiny grid the README's main command runs (demonstrations, training, evaluation, report in
+/// minutes on two cores), embedded so it needs no files.
+pub const QUICK_EXPERIMENT: &str = include_str!("../../experiments/quick.toml");
+pub const QUICK_EXPERIMENT_NAME: &str = "experiments/quick.toml (embedded)";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    #[error("cannot read experiment file {file}: {message}")]
+    Io { file: String, message: String },
+    #[error("malformed experiment file {file}: {message}")]
+    Parse { file: String, message: String },
+    #[error("invalid experiment file {file}: `{field}` = {value}: {reason}")]
+    Invalid {
+        file: String,
+        field: String,
+        value: String,
+        reason: String,
+    },
+    #[error("sweep directory {dir}: {message}")]
+    Sweep { dir: String, message: String },
+    #[error("cannot read or write {file}: {message}")]
+    File { file: String, message: String },
+    #[error("{0}")]
+    Usage(String),
+    #[error("cell {cell} ({what}): {message}")]
+    Cell {
+        cell: String,
+        what: String,
+        message: String,
+    },
+}
+
+impl ExperimentError {
+    pub(crate) fn file(path: &Path, e: impl std::fmt::Display) -> Self {
+        Self::File {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        }
+    }
+}
+
+/// Which sizes and budgets a sweep uses: `cpu` finishes on a 2-core machine, `paper` is the
+/// published configuration for GPUs. The same grid, different numbers.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Hash,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum ProfileName {
+    #[default]
+    Cpu,
+    Paper,
+}
+
+impl ProfileName {
+    pub fn name(self) -> &'static str {
+        match self {
+            ProfileName::Cpu => "cpu",
+            ProfileName::Paper => "paper",
+        }
+    }
+}
+
+/// The budget of one profile.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProfileSpec {
+    /// Successful rounds per demonstration (the paper: 20).
+    pub demo_rounds: u32,
+    /// A demonstration gives up after this much simulated time (s).
+    #[serde(default = "default_demo_max_seconds")]
+    pub demo_max_seconds: f64,
+    pub train_steps: usize,
+    pub batch_size: usize,
+    /// Learning-rate warm-up (the reference: 500); default min(500, train_steps / 10).
+    #[serde(default)]
+    pub warmup_steps: Option<usize>,
+    /// Training checkpoints (the resume points of a killed sweep) every this many steps; default
+    /// max(1, train_steps / 10).
+    #[serde(default)]
+    pub checkpoint_every: Option<usize>,
+    /// Evaluation episodes per cell and action steps per episode (the paper: 1000).
+    pub eval_episodes: usize,
+    pub eval_steps: u64,
+    /// Independent repetitions (training and evaluation) of every cell.
+    #[serde(default = "one")]
+    pub replicates: u32,
+}
+
+fn default_demo_max_seconds() -> f64 {
+    600.0
+}
+
+fn one() -> u32 {
+    1
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Profiles {
+    pub cpu: ProfileSpec,
+    pub paper: ProfileSpec,
+}
+
+/// The policy family a method trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "snake_case")]
+pub enum MethodKind {
+    /// iDP3 (the pyramid conv encoder on egocentric camera-frame clouds), or a variant of it.
+    Idp3,
+    /// DP3: world-frame cropped clouds, the MLP encoder, horizon 4.
+    Dp3,
+    /// Image Diffusion Policy (ResNet18 with GroupNorm on 224x224 RGB).
+    Dp,
+}
+
+/// A user-supplied ResNet18 weight file for the image baseline (the paper's R3M variants).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainedSpec {
+    /// A safetensors file path, or the name of an environment variable holding one (`env`); with
+    /// neither present at plan time, the method's cells are skipped with a note saying which.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+    #[serde(default)]
+    pub env: Option<String>,
+    /// `frozen` or `fine_tuned`.
+    pub mode: PretrainedMode,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "snake_case")]
+pub enum PretrainedMode {
+    Frozen,
+    FineTuned,
+}
+
+/// One row of a table: a policy and the values it changes from its family's profile.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodSpec {
+    /// The row's name in the report (e.g. "iDP3", "Linear (DP3)").
+    pub name: String,
+    pub policy: MethodKind,
+    /// iDP3 variants: the point encoder of the encoder ablation.
+    #[serde(default)]
+    pub encoder: Option<EncoderKind>,
+    /// Points per observation frame (the point-count ablation).
+    #[serde(default)]
+    pub points: Option<usize>,
+    /// Prediction horizon (the horizon ablation); executed actions follow as horizon - 1.
+    #[serde(default)]
+    pub horizon: Option<usize>,
+    #[serde(default)]
+    pub pretrained: Option<PretrainedSpec>,
+    /// The paper's result per setting name ("21/38" for Pick&Place, "9/10" for success counts),
+    /// shown beside ours in the report.
+    #[serde(default)]
+    pub paper: BTreeMap<String, String>,
+}
+
+/// One column of a table: what the demonstrations are and where the policy is evaluated.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SettingSpec {
+    /// The column's name (e.g. "1st-1").
+    pub name: String,
+    /// Report tables group settings by this (e.g. "New Object"); empty: one table.
+    #[serde(default)]
+    pub group: String,
+    pub task: TaskKind,
+    /// The camera of the demonstrations and of evaluation.
+    pub view: View,
+    /// Demonstrations to train on (one demonstration = `demo_rounds` successful rounds).
+    pub demos: usize,
+    /// The training scene: a shipped name (`lab`) or a path relative to the experiment file.
+    #[serde(default = "default_scene")]
+    pub scene: String,
+    /// The evaluation scene (a generalization setting); default: the training scene.
+    #[serde(default)]
+    pub eval_scene: Option<String>,
+}
+
+fn default_scene() -> String {
+    "lab".into()
+}
+
+/// An experiment file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// The table's title in the report.
+    #[serde(default)]
+    pub title: String,
+    pub profile: Profiles,
+    #[serde(rename = "method")]
+    pub methods: Vec<MethodSpec>,
+    #[serde(rename = "setting")]
+    pub settings: Vec<SettingSpec>,
+}
+
+impl Experiment {
+    /// Reads and validates an experiment file; scene paths resolve against its directory.
+    pub fn load(path: &Path) -> Result<(Self, PathBuf), ExperimentError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ExperimentError::Io {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let base = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        Ok((
+            Self::parse(&text, &path.display().to_string(), &base)?,
+            base,
+        ))
+    }
+
+    /// The embedded quick grid.
+    pub fn quick() -> Self {
+        Self::parse(QUICK_EXPERIMENT, QUICK_EXPERIMENT_NAME, Path::new("."))
+            .expect("the embedded quick experiment is valid")
+    }
+
+    pub fn parse(text: &str, file: &str, base: &Path) -> Result<Self, ExperimentError> {
+        let e: Experiment = toml::from_str(text).map_err(|e| ExperimentError::Parse {
+            file: file.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        e.validate(file, base)?;
+        Ok(e)
+    }
+
+    pub fn profile(&self, p: ProfileName) -> &ProfileSpec {
+        match p {
+            ProfileName::Cpu => &self.profile.cpu,
+            ProfileName::Paper => &self.profile.paper,
+        }
+    }
+
+    fn validate(&self, file: &str, base: &Path) -> Result<(), ExperimentError> {
+        let bad = |field: String, value: String, reason: &str| ExperimentError::Invalid {
+            file: file.to_string(),
+            field,
+            value,
+            reason: reason.to_string(),
+        };
+        if self.name.trim().is_empty() || self.name.contains('/') {
+            return Err(bad(
+                "name".into(),
+                format!("'{}'", self.name),
+                "must be a non-empty name without '/'",
+            ));
+        }
+        for (pname, p) in [("cpu", &self.profile.cpu), ("paper", &self.profile.paper)] {
+            let f = |k: &str| format!("profile.{pname}.{k}");
+            for (k, v) in [
+                ("demo_rounds", p.demo_rounds as u64),
+                ("train_steps", p.train_steps as u64),
+                ("batch_size", p.batch_size as u64),
+                ("eval_episodes", p.eval_episodes as u64),
+                ("eval_steps", p.eval_steps),
+                ("replicates", p.replicates as u64),
+            ] {
+                if v == 0 {
+                    return Err(bad(f(k), "0".into(), "must be at least 1"));
+                }
+            }
+            if !(p.demo_max_seconds.is_finite() && p.demo_max_seconds > 0.0) {
+                return Err(bad(
+                    f("demo_max_seconds"),
+                    p.demo_max_seconds.to_string(),
+                    "must be a positive number of seconds",
+                ));
+            }
+            if p.checkpoint_every == Some(0) {
+                return Err(bad(f("checkpoint_every"), "0".into(), "must be at least 1"));
+            }
+        }
+        if self.methods.is_empty() {
+            return Err(bad(
+                "method".into(),
+                "[]".into(),
+                "needs at least one method",
+            ));
+        }
+        if self.settings.is_empty() {
+            return Err(bad(
+                "setting".into(),
+                "[]".into(),
+                "needs at least one setting",
+            ));
+        }
+        let mut names = BTreeSet::new();
+        for (i, m) in self.methods.iter().enumerate() {
+            let f = |k: &str| format!("method[{i}].{k}");
+            if m.name.trim().is_empty() || !names.insert(m.name.clone()) {
+                return Err(bad(
+                    f("name"),
+                    format!("'{}'", m.name),
+                    "method names must be non-empty and unique",
+                ));
+            }
+            if let Some(h) = m.horizon {
+                if h < 4 || h % 4 != 0 {
+                    return Err(bad(
+                        f("horizon"),
+                        h.to_string(),
+                        "the U-Net needs a horizon of at least 4 that is divisible by 4",
+                    ));
+                }
+            }
+            if let Some(n) = m.points {
+                if n == 0 || n > 10_000 {
+                    return Err(bad(
+                        f("points"),
+                        n.to_string(),
+                        "must be between 1 and the 10000 recorded points",
+                    ));
+                }
+            }
+            if m.policy != MethodKind::Idp3 && m.encoder.is_some() {
+                return Err(bad(
+                    f("encoder"),
+                    format!("{:?}", m.encoder),
+                    "only iDP3 variants choose a point encoder",
+                ));
+            }
+            if m.policy == MethodKind::Dp && m.points.is_some() {
+                return Err(bad(
+                    f("points"),
+                    format!("{:?}", m.points),
+                    "the image baseline takes no points",
+                ));
+            }
+            if let Some(p) = &m.pretrained {
+                if m.policy != MethodKind::Dp {
+                    return Err(bad(
+                        f("pretrained"),
+                        "{..}".into(),
+                        "only the image baseline (policy = \"dp\") loads a pretrained encoder",
+                    ));
+                }
+                if p.path.is_some() == p.env.is_some() {
+                    return Err(bad(
+                        f("pretrained"),
+                        "{..}".into(),
+                        "give exactly one of `path` and `env`",
+                    ));
+                }
+            }
+        }
+        for (i, m) in self.methods.iter().enumerate() {
+            if let Some(k) = m
+                .paper
+                .keys()
+                .find(|k| !self.settings.iter().any(|s| &s.name == *k))
+            {
+                return Err(bad(
+                    format!("method[{i}].paper"),
+                    format!("'{k}'"),
+                    "names no setting of this experiment",
+                ));
+            }
+        }
+        let mut names = BTreeSet::new();
+        for (i, s) in self.settings.iter().enumerate() {
+            let f = |k: &str| format!("setting[{i}].{k}");
+            if s.name.trim().is_empty() || !names.insert(s.name.clone()) {
+                return Err(bad(
+                    f("name"),
+                    format!("'{}'", s.name),
+                    "setting names must be non-empty and unique",
+                ));
+            }
+            if s.demos == 0 {
+                return Err(bad(f("demos"), "0".into(), "must be at least 1"));
+            }
+            for (k, r) in [
+                ("scene", Some(&s.scene)),
+                ("eval_scene", s.eval_scene.as_ref()),
+            ] {
+                if let Some(r) = r {
+                    Scene::resolve(r, base).map_err(|e| {
+                        bad(f(k), format!("'{r}'"), &format!("cannot load it: {e}"))
+                    })?;
+                }
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,299 @@
+//! Expanding an experiment into stages and cells.
+//!
+//! Three kinds of work, each identified by a content key (a hash of everything that determines its
+//! result, plus the crate version):
+//! - a demonstration stage per distinct (task, training scene, view, demonstrations, budget);
+//! - a training stage per (demonstrations, resolved policy config, training config, replicate);
+//! - a cell per (method, setting, replicate): the evaluation of one trained policy in one setting.
+//!
+//! Cells sharing a stage share its result: the baseline and ablation tables train iDP3 on 1st-1
+//! once. Seeds are derived from the keys, so adding a method or reordering the grid never changes
+//! another cell's seeds, and the same work gets the same seed in every experiment.
+
+use serde::{Deserialize, Serialize};
+
+use super::{Experiment, ExperimentError, MethodKind, MethodSpec, ProfileName, SettingSpec};
+use crate::demos::DemoConfig;
+use crate::policy::diffusion::Idp3Config;
+use crate::policy::train::TrainConfig;
+use crate::scene::Scene;
+use crate::sensor::View;
+use crate::sim::task::TaskKind;
+
+/// Demonstrations of one setting.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DemoStage {
+    pub key: String,
+    pub task: TaskKind,
+    pub view: View,
+    pub demos: usize,
+    /// The scene as the experiment named it, and its resolved content (what the key covers).
+    pub scene_ref: String,
+    pub scene: Scene,
+    pub seed: u64,
+    pub config: DemoConfig,
+}
+
+/// One policy trained on one demonstration stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainStage {
+    pub key: String,
+    pub demo_key: String,
+    pub policy: Idp3Config,
+    /// The training configuration, its seed derived from the key.
+    pub train: TrainConfig,
+    pub replicate: u32,
+}
+
+/// Where and how long a cell evaluates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalStage {
+    pub scene_ref: String,
+    pub scene: Scene,
+    pub view: View,
+    pub episodes: usize,
+    pub steps: u64,
+    pub seed: u64,
+}
+
+/// One evaluation: a row (method), a column (setting) and a replicate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    pub index: usize,
+    /// The cell's content key (the evaluation's identity, covering its training and demos).
+    pub id: String,
+    pub method: String,
+    pub setting: String,
+    pub group: String,
+    pub task: TaskKind,
+    pub replicate: u32,
+    pub demo_key: String,
+    /// Absent when the cell is skipped.
+    pub train_key: Option<String>,
+    pub eval: Option<EvalStage>,
+    /// Why the cell does not run (e.g. no pretrained weights were given).
+    pub skip: Option<String>,
+}
+
+/// A resolved experiment: everything `run-cell` needs, so workers never re-expand the file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    pub experiment: Experiment,
+    /// The file it came from, for the report.
+    pub source: String,
+    pub profile: ProfileName,
+    pub version: String,
+    pub demos: Vec<DemoStage>,
+    pub trains: Vec<TrainStage>,
+    pub cells: Vec<Cell>,
+}
+
+impl Plan {
+    pub fn demo(&self, key: &str) -> Option<&DemoStage> {
+        self.demos.iter().find(|d| d.key == key)
+    }
+
+    pub fn train(&self, key: &str) -> Option<&TrainStage> {
+        self.trains.iter().find(|t| t.key == key)
+    }
+}
+
+/// FNV-1a over `bytes` from two offsets: a 128-bit key as 32 hex digits.
+fn fnv128(bytes: &[u8]) -> String {
+    let mut out = String::with_capacity(32);
+    for basis in [0xcbf2_9ce4_8422_2325u64, 0x6c62_272e_07bb_0142] {
+        let mut h = basis;
+        for &b in bytes {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        out.push_str(&format!("{h:016x}"));
+    }
+    out
+}
+
+/// The content key of a stage: its kind, the crate version and its inputs as canonical JSON.
+pub fn content_key(kind: &str, inputs: &impl Serialize) -> String {
+    let json = serde_json::to_string(inputs).unwrap_or_default();
+    fnv128(format!("{kind}\n{}\n{json}", env!("CARGO_PKG_VERSION")).as_bytes())
+}
+
+/// A seed from a content key.
+pub fn seed_of(key: &str) -> u64 {
+    u64::from_str_radix(&key[..16.min(key.len())], 16).unwrap_or(0) ^ 0x1d93_5eed
+}
+
+/// The policy a method trains under a profile, or why it cannot run in this build.
+pub fn resolve_policy(m: &MethodSpec, profile: ProfileName) -> Result<Idp3Config, String> {
+    if let Some(p) = &m.pretrained {
+        if let Some(var) = &p.env {
+            if std::env::var_os(var).is_none() {
+                return Err(format!(
+                    "no pretrained weights: set {var} to a ResNet18 safetensors file"
+                ));
+            }
+        }
+    }
+    let mut cfg = match (m.policy, profile) {
+        (MethodKind::Idp3, ProfileName::Cpu) => Idp3Config::cpu(),
+        (MethodKind::Idp3, ProfileName::Paper) => Idp3Config::paper(),
+        (MethodKind::Dp3 | MethodKind::Dp, _) => {
+            return Err(format!(
+                "method '{}' ({:?}) is not available in this build",
+                m.name, m.policy
+            ))
+        }
+    };
+    if let Some(e) = m.encoder {
+        cfg.encoder = e;
+    }
+    if let Some(n) = m.points {
+        cfg.num_points = n;
+    }
+    if let Some(h) = m.horizon {
+        cfg.horizon = h;
+        cfg.n_action_steps = h + 1 - cfg.n_obs_steps;
+    }
+    cfg.validate()
+        .map_err(|e| format!("method '{}': {e}", m.name))?;
+    Ok(cfg)
+}
+
+fn train_config(p: &super::ProfileSpec) -> TrainConfig {
+    TrainConfig {
+        steps: p.train_steps,
+        batch_size: p.batch_size,
+        warmup_steps: p.warmup_steps.unwrap_or((p.train_steps / 10).min(500)),
+        checkpoint_every: p.checkpoint_every.unwrap_or((p.train_steps / 10).max(1)),
+        log_every: (p.train_steps / 50).clamp(1, 10),
+        seed: 0,
+        ..TrainConfig::default()
+    }
+}
+
+fn demo_stage(
+    s: &SettingSpec,
+    p: &super::ProfileSpec,
+    base: &std::path::Path,
+    file: &str,
+) -> Result<DemoStage, ExperimentError> {
+    let scene = Scene::resolve(&s.scene, base).map_err(|e| ExperimentError::Invalid {
+        file: file.to_string(),
+        field: format!("setting '{}'.scene", s.name),
+        value: format!("'{}'", s.scene),
+        reason: e.to_string(),
+    })?;
+    let config = DemoConfig {
+        rounds: p.demo_rounds,
+        max_seconds: p.demo_max_seconds,
+        ..DemoConfig::default()
+    };
+    let key = content_key("demos", &(&s.task, &s.view, s.demos, &scene, &config));
+    Ok(DemoStage {
+        seed: seed_of(&key),
+        key,
+        task: s.task,
+        view: s.view,
+        demos: s.demos,
+        scene_ref: s.scene.clone(),
+        scene,
+        config,
+    })
+}
+
+/// Expands `experiment` under `profile`. `base` resolves relative scene paths; `source` names the
+/// file in the report. The result depends only on the file's content and the profile.
+pub fn plan(
+    experiment: &Experiment,
+    profile: ProfileName,
+    base: &std::path::Path,
+    source: &str,
+) -> Result<Plan, ExperimentError> {
+    let p = experiment.profile(profile);
+    let mut plan = Plan {
+        experiment: experiment.clone(),
+        source: source.to_string(),
+        profile,
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        demos: Vec::new(),
+        trains: Vec::new(),
+        cells: Vec::new(),
+    };
+    for m in &experiment.methods {
+        let policy = resolve_policy(m, profile);
+        for s in &experiment.settings {
+            let demo = demo_stage(s, p, base, source)?;
+            let demo_key = demo.key.clone();
+            if plan.demo(&demo_key).is_none() {
+                plan.demos.push(demo);
+            }
+            let eval_ref = s.eval_scene.clone().unwrap_or_else(|| s.scene.clone());
+            let eval_scene =
+                Scene::resolve(&eval_ref, base).map_err(|e| ExperimentError::Invalid {
+                    file: source.to_string(),
+                    field: format!("setting '{}'.eval_scene", s.name),
+                    value: format!("'{eval_ref}'"),
+                    reason: e.to_string(),
+                })?;
+            for replicate in 0..p.replicates {
+                let mut cell = Cell {
+                    index: plan.cells.len(),
+                    id: String::new(),
+                    method: m.name.clone(),
+                    setting: s.name.clone(),
+                    group: s.group.clone(),
+                    task: s.task,
+                    replicate,
+                    demo_key: demo_key.clone(),
+                    train_key: None,
+                    eval: None,
+                    skip: None,
+                };
+                match &policy {
+                    Err(why) => {
+                        cell.id = content_key("skipped", &(&m.name, &s.name, replicate, why));
+                        cell.skip = Some(why.clone());
+                    }
+                    Ok(policy) => {
+                        let mut train = train_config(p);
+                        let train_key =
+                            content_key("train", &(&demo_key, policy, &train, replicate));
+                        train.seed = seed_of(&train_key);
+                        if plan.train(&train_key).is_none() {
+                            plan.trains.push(TrainStage {
+                                key: train_key.clone(),
+                                demo_key: demo_key.clone(),
+                                policy: policy.clone(),
+                                train,
+                                replicate,
+                            });
+                        }
+                        let id = content_key(
+                            "eval",
+                            &(
+                                &train_key,
+                                &s.task,
+                                &eval_scene,
+                                &s.view,
+                                p.eval_episodes,
+                                p.eval_steps,
+                            ),
+                        );
+                        cell.eval = Some(EvalStage {
+                            scene_ref: eval_ref.clone(),
+                            scene: eval_scene.clone(),
+                            view: s.view,
+                            episodes: p.eval_episodes,
+                            steps: p.eval_steps,
+                            seed: seed_of(&id),
+                        });
+                        cell.id = id;
+                        cell.train_key = Some(train_key);
+                    }
+                }
+                plan.cells.push(cell);
+            }
+        }
+    }
+    Ok(plan)
+}

@@ -1,0 +1,417 @@
+//! Collecting finished cells into the paper's tables: `report.md` (ours beside the paper's numbers),
+//! `results.csv` (one row per cell), `results.json` and one PNG chart per table.
+//!
+//! Pick&Place cells report successful grasps over grasp attempts ("21/38"), summed over episodes
+//! and replicates, as the paper does; Pour and Wipe report the mean round score. With more than
+//! one replicate, each group also gets the mean of the per-replicate success rates and its 95%
+//! confidence interval (Student's t).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::plan::Plan;
+use super::run::{CellResult, SweepDirs};
+use super::ExperimentError;
+use crate::sim::task::TaskKind;
+use crate::util::chart::{bar_chart, Bar, BarGroup};
+
+/// A (method, setting) entry of a table, aggregated over replicates.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Entry {
+    pub method: String,
+    pub setting: String,
+    pub group: String,
+    pub task: TaskKind,
+    /// Finished replicates / planned ones.
+    pub finished: usize,
+    pub planned: usize,
+    pub successes: u32,
+    pub attempts: u32,
+    pub rounds: u32,
+    /// Mean over replicates of the success rate (Pick&Place: successes / attempts; else score).
+    pub rate_mean: f64,
+    /// 95% confidence interval of `rate_mean`, with two or more replicates.
+    pub rate_ci95: Option<(f64, f64)>,
+    pub policy_ms_mean: f64,
+    /// The paper's number for this entry, as printed there.
+    pub paper: Option<String>,
+    /// Why it did not run, when skipped.
+    pub skipped: Option<String>,
+}
+
+impl Entry {
+    /// The entry as the paper prints it: "s/a" for Pick&Place, the score otherwise.
+    pub fn display(&self) -> String {
+        if let Some(why) = &self.skipped {
+            return format!("skipped ({why})");
+        }
+        if self.finished == 0 {
+            return "not run".into();
+        }
+        let main = match self.task {
+            TaskKind::PickPlace => format!("{}/{}", self.successes, self.attempts),
+            _ => format!("{:.2}", self.rate_mean),
+        };
+        match self.rate_ci95 {
+            Some((lo, hi)) => format!("{main} [{lo:.2}, {hi:.2}]"),
+            None => main,
+        }
+    }
+}
+
+/// What `collect` found.
+#[derive(Clone, Debug, Serialize)]
+pub struct Collected {
+    pub experiment: String,
+    pub title: String,
+    pub profile: String,
+    pub cells_planned: usize,
+    pub cells_finished: usize,
+    pub entries: Vec<Entry>,
+    pub cells: Vec<CellResult>,
+    /// Cells without a result: (index, method, setting, replicate).
+    pub missing: Vec<(usize, String, String, u32)>,
+}
+
+/// The two-sided 95% Student's t quantile for `dof` degrees of freedom.
+pub fn t95(dof: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match dof {
+        0 => f64::NAN,
+        d if d <= 30 => T[d - 1],
+        _ => 1.96,
+    }
+}
+
+/// Mean and 95% confidence interval of `xs` (the interval needs two values).
+pub fn mean_ci95(xs: &[f64]) -> (f64, Option<(f64, f64)>) {
+    let n = xs.len();
+    if n == 0 {
+        return (0.0, None);
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, None);
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    let half = t95(n - 1) * (var / n as f64).sqrt();
+    (mean, Some((mean - half, mean + half)))
+}
+
+/// A paper number ("21/38", "9/10", "0/0", "0.85") as a rate.
+pub fn paper_rate(s: &str) -> Option<f64> {
+    match s.split_once('/') {
+        Some((a, b)) => {
+            let (a, b): (f64, f64) = (a.trim().parse().ok()?, b.trim().parse().ok()?);
+            Some(if b > 0.0 { a / b } else { 0.0 })
+        }
+        None => s.trim().parse().ok(),
+    }
+}
+
+/// Reads every finished cell of a sweep and aggregates the tables.
+pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentError> {
+    let mut cells = Vec::new();
+    let mut missing = Vec::new();
+    for c in &plan.cells {
+        let path = dirs.cell(c).join("result.json");
+        match std::fs::read_to_string(&path) {
+            Ok(text) => cells.push(
+                serde_json::from_str::<CellResult>(&text)
+                    .map_err(|e| ExperimentError::file(&path, e))?,
+            ),
+            Err(_) => missing.push((c.index, c.method.clone(), c.setting.clone(), c.replicate)),
+        }
+    }
+    let mut entries = Vec::new();
+    for m in &plan.experiment.methods {
+        for s in &plan.experiment.settings {
+            let planned = plan
+                .cells
+                .iter()
+                .filter(|c| c.method == m.name && c.setting == s.name)
+                .count();
+            let done: Vec<&CellResult> = cells
+                .iter()
+                .filter(|c| c.method == m.name && c.setting == s.name)
+                .collect();
+            let ran: Vec<&&CellResult> = done.iter().filter(|c| c.skipped.is_none()).collect();
+            let rates: Vec<f64> = ran.iter().map(|c| c.success_rate).collect();
+            let (rate_mean, rate_ci95) = mean_ci95(&rates);
+            let calls: f64 = ran.len().max(1) as f64;
+            entries.push(Entry {
+                method: m.name.clone(),
+                setting: s.name.clone(),
+                group: s.group.clone(),
+                task: s.task,
+                finished: ran.len(),
+                planned,
+                successes: ran.iter().map(|c| c.successes).sum(),
+                attempts: ran.iter().map(|c| c.attempts).sum(),
+                rounds: ran.iter().map(|c| c.rounds).sum(),
+                rate_mean,
+                rate_ci95,
+                policy_ms_mean: ran.iter().map(|c| c.policy_ms_mean).sum::<f64>() / calls,
+                paper: m.paper.get(&s.name).cloned(),
+                skipped: done.iter().find_map(|c| c.skipped.clone()),
+            });
+        }
+    }
+    Ok(Collected {
+        experiment: plan.experiment.name.clone(),
+        title: plan.experiment.title.clone(),
+        profile: plan.profile.name().into(),
+        cells_planned: plan.cells.len(),
+        cells_finished: cells.len(),
+        entries,
+        cells,
+        missing,
+    })
+}
+
+fn slug(s: &str) -> String {
+    let s: String = s
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if s.is_empty() {
+        "results".into()
+    } else {
+        s
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// Writes `report.md`, `results.csv`, `results.json` and `charts/*.png` into the sweep directory;
+/// returns the paths written.
+pub fn write_report(
+    plan: &Plan,
+    dirs: &SweepDirs,
+    c: &Collected,
+) -> Result<Vec<PathBuf>, ExperimentError> {
+    let root = &dirs.root;
+    let mut written = Vec::new();
+    let mut groups: Vec<String> = Vec::new();
+    for s in &plan.experiment.settings {
+        if !groups.contains(&s.group) {
+            groups.push(s.group.clone());
+        }
+    }
+    let title = if c.title.is_empty() {
+        c.experiment.clone()
+    } else {
+        c.title.clone()
+    };
+    let mut md = format!(
+        "# {title}\n\n{}\n\nExperiment `{}` ({}), profile `{}`, idp3 {}: {} of {} cells finished. \
+         Each entry is ours, then the paper's number in parentheses. Pick&Place: successful grasps / \
+         grasp attempts, summed over episodes and replicates; Pour and Wipe: the mean round score \
+         (the fraction of particles poured, of dirt wiped). Square brackets: the 95% confidence \
+         interval of the per-replicate success rate.\n",
+        plan.experiment.description.trim(),
+        c.experiment,
+        plan.source,
+        c.profile,
+        plan.version,
+        c.cells_finished,
+        c.cells_planned
+    );
+    let charts = root.join("charts");
+    for g in &groups {
+        let settings: Vec<&super::SettingSpec> = plan
+            .experiment
+            .settings
+            .iter()
+            .filter(|s| &s.group == g)
+            .collect();
+        let all_pick = settings.iter().all(|s| s.task == TaskKind::PickPlace);
+        md.push_str(&format!(
+            "\n## {}\n\n| Method |",
+            if g.is_empty() { "Results" } else { g }
+        ));
+        for s in &settings {
+            md.push_str(&format!(" {} |", s.name));
+        }
+        if all_pick {
+            md.push_str(" Total |");
+        }
+        md.push_str("\n|---|");
+        md.push_str(&"---|".repeat(settings.len() + all_pick as usize));
+        md.push('\n');
+        let mut chart_groups: Vec<(String, Vec<Option<Bar>>)> = settings
+            .iter()
+            .map(|s| (s.name.clone(), Vec::new()))
+            .collect();
+        for m in &plan.experiment.methods {
+            md.push_str(&format!("| {} |", m.name));
+            let (mut ts, mut ta, mut ps, mut pa, mut paper_total) = (0u32, 0u32, 0.0, 0.0, true);
+            for (k, s) in settings.iter().enumerate() {
+                let e = c
+                    .entries
+                    .iter()
+                    .find(|e| e.method == m.name && e.setting == s.name)
+                    .expect("an entry per method and setting");
+                let paper = e
+                    .paper
+                    .as_deref()
+                    .map(|p| format!(" ({p})"))
+                    .unwrap_or_default();
+                md.push_str(&format!(" {}{paper} |", e.display()));
+                ts += e.successes;
+                ta += e.attempts;
+                match e.paper.as_deref().and_then(|p| p.split_once('/')) {
+                    Some((a, b)) => match (a.trim().parse::<f64>(), b.trim().parse::<f64>()) {
+                        (Ok(a), Ok(b)) => {
+                            ps += a;
+                            pa += b;
+                        }
+                        _ => paper_total = false,
+                    },
+                    None => paper_total = false,
+                }
+                chart_groups[k].1.push((e.finished > 0).then(|| Bar {
+                    value: e.rate_mean,
+                    interval: e.rate_ci95,
+                    reference: e.paper.as_deref().and_then(paper_rate),
+                }));
+            }
+            if all_pick {
+                let paper = if paper_total {
+                    format!(" ({ps:.0}/{pa:.0})")
+                } else {
+                    String::new()
+                };
+                md.push_str(&format!(" {ts}/{ta}{paper} |"));
+            }
+            md.push('\n');
+        }
+        let file = format!("{}.png", slug(if g.is_empty() { &c.experiment } else { g }));
+        let groups_ref: Vec<BarGroup<'_>> = chart_groups
+            .iter()
+            .map(|(label, bars)| BarGroup {
+                label,
+                bars: bars.clone(),
+            })
+            .collect();
+        let legend: Vec<&str> = plan
+            .experiment
+            .methods
+            .iter()
+            .map(|m| m.name.as_str())
+            .collect();
+        let (w, h) = (900u32, 460u32);
+        let img = bar_chart(
+            w,
+            h,
+            &format!(
+                "{} success rate (black: paper)",
+                if g.is_empty() { &title } else { g }
+            ),
+            &groups_ref,
+            &legend,
+            1.0,
+        );
+        let path = charts.join(&file);
+        std::fs::create_dir_all(&charts).map_err(|e| ExperimentError::file(&charts, e))?;
+        crate::sensor::output::write_rgb_png(&path, w, h, &img)
+            .map_err(|e| ExperimentError::file(&path, e))?;
+        md.push_str(&format!(
+            "\n![{}](charts/{file})\n",
+            if g.is_empty() { "results" } else { g }
+        ));
+        written.push(path);
+    }
+    let timing: Vec<&Entry> = c.entries.iter().filter(|e| e.finished > 0).collect();
+    if !timing.is_empty() {
+        md.push_str(
+            "\n## Policy latency\n\n| Method | Setting | ms per action chunk |\n|---|---|---|\n",
+        );
+        for e in timing {
+            md.push_str(&format!(
+                "| {} | {} | {:.1} |\n",
+                e.method, e.setting, e.policy_ms_mean
+            ));
+        }
+    }
+    if !c.missing.is_empty() {
+        md.push_str(&format!(
+            "\n## Not finished ({} cells)\n\nRun them with `idp3 sweep run-cell {} --index I` \
+             (or the sweep again: finished cells are skipped).\n\n",
+            c.missing.len(),
+            root.display()
+        ));
+        for (i, m, s, r) in &c.missing {
+            md.push_str(&format!("- cell {i}: {m} / {s}, replicate {r}\n"));
+        }
+    }
+    let report = root.join("report.md");
+    crate::util::write_atomic(&report, md.as_bytes())
+        .map_err(|e| ExperimentError::file(&report, e))?;
+    written.push(report);
+
+    let mut csv = String::from(
+        "index,id,method,setting,group,task,replicate,status,successes,attempts,rounds,success_rate,mean_score,policy_ms_mean,train_seed,eval_seed\n",
+    );
+    let by_index: BTreeMap<usize, &CellResult> = c.cells.iter().map(|r| (r.index, r)).collect();
+    for cell in &plan.cells {
+        let r = by_index.get(&cell.index);
+        let status = match r {
+            None => "missing",
+            Some(r) if r.skipped.is_some() => "skipped",
+            Some(_) => "done",
+        };
+        let num = |f: &dyn Fn(&CellResult) -> String| r.map(|r| f(r)).unwrap_or_default();
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{}\n",
+            cell.index,
+            cell.id,
+            csv_field(&cell.method),
+            csv_field(&cell.setting),
+            csv_field(&cell.group),
+            cell.task.name(),
+            cell.replicate,
+            num(&|r| r.successes.to_string()),
+            num(&|r| r.attempts.to_string()),
+            num(&|r| r.rounds.to_string()),
+            num(&|r| format!("{:.6}", r.success_rate)),
+            num(&|r| format!("{:.6}", r.mean_score)),
+            num(&|r| format!("{:.3}", r.policy_ms_mean)),
+            num(&|r| r.train_seed.to_string()),
+            num(&|r| r.eval_seed.to_string()),
+        ));
+    }
+    let csv_path = root.join("results.csv");
+    crate::util::write_atomic(&csv_path, csv.as_bytes())
+        .map_err(|e| ExperimentError::file(&csv_path, e))?;
+    written.push(csv_path);
+    let json_path = root.join("results.json");
+    let json = serde_json::to_vec_pretty(c).map_err(|e| ExperimentError::file(&json_path, e))?;
+    crate::util::write_atomic(&json_path, &json)
+        .map_err(|e| ExperimentError::file(&json_path, e))?;
+    written.push(json_path);
+    Ok(written)
+}
+
+/// Whether `dir` looks like a sweep directory (has a plan).
+pub fn is_sweep_dir(dir: &Path) -> bool {
+    dir.join("plan.json").is_file()
+}

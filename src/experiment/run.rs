@@ -1,0 +1,554 @@
+//! Running a plan: stages computed once under a lock and marked done atomically, cells evaluated
+//! once, all resumable after any interruption (`kill -9` included).
+//!
+//! A sweep directory holds:
+//! - `plan.json` (the resolved plan) and `cells.jsonl` (one cell per line, the array index order);
+//! - `cache/demos/<key>/` and `cache/train/<key>/`: stages, each with a `DONE.json` written last;
+//! - `cells/<index>_<id>/`: `cell.json`, `eval/` (per-episode records as they finish) and
+//!   `result.json`, written last: a cell with it is finished and never run again.
+//!
+//! A stage being computed holds `<dir>.lock` (host and pid, its modification time refreshed while
+//! it works). Another worker waits for it; a lock whose process is gone (same host) or that has
+//! not been refreshed for [`STALE_LOCK_SECS`] is taken over, and the work resumes from what was
+//! written: demonstrations from their complete files, training from its last checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime};
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::plan::{Cell, DemoStage, Plan, TrainStage};
+use super::ExperimentError;
+use crate::policy::train::EpisodeData;
+use crate::sensor::View;
+
+/// A lock not refreshed for this long belongs to a dead worker.
+pub const STALE_LOCK_SECS: u64 = 300;
+const HEARTBEAT: Duration = Duration::from_secs(20);
+
+/// Progress messages from the running stages.
+pub type Status<'a> = &'a (dyn Fn(&str) + Sync);
+
+/// The directories of a sweep.
+#[derive(Clone, Debug)]
+pub struct SweepDirs {
+    pub root: PathBuf,
+    /// Stage cache, shareable between sweeps (content-keyed).
+    pub cache: PathBuf,
+}
+
+impl SweepDirs {
+    pub fn new(root: &Path, cache: Option<&Path>) -> Self {
+        Self {
+            root: root.to_path_buf(),
+            cache: cache
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| root.join("cache")),
+        }
+    }
+
+    pub fn demos(&self, key: &str) -> PathBuf {
+        self.cache.join("demos").join(key)
+    }
+
+    pub fn train(&self, key: &str) -> PathBuf {
+        self.cache.join("train").join(key)
+    }
+
+    pub fn cell(&self, cell: &Cell) -> PathBuf {
+        self.root
+            .join("cells")
+            .join(format!("{:04}_{}", cell.index, &cell.id[..12]))
+    }
+}
+
+/// What a finished cell records (`result.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CellResult {
+    pub index: usize,
+    pub id: String,
+    pub method: String,
+    pub setting: String,
+    pub group: String,
+    pub task: crate::sim::task::TaskKind,
+    pub replicate: u32,
+    /// Why the cell did not run, for skipped cells (no metrics then).
+    pub skipped: Option<String>,
+    pub rounds: u32,
+    pub successes: u32,
+    pub attempts: u32,
+    pub mean_score: f64,
+    /// Pick&Place: successes / attempts; Pour and Wipe: the mean round score.
+    pub success_rate: f64,
+    pub policy_ms_mean: f64,
+    pub train_seed: u64,
+    pub eval_seed: u64,
+    pub final_loss: Option<f32>,
+}
+
+/// Writes `plan.json` and `cells.jsonl` into a new sweep directory, or checks that an existing one
+/// holds the same plan (so a rerun resumes and a different grid is never mixed in).
+pub fn prepare(dir: &Path, plan: &Plan) -> Result<(), ExperimentError> {
+    let path = dir.join("plan.json");
+    let json = serde_json::to_vec_pretty(plan).map_err(|e| ExperimentError::file(&path, e))?;
+    if path.exists() {
+        let old = read_plan(dir)?;
+        if &old != plan {
+            return Err(ExperimentError::Sweep {
+                dir: dir.display().to_string(),
+                message: format!(
+                    "it holds a different plan ({} {}, {} cells) than {} {} ({} cells); choose another --out or remove it",
+                    old.experiment.name,
+                    old.profile.name(),
+                    old.cells.len(),
+                    plan.experiment.name,
+                    plan.profile.name(),
+                    plan.cells.len()
+                ),
+            });
+        }
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir).map_err(|e| ExperimentError::file(dir, e))?;
+    let mut lines = String::new();
+    for c in &plan.cells {
+        lines.push_str(&serde_json::to_string(c).map_err(|e| ExperimentError::file(&path, e))?);
+        lines.push('\n');
+    }
+    let cells = dir.join("cells.jsonl");
+    crate::util::write_atomic(&cells, lines.as_bytes())
+        .map_err(|e| ExperimentError::file(&cells, e))?;
+    crate::util::write_atomic(&path, &json).map_err(|e| ExperimentError::file(&path, e))
+}
+
+/// The plan of a sweep directory.
+pub fn read_plan(dir: &Path) -> Result<Plan, ExperimentError> {
+    let path = dir.join("plan.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| ExperimentError::Sweep {
+        dir: dir.display().to_string(),
+        message: format!(
+            "cannot read {}: {e} (write it with `idp3 sweep plan FILE --out DIR`)",
+            path.display()
+        ),
+    })?;
+    serde_json::from_str(&text).map_err(|e| ExperimentError::Sweep {
+        dir: dir.display().to_string(),
+        message: format!("{} is not a plan: {e}", path.display()),
+    })
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| std::env::var("HOSTNAME").unwrap_or_default())
+}
+
+/// Whether the lock at `path` belongs to a worker that is gone.
+fn is_stale(path: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return false;
+    };
+    let mut it = text.split_whitespace();
+    let (host, pid) = (it.next().unwrap_or(""), it.next().unwrap_or(""));
+    if host == hostname() && cfg!(target_os = "linux") && !Path::new("/proc").join(pid).exists() {
+        return true;
+    }
+    std::fs::metadata(path)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| SystemTime::now().duration_since(t).ok())
+        .is_some_and(|age| age.as_secs() > STALE_LOCK_SECS)
+}
+
+/// Runs `compute` in `dir` unless `dir/DONE.json` exists, under `dir.lock`; stores what it
+/// returns as `DONE.json` (written last, atomically) and returns it.
+fn run_stage(
+    dir: &Path,
+    what: &str,
+    status: Status<'_>,
+    compute: impl FnOnce(&Path) -> Result<serde_json::Value, ExperimentError>,
+) -> Result<serde_json::Value, ExperimentError> {
+    let done = dir.join("DONE.json");
+    let read_done = || -> Result<serde_json::Value, ExperimentError> {
+        let text = std::fs::read_to_string(&done).map_err(|e| ExperimentError::file(&done, e))?;
+        serde_json::from_str(&text).map_err(|e| ExperimentError::file(&done, e))
+    };
+    if done.exists() {
+        return read_done();
+    }
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| ExperimentError::file(parent, e))?;
+    let lock = dir.with_extension("lock");
+    let mut waited = false;
+    loop {
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&lock)
+        {
+            Ok(mut f) => {
+                use std::io::Write;
+                writeln!(f, "{} {}", hostname(), std::process::id())
+                    .map_err(|e| ExperimentError::file(&lock, e))?;
+                break;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                if done.exists() {
+                    return read_done();
+                }
+                if is_stale(&lock) {
+                    tracing::warn!(lock = %lock.display(), "taking over a stale stage lock");
+                    let _ = std::fs::remove_file(&lock);
+                    continue;
+                }
+                if !waited {
+                    status(&format!("waiting for another worker: {what}"));
+                    waited = true;
+                }
+                std::thread::sleep(Duration::from_millis(500));
+            }
+            Err(e) => return Err(ExperimentError::file(&lock, e)),
+        }
+    }
+    if done.exists() {
+        let _ = std::fs::remove_file(&lock);
+        return read_done();
+    }
+    let stop = AtomicBool::new(false);
+    let result = std::thread::scope(|s| {
+        s.spawn(|| {
+            let mut last = Instant::now();
+            while !stop.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(200));
+                if last.elapsed() >= HEARTBEAT {
+                    last = Instant::now();
+                    if let Ok(f) = std::fs::OpenOptions::new().append(true).open(&lock) {
+                        let _ = f.set_modified(SystemTime::now());
+                    }
+                }
+            }
+        });
+        let r = std::fs::create_dir_all(dir)
+            .map_err(|e| ExperimentError::file(dir, e))
+            .and_then(|_| compute(dir));
+        stop.store(true, Ordering::Relaxed);
+        r
+    });
+    let out = result.and_then(|value| {
+        let bytes =
+            serde_json::to_vec_pretty(&value).map_err(|e| ExperimentError::file(&done, e))?;
+        crate::util::write_atomic(&done, &bytes).map_err(|e| ExperimentError::file(&done, e))?;
+        Ok(value)
+    });
+    let _ = std::fs::remove_file(&lock);
+    out
+}
+
+fn demos_stage(
+    stage: &DemoStage,
+    dirs: &SweepDirs,
+    status: Status<'_>,
+) -> Result<PathBuf, ExperimentError> {
+    let dir = dirs.demos(&stage.key);
+    let what = format!(
+        "{} demos x {} rounds of {} in {} ({:?})",
+        stage.demos,
+        stage.config.rounds,
+        stage.task.name(),
+        stage.scene_ref,
+        stage.view
+    );
+    run_stage(&dir, &what, status, |dir| {
+        let mut ticks = 0u64;
+        let summary = crate::demos::generate(
+            &stage.scene,
+            &stage.scene_ref,
+            stage.task,
+            stage.view,
+            stage.demos,
+            stage.seed,
+            &stage.config,
+            &dir.join("demos"),
+            |index, stats| {
+                ticks += 1;
+                if ticks % 30 == 0 {
+                    status(&format!(
+                        "demos: demo {}/{}, {}/{} rounds",
+                        index + 1,
+                        stage.demos,
+                        stats.successes,
+                        stage.config.rounds
+                    ));
+                }
+            },
+        )
+        .map_err(|e| ExperimentError::Cell {
+            cell: stage.key[..12].to_string(),
+            what: what.clone(),
+            message: e.to_string(),
+        })?;
+        serde_json::to_value(&summary).map_err(|e| ExperimentError::file(dir, e))
+    })?;
+    Ok(dir.join("demos"))
+}
+
+/// Training data from recorded demonstrations: the cloud of the view the policy is trained on.
+fn episode_data(ds: &crate::record::Dataset, view: View) -> Result<EpisodeData, String> {
+    let mut data = EpisodeData {
+        points: Vec::new(),
+        points_per_frame: 0,
+        state: Vec::new(),
+        action: Vec::new(),
+        episode_ends: ds.episode_ends(),
+    };
+    for ep in ds.episodes() {
+        for f in &ep.frames {
+            let cloud = match view {
+                View::Ego => Some(&f.ego_cloud),
+                View::Third => f.third_cloud.as_ref(),
+            }
+            .ok_or_else(|| {
+                format!(
+                    "{}: tick {} has no {view:?} cloud",
+                    ep.path.display(),
+                    f.tick
+                )
+            })?;
+            if data.points_per_frame == 0 {
+                data.points_per_frame = cloud.len();
+            }
+            if cloud.len() != data.points_per_frame {
+                return Err(format!(
+                    "{}: tick {} has {} points, earlier frames {}",
+                    ep.path.display(),
+                    f.tick,
+                    cloud.len(),
+                    data.points_per_frame
+                ));
+            }
+            data.points
+                .extend(cloud.iter().flat_map(|p| [p[0], p[1], p[2]]));
+            data.state.extend_from_slice(&f.state);
+            data.action.extend_from_slice(&f.action);
+        }
+    }
+    Ok(data)
+}
+
+fn train_stage(
+    stage: &TrainStage,
+    demos_dir: &Path,
+    view: View,
+    dirs: &SweepDirs,
+    status: Status<'_>,
+) -> Result<(PathBuf, f32), ExperimentError> {
+    let dir = dirs.train(&stage.key);
+    let what = format!("training {} steps", stage.train.steps);
+    let cell_err = |message: String| ExperimentError::Cell {
+        cell: stage.key[..12].to_string(),
+        what: what.clone(),
+        message,
+    };
+    let done = run_stage(&dir, &what, status, |dir| {
+        let ds = crate::record::Dataset::load(demos_dir).map_err(|e| cell_err(e.to_string()))?;
+        let data = episode_data(&ds, view).map_err(&cell_err)?;
+        let device = Default::default();
+        let steps = stage.train.steps;
+        let summary = crate::policy::train::train::<burn::backend::Autodiff<burn::backend::Flex>>(
+            &stage.policy,
+            &stage.train,
+            &data,
+            dir,
+            true,
+            &device,
+            |step, loss| {
+                if step % 5 == 0 {
+                    status(&format!("training: step {step}/{steps}, loss {loss:.4}"));
+                }
+                true
+            },
+        )
+        .map_err(|e| cell_err(e.to_string()))?;
+        serde_json::to_value(&summary).map_err(|e| ExperimentError::file(dir, e))
+    })?;
+    let loss = done["final_loss"].as_f64().unwrap_or(f64::NAN) as f32;
+    Ok((dir, loss))
+}
+
+/// Runs one cell with the stages it needs; returns its result (read back if it had finished).
+pub fn run_cell(
+    plan: &Plan,
+    dirs: &SweepDirs,
+    index: usize,
+    status: Status<'_>,
+) -> Result<CellResult, ExperimentError> {
+    let cell = plan
+        .cells
+        .get(index)
+        .ok_or_else(|| ExperimentError::Sweep {
+            dir: dirs.root.display().to_string(),
+            message: format!(
+                "cell index {index} is out of range: the plan has {} cells (0..={})",
+                plan.cells.len(),
+                plan.cells.len().saturating_sub(1)
+            ),
+        })?;
+    let dir = dirs.cell(cell);
+    let result_path = dir.join("result.json");
+    if let Ok(text) = std::fs::read_to_string(&result_path) {
+        if let Ok(r) = serde_json::from_str::<CellResult>(&text) {
+            return Ok(r);
+        }
+    }
+    std::fs::create_dir_all(&dir).map_err(|e| ExperimentError::file(&dir, e))?;
+    let cell_json = serde_json::to_vec_pretty(cell).map_err(|e| ExperimentError::file(&dir, e))?;
+    crate::util::write_atomic(&dir.join("cell.json"), &cell_json)
+        .map_err(|e| ExperimentError::file(&dir, e))?;
+    let mut result = CellResult {
+        index,
+        id: cell.id.clone(),
+        method: cell.method.clone(),
+        setting: cell.setting.clone(),
+        group: cell.group.clone(),
+        task: cell.task,
+        replicate: cell.replicate,
+        skipped: cell.skip.clone(),
+        rounds: 0,
+        successes: 0,
+        attempts: 0,
+        mean_score: 0.0,
+        success_rate: 0.0,
+        policy_ms_mean: 0.0,
+        train_seed: 0,
+        eval_seed: 0,
+        final_loss: None,
+    };
+    if let (Some(train_key), Some(eval)) = (&cell.train_key, &cell.eval) {
+        let missing = |what: &str, key: &str| ExperimentError::Sweep {
+            dir: dirs.root.display().to_string(),
+            message: format!("plan.json: cell {index} names {what} {key}, which the plan lacks"),
+        };
+        let demo = plan
+            .demo(&cell.demo_key)
+            .ok_or_else(|| missing("demonstrations", &cell.demo_key))?;
+        let train = plan
+            .train(train_key)
+            .ok_or_else(|| missing("training", train_key))?;
+        let label = format!("cell {index} {} / {}", cell.method, cell.setting);
+        let tagged = |m: &str| status(&format!("{label}: {m}"));
+        let demos_dir = demos_stage(demo, dirs, &tagged)?;
+        let (run_dir, loss) = train_stage(train, &demos_dir, demo.view, dirs, &tagged)?;
+        tagged("evaluating");
+        let mut policy = crate::policy::runtime::Idp3Policy::<burn::backend::Flex>::load(
+            &run_dir.join("checkpoint"),
+            Default::default(),
+            eval.seed,
+        )
+        .map_err(|e| ExperimentError::Cell {
+            cell: cell.id[..12].to_string(),
+            what: "loading the trained policy".into(),
+            message: e.to_string(),
+        })?;
+        let config = crate::eval::EvalConfig {
+            episodes: eval.episodes,
+            steps: eval.steps,
+            ..Default::default()
+        };
+        let steps = eval.steps;
+        let s = crate::eval::evaluate(
+            &mut policy,
+            &eval.scene,
+            cell.task,
+            eval.view,
+            eval.seed,
+            &config,
+            &dir.join("eval"),
+            |episode, tick, stats| {
+                if tick % 50 == 0 {
+                    tagged(&format!(
+                        "evaluating: episode {}, step {tick}/{steps}, {}/{} grasps",
+                        episode + 1,
+                        stats.successes,
+                        stats.attempts
+                    ));
+                }
+            },
+        )
+        .map_err(|e| ExperimentError::Cell {
+            cell: cell.id[..12].to_string(),
+            what: "evaluation".into(),
+            message: e.to_string(),
+        })?;
+        result.rounds = s.rounds;
+        result.successes = s.successes;
+        result.attempts = s.attempts;
+        result.mean_score = s.mean_score;
+        result.success_rate = s.success_rate;
+        result.policy_ms_mean = s.policy_ms_mean;
+        result.train_seed = train.train.seed;
+        result.eval_seed = eval.seed;
+        result.final_loss = Some(loss);
+    }
+    let bytes =
+        serde_json::to_vec_pretty(&result).map_err(|e| ExperimentError::file(&result_path, e))?;
+    crate::util::write_atomic(&result_path, &bytes)
+        .map_err(|e| ExperimentError::file(&result_path, e))?;
+    Ok(result)
+}
+
+/// Runs every unfinished cell on `jobs` workers (cells sharing a stage wait for it). A failing
+/// cell does not stop the others; its error is returned beside the finished results.
+pub fn run_all(
+    plan: &Plan,
+    dirs: &SweepDirs,
+    jobs: usize,
+    status: Status<'_>,
+    on_done: &(dyn Fn(&CellResult) + Sync),
+) -> Result<Vec<Result<CellResult, ExperimentError>>, ExperimentError> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(jobs.max(1))
+        .build()
+        .map_err(|e| ExperimentError::Sweep {
+            dir: dirs.root.display().to_string(),
+            message: format!("cannot start {jobs} workers: {e}"),
+        })?;
+    Ok(pool.install(|| {
+        (0..plan.cells.len())
+            .into_par_iter()
+            .with_max_len(1)
+            .map(|i| {
+                let r = run_cell(plan, dirs, i, status);
+                match &r {
+                    Ok(c) => on_done(c),
+                    Err(e) => tracing::error!(cell = i, "{e}"),
+                }
+                r
+            })
+            .collect()
+    }))
+}
+
+/// The cell index of an array task: `--index`, else the scheduler's variables in order.
+pub fn array_index(explicit: Option<usize>) -> Result<usize, ExperimentError> {
+    if let Some(i) = explicit {
+        return Ok(i);
+    }
+    for var in [
+        "SLURM_ARRAY_TASK_ID",
+        "JOB_COMPLETION_INDEX",
+        "AWS_BATCH_JOB_ARRAY_INDEX",
+        "BATCH_TASK_INDEX",
+    ] {
+        if let Ok(v) = std::env::var(var) {
+            return v
+                .trim()
+                .parse()
+                .map_err(|_| ExperimentError::Usage(format!("{var}='{v}' is not a cell index")));
+        }
+    }
+    Err(ExperimentError::Usage(
+        "no cell index: give --index or run as an array task (SLURM_ARRAY_TASK_ID, JOB_COMPLETION_INDEX, AWS_BATCH_JOB_ARRAY_INDEX or BATCH_TASK_INDEX)".into(),
+    ))
+}

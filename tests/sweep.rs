@@ -1,0 +1,471 @@
+//! Experiment files, planning, the sweep runner and its report: a tiny grid runs end to end, a
+//! sweep killed with SIGKILL resumes to the same results, plans are deterministic and seeds follow
+//! a cell's identity, `run-cell` takes its index from the scheduler, and malformed experiment files
+//! fail with the field named.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use idp3::experiment::plan::{plan, Plan};
+use idp3::experiment::report::{mean_ci95, paper_rate, t95};
+use idp3::experiment::{Experiment, ProfileName};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_idp3")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("idp3-sweep-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Two methods in one setting at a budget that runs in seconds: one demonstration of one round,
+/// a few training steps with a checkpoint every two, a 45-step evaluation. The third method is
+/// the image baseline with pretrained weights from an unset variable: skipped, with a note.
+const TINY: &str = r#"
+name = "tiny"
+title = "Tiny"
+[profile.cpu]
+demo_rounds = 1
+demo_max_seconds = 40
+train_steps = 8
+batch_size = 4
+checkpoint_every = 2
+eval_episodes = 1
+eval_steps = 45
+[profile.paper]
+demo_rounds = 20
+train_steps = 3000
+batch_size = 64
+eval_episodes = 3
+eval_steps = 1000
+
+[[method]]
+name = "Linear"
+policy = "idp3"
+encoder = "linear"
+points = 256
+horizon = 8
+paper = { "1st-1" = "15/34" }
+
+[[method]]
+name = "iDP3"
+policy = "idp3"
+points = 256
+paper = { "1st-1" = "21/38" }
+
+[[method]]
+name = "DP (R3M frozen)"
+policy = "dp"
+pretrained = { env = "IDP3_TEST_WEIGHTS_THAT_ARE_NOT_SET", mode = "frozen" }
+
+[[setting]]
+name = "1st-1"
+task = "pick_place"
+view = "ego"
+demos = 1
+"#;
+
+fn write_tiny(dir: &Path) -> PathBuf {
+    let f = dir.join("tiny.toml");
+    std::fs::write(&f, TINY).unwrap();
+    f
+}
+
+fn tiny_plan() -> Plan {
+    let e = Experiment::parse(TINY, "tiny.toml", Path::new(".")).unwrap();
+    plan(&e, ProfileName::Cpu, Path::new("."), "tiny.toml").unwrap()
+}
+
+/// The columns of `results.csv` that must not depend on interruptions (not the latency).
+fn outcomes(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("results.csv")).unwrap();
+    text.lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            [&f[..13], &f[14..]].concat().join(",")
+        })
+        .collect()
+}
+
+fn sweep(file: &Path, out: &Path) -> std::process::Output {
+    Command::new(exe())
+        .args([
+            "sweep",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_tiny_sweep_runs_end_to_end_and_a_killed_one_resumes_to_the_same_results() {
+    let d = tmp("e2e");
+    let file = write_tiny(&d);
+    let whole = d.join("whole");
+    let o = sweep(&file, &whole);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = std::fs::read_to_string(whole.join("report.md")).unwrap();
+    assert!(
+        report.contains("| iDP3 |") && report.contains("(21/38)"),
+        "{report}"
+    );
+    assert!(
+        report.contains("skipped (no pretrained weights: set IDP3_TEST_WEIGHTS_THAT_ARE_NOT_SET"),
+        "{report}"
+    );
+    assert!(whole.join("charts/tiny.png").is_file());
+    let rows = outcomes(&whole);
+    assert_eq!(rows.len(), 4, "{rows:?}");
+    assert_eq!(
+        rows.iter().filter(|r| r.contains(",done,")).count(),
+        2,
+        "{rows:?}"
+    );
+    assert_eq!(rows.iter().filter(|r| r.contains(",skipped,")).count(), 1);
+    // The two iDP3 variants share one demonstration stage and train twice.
+    assert_eq!(
+        std::fs::read_dir(whole.join("cache/demos"))
+            .unwrap()
+            .count(),
+        1
+    );
+    assert_eq!(
+        std::fs::read_dir(whole.join("cache/train"))
+            .unwrap()
+            .count(),
+        2
+    );
+    // Running it again does nothing and reports the same.
+    let o = sweep(&file, &whole);
+    assert!(o.status.success());
+    assert_eq!(outcomes(&whole), rows);
+
+    // Killed with SIGKILL while the first policy trains, then run again.
+    let killed = d.join("killed");
+    let mut child = Command::new(exe())
+        .args([
+            "sweep",
+            file.to_str().unwrap(),
+            "--out",
+            killed.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let train = killed.join("cache/train");
+    loop {
+        let started = std::fs::read_dir(&train)
+            .map(|rd| {
+                rd.flatten()
+                    .any(|e| e.path().join("checkpoint/state.json").exists())
+            })
+            .unwrap_or(false);
+        if started || t0.elapsed() > Duration::from_secs(300) {
+            break;
+        }
+        if let Some(s) = child.try_wait().unwrap() {
+            panic!("the sweep ended ({s}) before it could be killed");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // It died inside a training stage: its lock is left behind, held by a dead process.
+    let locks: Vec<PathBuf> = std::fs::read_dir(&train)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "lock"))
+        .collect();
+    assert_eq!(locks.len(), 1, "killed outside a training stage");
+    let o = sweep(&file, &killed);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(outcomes(&killed), rows, "the resumed sweep differs");
+    // The interrupted training resumed from its checkpoint rather than starting again.
+    let done = std::fs::read_to_string(locks[0].with_extension("").join("DONE.json")).unwrap();
+    let done: serde_json::Value = serde_json::from_str(&done).unwrap();
+    assert!(done["resumed_from"].as_u64().unwrap() >= 2, "{done}");
+    assert!(!locks[0].exists());
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn plans_are_deterministic_and_seeds_follow_the_cell_identity() {
+    let a = tiny_plan();
+    let b = tiny_plan();
+    assert_eq!(
+        serde_json::to_string(&a).unwrap(),
+        serde_json::to_string(&b).unwrap()
+    );
+    assert_eq!(a.cells.len(), 3);
+    assert_eq!(a.demos.len(), 1);
+    assert_eq!(a.trains.len(), 2);
+    // A new method in front and the settings reordered: every old cell keeps its id and seeds.
+    let mut e = a.experiment.clone();
+    let mut extra = e.methods[1].clone();
+    extra.name = "iDP3 2048".into();
+    extra.points = Some(2048);
+    e.methods.insert(0, extra);
+    let c = plan(&e, ProfileName::Cpu, Path::new("."), "x").unwrap();
+    for old in &a.cells {
+        let new = c.cells.iter().find(|n| n.method == old.method).unwrap();
+        assert_ne!(new.index, old.index);
+        assert_eq!(new.id, old.id);
+        assert_eq!(
+            new.eval.as_ref().map(|e| e.seed),
+            old.eval.as_ref().map(|e| e.seed)
+        );
+        assert_eq!(new.train_key, old.train_key);
+    }
+    let seeds: std::collections::BTreeSet<u64> = c.trains.iter().map(|t| t.train.seed).collect();
+    assert_eq!(seeds.len(), c.trains.len(), "distinct work, distinct seeds");
+    // The paper profile is a different plan with the same grid.
+    let p = plan(&a.experiment, ProfileName::Paper, Path::new("."), "x").unwrap();
+    assert_eq!(p.cells.len(), a.cells.len());
+    assert_ne!(p.cells[0].id, a.cells[0].id);
+    assert_eq!(p.trains[0].policy.encoder_hidden, 128);
+}
+
+#[test]
+fn plan_run_cell_and_collect_work_as_array_tasks() {
+    let d = tmp("array");
+    let file = write_tiny(&d);
+    let out = d.join("sweep");
+    let o = Command::new(exe())
+        .args([
+            "sweep",
+            "plan",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("3 cells"));
+    let first = std::fs::read(out.join("plan.json")).unwrap();
+    // Planning again into the same directory is a no-op; a different grid is refused.
+    let o = Command::new(exe())
+        .args([
+            "sweep",
+            "plan",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert_eq!(std::fs::read(out.join("plan.json")).unwrap(), first);
+    let other = d.join("other.toml");
+    std::fs::write(&other, TINY.replace("eval_steps = 45", "eval_steps = 46")).unwrap();
+    let o = Command::new(exe())
+        .args([
+            "sweep",
+            "plan",
+            other.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("different plan"));
+    assert_eq!(
+        std::fs::read_to_string(out.join("cells.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        3
+    );
+
+    // Cell 2 (the skipped image baseline) from the Slurm variable: done at once.
+    let o = Command::new(exe())
+        .args(["sweep", "run-cell", out.to_str().unwrap()])
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["index"], 2);
+    assert!(r["skipped"]
+        .as_str()
+        .unwrap()
+        .contains("no pretrained weights"));
+    for (env, value, needle) in [
+        (None, "", "no cell index"),
+        (
+            Some("SLURM_ARRAY_TASK_ID"),
+            "x1",
+            "'x1' is not a cell index",
+        ),
+        (
+            Some("SLURM_ARRAY_TASK_ID"),
+            "3",
+            "out of range: the plan has 3 cells",
+        ),
+    ] {
+        let mut cmd = Command::new(exe());
+        cmd.args(["sweep", "run-cell", out.to_str().unwrap()])
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .env_remove("JOB_COMPLETION_INDEX")
+            .env_remove("AWS_BATCH_JOB_ARRAY_INDEX")
+            .env_remove("BATCH_TASK_INDEX");
+        if let Some(k) = env {
+            cmd.env(k, value);
+        }
+        let o = cmd.output().unwrap();
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(needle), "{err}");
+    }
+    // Collect lists what has not finished.
+    let o = Command::new(exe())
+        .args(["sweep", "collect", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("Not finished (2 cells)"), "{report}");
+    assert!(report.contains("1 of 3 cells finished"), "{report}");
+    // The sbatch file covers the array.
+    let o = Command::new(exe())
+        .args([
+            "sweep",
+            "slurm-script",
+            out.to_str().unwrap(),
+            "--concurrency",
+            "2",
+            "--partition",
+            "gpu",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let s = std::fs::read_to_string(out.join("sweep.sbatch")).unwrap();
+    assert!(s.contains("#SBATCH --array=0-2%2"), "{s}");
+    assert!(s.contains("#SBATCH --partition=gpu"));
+    assert!(s.contains("sweep run-cell"));
+    assert!(out.join("logs").is_dir());
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+fn parse_err(text: &str) -> String {
+    Experiment::parse(text, "bad.toml", Path::new("."))
+        .unwrap_err()
+        .to_string()
+}
+
+#[test]
+fn malformed_experiment_files_name_the_field_and_value() {
+    for (from, to, needles) in [
+        (
+            "title = \"Tiny\"",
+            "title = \"Tiny\"\ntitel = 1",
+            vec!["bad.toml", "titel"],
+        ),
+        (
+            "horizon = 8",
+            "horizon = 6",
+            vec!["method[0].horizon", "6", "divisible by 4"],
+        ),
+        (
+            "name = \"iDP3\"",
+            "name = \"Linear\"",
+            vec!["method[1].name", "'Linear'", "unique"],
+        ),
+        (
+            "demos = 1",
+            "demos = 0",
+            vec!["setting[0].demos", "at least 1"],
+        ),
+        (
+            "view = \"ego\"",
+            "view = \"ego\"\nscene = \"garage\"",
+            vec!["setting[0].scene", "'garage'", "kitchen"],
+        ),
+        (
+            "\"1st-1\" = \"21/38\"",
+            "\"1st-2\" = \"21/38\"",
+            vec!["method[1].paper", "'1st-2'", "no setting"],
+        ),
+        (
+            "train_steps = 8",
+            "train_steps = 0",
+            vec!["profile.cpu.train_steps", "at least 1"],
+        ),
+        (
+            "policy = \"dp\"",
+            "policy = \"dpp\"",
+            vec!["bad.toml", "dpp"],
+        ),
+        (
+            "task = \"pick_place\"",
+            "task = \"stack\"",
+            vec!["bad.toml", "stack"],
+        ),
+        (
+            "points = 256\nhorizon",
+            "points = 20000\nhorizon",
+            vec!["method[0].points", "20000"],
+        ),
+        (
+            "mode = \"frozen\" }",
+            "mode = \"frozen\", path = \"w.safetensors\" }",
+            vec!["method[2].pretrained", "exactly one"],
+        ),
+    ] {
+        assert!(TINY.contains(from), "{from}");
+        let msg = parse_err(&TINY.replacen(from, to, 1));
+        for n in needles {
+            assert!(msg.contains(n), "'{n}' not in: {msg}");
+        }
+    }
+    let msg = Experiment::load(Path::new("/nonexistent/x.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("/nonexistent/x.toml"), "{msg}");
+}
+
+#[test]
+fn shipped_experiments_parse_and_plan() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/experiments");
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "toml") {
+            let (e, base) = Experiment::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            for profile in [ProfileName::Cpu, ProfileName::Paper] {
+                let pl = plan(&e, profile, &base, &p.display().to_string()).unwrap();
+                assert!(!pl.cells.is_empty());
+            }
+            n += 1;
+        }
+    }
+    assert!(n >= 5, "{n} experiment files");
+    assert_eq!(Experiment::quick().name, "quick");
+}
+
+#[test]
+fn confidence_intervals_and_paper_numbers() {
+    assert_eq!(t95(1), 12.706);
+    assert_eq!(t95(100), 1.96);
+    let (m, ci) = mean_ci95(&[0.5]);
+    assert_eq!((m, ci), (0.5, None));
+    let (m, ci) = mean_ci95(&[0.4, 0.6]);
+    assert!((m - 0.5).abs() < 1e-12);
+    let (lo, hi) = ci.unwrap();
+    // s = 0.1414, half-width = 12.706 * 0.1414 / sqrt(2) = 1.2706
+    assert!((hi - lo - 2.0 * 1.2706).abs() < 1e-3, "{lo} {hi}");
+    assert_eq!(paper_rate("21/38"), Some(21.0 / 38.0));
+    assert_eq!(paper_rate("0/0"), Some(0.0));
+    assert_eq!(paper_rate("--"), None);
+}
