@@ -110,6 +110,9 @@ pub struct DemoSummary {
     pub rounds: u32,
     pub successes: u32,
     pub attempts: u32,
+    /// Mean round score: Pour, the fraction of particles poured into the bowl; Wipe, the fraction
+    /// of dirt wiped; Pick&Place, the fraction of rounds placed.
+    pub mean_score: f64,
     pub sim_seconds: f64,
     pub wall_seconds: f64,
     /// CPU seconds the generation used (all threads), where the platform tells.
@@ -278,6 +281,7 @@ pub fn generate(
     let start = Instant::now();
     let cpu0 = crate::util::process_cpu_seconds();
     let mut generated_sim = 0.0;
+    let mut score_sum = 0.0;
     for index in 0..demos {
         let path = demo_path(out, index);
         if path.exists() {
@@ -286,6 +290,7 @@ pub fn generate(
                 summary.rounds += s.rounds;
                 summary.successes += s.successes;
                 summary.attempts += s.attempts;
+                score_sum += s.score_sum;
                 summary.sim_seconds += frames.len() as f64 * config.sim.control_period;
                 summary.files.push(path);
                 summary.resumed += 1;
@@ -307,12 +312,18 @@ pub fn generate(
         summary.rounds += stats.rounds;
         summary.successes += stats.successes;
         summary.attempts += stats.attempts;
+        score_sum += stats.score_sum;
         summary.sim_seconds += seconds;
         summary.stage_seconds.add(&stages);
         generated_sim += seconds;
         summary.files.push(path);
     }
     summary.wall_seconds = start.elapsed().as_secs_f64();
+    summary.mean_score = if summary.rounds > 0 {
+        score_sum / summary.rounds as f64
+    } else {
+        0.0
+    };
     summary.cpu_seconds = match (cpu0, crate::util::process_cpu_seconds()) {
         (Some(a), Some(b)) => b - a,
         // Without a CPU clock, count the wall time as one core's.

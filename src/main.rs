@@ -856,12 +856,13 @@ fn cmd_demos(a: DemosArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "{} demonstrations in {}: {} rounds, {} successful grasps / {} attempts, {:.1} s simulated in {:.1} s ({:.2}x real time per core){}",
+            "{} demonstrations in {}: {} rounds, {} successful / {} attempts, mean round score {:.2}, {:.1} s simulated in {:.1} s ({:.2}x real time per core){}",
             summary.files.len(),
             a.out.display(),
             summary.rounds,
             summary.successes,
             summary.attempts,
+            summary.mean_score,
             summary.sim_seconds,
             summary.wall_seconds,
             summary.realtime_per_core,

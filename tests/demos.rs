@@ -334,6 +334,32 @@ fn the_operator_wipes_dirt_off_the_table_with_the_sponge() {
     std::fs::remove_dir_all(&out).ok();
 }
 
+/// Regression (particles poured onto the table and floor): rolling the forearm swings the held
+/// cup around the wrist, 17 cm away from the bowl at full roll. The operator now steers the seen
+/// mouth of the cup over the bowl while it pours, and carries the cup away before lowering it.
+#[test]
+fn the_operator_pours_particles_into_the_bowl() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/lab_pour.toml");
+    let scene = Scene::load(std::path::Path::new(path)).unwrap();
+    let out = temp("pour");
+    let s = generate(
+        &scene,
+        path,
+        TaskKind::Pour,
+        View::Ego,
+        1,
+        0,
+        &quick_config(2),
+        &out,
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(s.successes, 2, "{s:?}");
+    // Most of the particles of every round end in the bowl.
+    assert!(s.mean_score >= 0.6, "mean score {}", s.mean_score);
+    std::fs::remove_dir_all(&out).ok();
+}
+
 #[test]
 fn resized_rgb_keeps_flat_colours_and_corners() {
     let (w, h) = (320u32, 240u32);

@@ -160,6 +160,8 @@ enum Phase {
     Work,
     /// Pour: back upright over the bowl.
     Untip,
+    /// Pour: away from the bowl at carrying height, so the cup never sweeps through its rim.
+    Aside,
     /// Back down to the table.
     Lower,
     Release,
@@ -171,6 +173,11 @@ enum Phase {
 const ARRIVED: f32 = 0.012;
 /// Longest wait (s) for the hand to arrive before going on anyway.
 const SETTLE_PATIENCE: f64 = 3.0;
+/// Pouring: the forearm roll (rad), the tipping segment (s, the last 40% of it held at full
+/// roll) and the largest correction of the hand toward the bowl (m).
+const MAX_TIP: f32 = 1.9;
+const POUR_SECONDS: f64 = 4.5;
+const MAX_POUR_OFFSET: f32 = 0.25;
 
 /// The scripted person.
 pub struct ScriptedOperator {
@@ -184,6 +191,9 @@ pub struct ScriptedOperator {
     segment: Segment,
     retries: u32,
     correction: Vector,
+    /// Pour: where the hand is moved (from what is seen, late) to keep the cup's mouth over the
+    /// bowl while the forearm rolls, which swings the cup around the wrist.
+    pour_offset: Vector,
     drift: [Vector; 2],
     tremor_phase: [[f32; 3]; 2],
     grasp_target: Vector,
@@ -247,6 +257,7 @@ impl ScriptedOperator {
             },
             retries: 0,
             correction: Vector::ZERO,
+            pour_offset: Vector::ZERO,
             drift: [Vector::ZERO; 2],
             tremor_phase,
             grasp_target: Vector::ZERO,
@@ -377,8 +388,9 @@ impl ScriptedOperator {
                 }
                 TaskKind::Pour => {
                     self.tip = 0.0;
+                    self.pour_offset = Vector::ZERO;
                     let hold = self.segment.to;
-                    self.go(Phase::Work, t, hold, 3.0, (1.0, 1.0));
+                    self.go(Phase::Work, t, hold, POUR_SECONDS, (1.0, 1.0));
                 }
                 TaskKind::Wipe => {
                     let first = self.sweep.first().copied().unwrap_or(seen.scene.goal);
@@ -407,9 +419,17 @@ impl ScriptedOperator {
                 }
             },
             Phase::Untip if seg_done => {
-                // Put the cup back down beside the bowl.
+                // The hand is where the pouring left it: continue from there.
+                self.segment.to.translation += self.pour_offset;
+                self.pour_offset = Vector::ZERO;
+                // Away from the bowl first, then down beside it.
+                let mut over = seen.scene.goal - normal * 0.20;
+                over.z = self.segment.to.translation.z;
+                self.go(Phase::Aside, t, self.pose(over), 1.0, (1.0, 1.0));
+            }
+            Phase::Aside if seg_done => {
                 let beside = seen.scene.goal - normal * 0.20 + up * (self.grasp_height + 0.005);
-                self.go(Phase::Lower, t, self.pose(beside), 1.2, (1.0, 1.0));
+                self.go(Phase::Lower, t, self.pose(beside), 1.0, (1.0, 1.0));
             }
             Phase::Lower if seg_done => {
                 let err = (seen.tool[k] - self.segment.to.translation).length();
@@ -463,15 +483,32 @@ impl ScriptedOperator {
                 self.correction *= 0.03 / n;
             }
         }
+        // Pouring: the seen mouth of the cup (the centre of its rim) steered over the bowl.
+        if self.task == TaskKind::Pour && matches!(self.phase, Phase::Work | Phase::Untip) {
+            let seen = self.perceived(t);
+            let mouth = seen.object.translation
+                + seen.object.rotation * Vector::new(0.0, 0.0, seen.object_height);
+            let mut err = seen.scene.goal - mouth;
+            err.z = 0.0;
+            self.pour_offset += err * (self.config.correction_gain * dt);
+            let n = self.pour_offset.length();
+            if n > MAX_POUR_OFFSET {
+                self.pour_offset *= MAX_POUR_OFFSET / n;
+            }
+        }
         let (mut active, mut closure) = self.segment.at(t);
         if matches!(self.phase, Phase::Settle | Phase::Close) {
             active.translation += self.correction;
         }
+        if matches!(self.phase, Phase::Work | Phase::Untip) {
+            active.translation += self.pour_offset;
+        }
         if self.task == TaskKind::Pour {
             let s = self.segment.progress(t);
             self.tip = match self.phase {
-                Phase::Work => 1.9 * s,
-                Phase::Untip => 1.9 * (1.0 - s),
+                // Roll in over the first 60% of the segment, then hold while it pours.
+                Phase::Work => MAX_TIP * (s / 0.6).min(1.0),
+                Phase::Untip => MAX_TIP * (1.0 - s),
                 _ => 0.0,
             };
         }

@@ -204,7 +204,13 @@ impl Task for Pour {
                 .iter()
                 .map(|&i| sim.object_speed(i))
                 .fold(0.0f32, f32::max);
-            tracing::trace!(time = now, vmax, held = ?held, cup_tilt = tilt(sim, self.cup), "particles");
+            let b = sim.object_pose(self.bowl).translation;
+            let lowest = self
+                .particles
+                .iter()
+                .map(|&i| sim.object_pose(i).translation.z - b.z)
+                .fold(f32::MAX, f32::min);
+            tracing::trace!(time = now, vmax, held = ?held, cup_tilt = tilt(sim, self.cup), cup_from_bowl = ?(p - b), lowest, "particles");
         }
         if let (Some(h), false) = (held, self.lifted) {
             if p.z > self.rest_z + LIFT_HEIGHT {
