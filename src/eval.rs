@@ -15,14 +15,20 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::hardware::{ControlLoop, Controller, JointState, SafetyConfig, SafetyLayer, SimBackend};
+use crate::policy::registry::CloudFrame;
 use crate::policy::runtime::{Observation, Policy};
+use crate::record::RgbImage;
 use crate::robot::{JointLayout, RobotModel};
 use crate::scene::Scene;
-use crate::sensor::pointcloud::egocentric_cloud;
-use crate::sensor::{L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
+use crate::sensor::pointcloud::{egocentric_cloud, world_cloud};
+use crate::sensor::snapshot::workspace_box;
+use crate::sensor::{resize_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
 use crate::sim::task::{self, TaskKind, TaskStats};
 use crate::sim::{SimConfig, Simulator};
 use crate::util::rng::Rng;
+
+/// Side of the RGB image image policies see, as the demonstrations record it.
+const RGB_SIZE: u32 = 224;
 
 /// How an evaluation runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -105,8 +111,8 @@ struct PolicyController<'a> {
     state_layout: JointLayout,
     action_layout: JointLayout,
     queue: VecDeque<Vec<f32>>,
-    /// The observation of this tick, set by the evaluator when the policy needs it.
-    frame: Option<Vec<[f32; 3]>>,
+    /// The observation of this tick (points, image), set by the evaluator when the policy needs it.
+    frame: Option<(Vec<[f32; 3]>, Option<RgbImage>)>,
     calls: u64,
     ms_sum: f64,
     ms_max: f64,
@@ -128,10 +134,11 @@ impl Controller for PolicyController<'_> {
     fn act(&mut self, _tick: u64, _time: f64, state: &JointState) -> Result<Vec<f32>, String> {
         let frame = self.frame.take();
         if self.queue.is_empty() {
-            let points = frame.ok_or("no camera frame for a policy call")?;
+            let (points, image) = frame.ok_or("no camera frame for a policy call")?;
             let obs = Observation {
                 points,
                 state: state.positions.clone(),
+                image,
             };
             let t0 = Instant::now();
             let chunk = self.policy.act(&obs).map_err(|e| e.to_string())?;
@@ -150,11 +157,12 @@ impl Controller for PolicyController<'_> {
                 ));
             }
             self.queue.extend(chunk);
-        } else if let Some(points) = frame {
+        } else if let Some((points, image)) = frame {
             self.policy
                 .observe(&Observation {
                     points,
                     state: state.positions.clone(),
+                    image,
                 })
                 .map_err(|e| e.to_string())?;
         }
@@ -233,14 +241,38 @@ pub fn evaluate(
         let control = ControlLoop::new(config.sim.control_period);
         let start = control.begin(&mut backend, &mut controller)?;
         let mut rng = Rng::derive(ep_seed, "eval-cloud");
-        let n = controller.policy.num_points();
+        let inputs = controller.policy.inputs();
+        let workspace = workspace_box(scene);
         for tick in 0..config.steps {
             if controller.needs_frame() {
                 let sim = &backend.inner().sim;
                 let geo = SceneGeometry::from_sim(sim);
-                let f = camera.capture_geometry(&geo, camera.pose(sim));
-                let cloud = egocentric_cloud(&f.depth, None, &f.intrinsics, n, &mut rng);
-                controller.frame = Some(cloud.iter().map(|p| [p[0], p[1], p[2]]).collect());
+                let pose = camera.pose(sim);
+                let f = camera.capture_geometry(&geo, pose);
+                // Each method's observation as the demonstrations recorded it.
+                let n = inputs.num_points;
+                let cloud = match inputs.cloud {
+                    Some(CloudFrame::Camera) => {
+                        egocentric_cloud(&f.depth, None, &f.intrinsics, n, &mut rng)
+                    }
+                    Some(CloudFrame::World) => {
+                        world_cloud(&f.depth, None, &f.intrinsics, &pose, workspace, n)
+                    }
+                    None => Vec::new(),
+                };
+                let image = inputs.image.then(|| RgbImage {
+                    width: RGB_SIZE,
+                    height: RGB_SIZE,
+                    pixels: resize_rgb(
+                        &f.color,
+                        f.intrinsics.width,
+                        f.intrinsics.height,
+                        RGB_SIZE,
+                        RGB_SIZE,
+                    ),
+                });
+                controller.frame =
+                    Some((cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(), image));
             }
             control.tick(&mut backend, &mut controller, start, tick, &mut |_| {})?;
             task.update(&mut backend.inner_mut().sim);

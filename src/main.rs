@@ -7,6 +7,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use idp3::bench::sim::{reaching_run, run_mujoco_peer, SimReport};
+use idp3::policy::{Method, PolicyConfig, Profile};
 use idp3::robot::RobotModel;
 use idp3::scene::Scene;
 use idp3::sensor::{L515Mode, NoiseConfig, View};
@@ -238,14 +239,24 @@ struct BenchSimArgs {
 
 #[derive(Args)]
 struct TrainArgs {
-    /// Policy config (TOML with the fields of `Idp3Config`); default: the profile's.
+    /// Policy config (TOML, or JSON when it ends in `.json`): a tagged `PolicyConfig`
+    /// (`type = "idp3" | "dp3" | "dp"` and that method's fields) or a plain `Idp3Config`;
+    /// default: `--method` at `--profile`.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Method when no config is given.
+    #[arg(long, value_enum, default_value_t = Method::Idp3)]
+    method: Method,
     #[arg(long, value_enum, default_value_t = ProfileArg::Cpu)]
     profile: ProfileArg,
-    /// Training store in the iDP3 zarr layout (data/state, data/action, data/point_cloud, meta/episode_ends).
+    /// Training store in the iDP3 zarr layout (data/state, data/action, data/point_cloud,
+    /// meta/episode_ends; data/img for the image policy).
+    #[arg(long, required_unless_present = "demos", conflicts_with = "demos")]
+    data: Option<PathBuf>,
+    /// A directory of MCAP demonstrations instead of a zarr store (the method picks the cloud
+    /// or image it needs).
     #[arg(long)]
-    data: PathBuf,
+    demos: Option<PathBuf>,
     /// Run directory (configs, metrics.jsonl, checkpoint/).
     #[arg(long)]
     out: PathBuf,
@@ -260,8 +271,33 @@ struct TrainArgs {
     #[arg(long)]
     resume: bool,
     /// Backend: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
-    #[arg(long, default_value = "cpu")]
-    backend: String,
+    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    backend: BackendArg,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BackendArg {
+    Cpu,
+    Cuda,
+    Wgpu,
+}
+
+impl BackendArg {
+    fn name(self) -> &'static str {
+        match self {
+            BackendArg::Cpu => "cpu",
+            BackendArg::Cuda => "cuda",
+            BackendArg::Wgpu => "wgpu",
+        }
+    }
+
+    /// The error for a backend this build lacks, naming the cargo feature that adds it.
+    fn missing(self) -> anyhow::Error {
+        anyhow::anyhow!(
+            "--backend {0}: this build has no {0} backend; build with `cargo build --release --features {0}`",
+            self.name()
+        )
+    }
 }
 
 #[derive(Subcommand)]
@@ -272,9 +308,13 @@ enum PolicyCmd {
 
 #[derive(Args)]
 struct DescribeArgs {
-    /// A policy config (TOML with the fields of `Idp3Config`); default: the profile's.
+    /// A policy config (tagged `PolicyConfig` or plain `Idp3Config`, TOML or JSON); default:
+    /// `--method` at `--profile`.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Method when no config is given.
+    #[arg(long, value_enum, default_value_t = Method::Idp3)]
+    method: Method,
     /// Built-in profile when no config is given: the published sizes or the CPU profile.
     #[arg(long, value_enum, default_value_t = ProfileArg::Paper)]
     profile: ProfileArg,
@@ -288,7 +328,8 @@ enum ProfileArg {
     Paper,
     /// iDP3 scaled down to train in minutes on two cores.
     Cpu,
-    /// DP3's network (MLP encoder, U-Net [512, 1024, 2048], horizon 4).
+    /// DP3's network (MLP encoder, U-Net [512, 1024, 2048], horizon 4); for `train` and
+    /// `describe` the same as `--method dp3 --profile paper`.
     Dp3,
 }
 
@@ -552,41 +593,39 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
     Ok(())
 }
 
+/// The tagged config from a file, or the method at the profile (`--profile dp3` is DP3's paper
+/// sizes, whatever the method).
 fn policy_config(
     config: Option<&Path>,
+    method: Method,
     profile: ProfileArg,
-) -> Result<idp3::policy::diffusion::Idp3Config> {
-    use idp3::policy::diffusion::Idp3Config;
+) -> Result<PolicyConfig> {
     let cfg = match config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read policy config {}", p.display()))?;
-            toml::from_str::<Idp3Config>(&text).map_err(|e| {
-                anyhow::anyhow!(
-                    "malformed policy config {}: {}",
-                    p.display(),
-                    e.to_string().trim_end()
-                )
-            })?
-        }
+        Some(p) => PolicyConfig::load(p)?,
         None => match profile {
-            ProfileArg::Paper => Idp3Config::paper(),
-            ProfileArg::Cpu => Idp3Config::cpu(),
-            ProfileArg::Dp3 => Idp3Config::dp3(),
+            ProfileArg::Paper => PolicyConfig::profile(method, Profile::Paper),
+            ProfileArg::Cpu => PolicyConfig::profile(method, Profile::Cpu),
+            ProfileArg::Dp3 => PolicyConfig::profile(Method::Dp3, Profile::Paper),
         },
     };
-    cfg.validate()
-        .map_err(|e| anyhow::anyhow!("invalid policy config: {e}"))?;
+    cfg.validate()?;
     Ok(cfg)
 }
 
 fn cmd_train(a: TrainArgs) -> Result<()> {
-    use idp3::policy::train::{train, TrainConfig};
-    if a.backend != "cpu" {
-        anyhow::bail!("--backend {}: this build trains on the CPU backend only; build with `--features {}` for it", a.backend, a.backend);
+    use idp3::policy::train::TrainConfig;
+    let cfg = policy_config(a.config.as_deref(), a.method, a.profile)?;
+    if a.backend != BackendArg::Cpu && !backend_built(a.backend) {
+        return Err(a.backend.missing());
     }
-    let cfg = policy_config(a.config.as_deref(), a.profile)?;
-    let data = idp3::data::read_episodes(&a.data)?;
+    let data = match (&a.data, &a.demos) {
+        (Some(zarr), _) => idp3::data::read_episodes(zarr)?,
+        (None, Some(dir)) => {
+            let ds = idp3::record::Dataset::load(dir)?;
+            idp3::policy::episode_data_from_dataset(&ds, &cfg.inputs())?
+        }
+        (None, None) => anyhow::bail!("give --data ZARR or --demos DIR"),
+    };
     let mut tc = TrainConfig {
         seed: a.seed,
         ..TrainConfig::default()
@@ -604,53 +643,75 @@ fn cmd_train(a: TrainArgs) -> Result<()> {
         )
         .expect("valid template"),
     );
-    let device = Default::default();
-    let summary = train::<burn::backend::Autodiff<burn::backend::Flex>>(
-        &cfg,
-        &tc,
-        &data,
-        &a.out,
-        a.resume,
-        &device,
-        |step, loss| {
-            pb.set_position(step as u64);
-            pb.set_message(format!("loss {loss:.4}"));
-            true
-        },
-    )?;
+    let progress = |step: usize, loss: f32| {
+        pb.set_position(step as u64);
+        pb.set_message(format!("loss {loss:.4}"));
+        true
+    };
+    let summary = match a.backend {
+        BackendArg::Cpu => {
+            idp3::policy::train_policy(&cfg, &tc, &data, &a.out, a.resume, progress)?
+        }
+        #[cfg(feature = "cuda")]
+        BackendArg::Cuda => {
+            idp3::policy::registry::train_policy_on::<burn::backend::Autodiff<burn::backend::Cuda>>(
+                &cfg,
+                &tc,
+                &data,
+                &a.out,
+                a.resume,
+                &Default::default(),
+                progress,
+            )?
+        }
+        #[cfg(feature = "wgpu")]
+        BackendArg::Wgpu => {
+            idp3::policy::registry::train_policy_on::<burn::backend::Autodiff<burn::backend::Wgpu>>(
+                &cfg,
+                &tc,
+                &data,
+                &a.out,
+                a.resume,
+                &Default::default(),
+                progress,
+            )?
+        }
+        #[allow(unreachable_patterns)]
+        other => return Err(other.missing()),
+    };
     pb.finish_and_clear();
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
 }
 
+/// Whether this binary was built with `backend`'s cargo feature.
+fn backend_built(backend: BackendArg) -> bool {
+    match backend {
+        BackendArg::Cpu => true,
+        BackendArg::Cuda => cfg!(feature = "cuda"),
+        BackendArg::Wgpu => cfg!(feature = "wgpu"),
+    }
+}
+
 fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
-    use burn::module::Module;
-    use idp3::policy::diffusion::Idp3Model;
-    let cfg = policy_config(a.config.as_deref(), a.profile)?;
-    let model = Idp3Model::<burn::backend::Flex>::new(&cfg, &Default::default());
-    let (points, state, unet) = (
-        model.points.num_params(),
-        model.state.num_params(),
-        model.unet.num_params(),
-    );
-    let out = serde_json::json!({
-        "policy": "idp3",
-        "point_encoder": points,
-        "state_mlp": state,
-        "encoder": points + state,
-        "unet": unet,
-        "total": points + state + unet,
-        "global_cond_dim": cfg.global_cond_dim(),
-        "config": cfg,
-    });
+    let cfg = policy_config(a.config.as_deref(), a.method, a.profile)?;
+    let out = cfg.describe();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("point encoder  {points:>12}");
-        println!("state MLP      {state:>12}");
-        println!("encoder        {:>12}", points + state);
-        println!("U-Net          {unet:>12}");
-        println!("total          {:>12}", points + state + unet);
+        println!("policy         {:>12}", cfg.method().name());
+        for (key, label) in [
+            ("point_encoder", "point encoder"),
+            ("state_mlp", "state MLP"),
+            ("image_encoder", "image encoder"),
+            ("encoder", "encoder"),
+            ("unet", "U-Net"),
+            ("total", "total"),
+        ] {
+            if let Some(n) = out.get(key).and_then(|v| v.as_u64()) {
+                println!("{label:<14} {n:>12}");
+            }
+        }
     }
     Ok(())
 }
@@ -871,17 +932,9 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         Some(p) => Scene::load(p)?,
         None => Scene::lab(),
     };
-    let ckpt = if a.checkpoint.join("checkpoint").is_dir() {
-        a.checkpoint.join("checkpoint")
-    } else {
-        a.checkpoint.clone()
-    };
-    let mut policy = idp3::policy::runtime::Idp3Policy::<burn::backend::Flex>::load(
-        &ckpt,
-        Default::default(),
-        a.seed,
-    )
-    .with_context(|| format!("cannot load the policy from {}", ckpt.display()))?;
+    let ckpt = idp3::policy::registry::checkpoint_dir(&a.checkpoint);
+    let mut policy = idp3::policy::load_policy(&ckpt, a.seed)
+        .with_context(|| format!("cannot load the policy from {}", ckpt.display()))?;
     let out = a.out.clone().unwrap_or_else(|| {
         a.checkpoint
             .join(format!("eval-{}-{}-s{}", a.task.name(), scene.name, a.seed))
@@ -903,7 +956,7 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     }
     let steps = a.steps;
     let s = idp3::eval::evaluate(
-        &mut policy,
+        policy.as_mut(),
         &scene,
         a.task,
         a.view,

@@ -31,6 +31,8 @@ fn data(cfg: &Idp3Config) -> EpisodeData {
             .map(|k| (k as f32 * 0.02).cos() * 0.5)
             .collect(),
         episode_ends: vec![25, 40],
+        images: None,
+        image_size: 0,
     }
 }
 
@@ -54,6 +56,7 @@ fn act(run: &std::path::Path, cfg: &Idp3Config) -> Vec<u32> {
             .map(|_| [rng.range(-0.3, 0.3) as f32, 0.1, 0.5])
             .collect(),
         state: vec![0.1, 0.2, 0.3],
+        image: None,
     };
     p.act(&obs)
         .unwrap()

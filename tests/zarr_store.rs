@@ -28,6 +28,8 @@ fn episodes(frames: usize, ppf: usize) -> EpisodeData {
         state: (0..frames * 32).map(|k| (k as f32 * 0.01).sin()).collect(),
         action: (0..frames * 25).map(|k| (k as f32 * 0.013).cos()).collect(),
         episode_ends: vec![frames / 2, frames],
+        images: None,
+        image_size: 0,
     }
 }
 

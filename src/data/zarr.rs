@@ -751,11 +751,31 @@ pub fn read_episodes(root: &Path) -> Result<EpisodeData, ZarrError> {
     for i in 0..t * n {
         points.extend_from_slice(&pc[i * c..i * c + 3]);
     }
+    // Square images (`data/img`, written by `idp3 export-zarr` from the 224 x 224 rgb) feed the
+    // image policy; other sizes are left out rather than guessed at.
+    let (images, image_size) = if root.join("data/img").exists() {
+        let (i_shape, img) = read_array::<u8>(root, "data/img")?;
+        if i_shape.len() != 4 || i_shape[0] != t || i_shape[3] != 3 {
+            return Err(fmt(
+                "data/img",
+                format!("shape {i_shape:?}: expected ({t}, H, W, 3)"),
+            ));
+        }
+        if i_shape[1] == i_shape[2] {
+            (Some(img), i_shape[1])
+        } else {
+            (None, 0)
+        }
+    } else {
+        (None, 0)
+    };
     Ok(EpisodeData {
         points,
         points_per_frame: n,
         state,
         action,
         episode_ends: ends.into_iter().map(|e| e as usize).collect(),
+        images,
+        image_size,
     })
 }

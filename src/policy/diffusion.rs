@@ -230,23 +230,9 @@ impl<B: Backend> Idp3Model<B> {
         }
     }
 
-    /// A model whose initial weights depend only on `seed`. Burn draws initial weights from the
-    /// backend's global generator, so seeding and building happen under one lock: models built
-    /// concurrently on other threads cannot interleave their draws.
+    /// A model whose initial weights depend only on `seed` (see [`seeded_init`]).
     pub fn new_seeded(cfg: &Idp3Config, device: &B::Device, seed: u64) -> Self {
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        B::seed(device, seed);
-        let model = Self::build(cfg, device);
-        // Parameters are initialised lazily on first use: force every draw while the lock is held.
-        struct Touch;
-        impl<B: Backend> burn::module::ModuleVisitor<B> for Touch {
-            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<B, D>>) {
-                let _ = param.val();
-            }
-        }
-        model.visit(&mut Touch);
-        model
+        seeded_init(device, seed, || Self::build(cfg, device))
     }
 
     /// Per-frame features: points [frames, n, 3], state [frames, state_dim] -> [frames, out + state_out].
@@ -320,6 +306,29 @@ impl<B: Backend> Idp3Model<B> {
         }
         x
     }
+}
+
+/// Builds a module whose initial weights depend only on `seed`. Burn draws initial weights from
+/// the backend's global generator, so seeding and building happen under one lock: models built
+/// concurrently on other threads cannot interleave their draws.
+pub fn seeded_init<B: Backend, M: Module<B>>(
+    device: &B::Device,
+    seed: u64,
+    build: impl FnOnce() -> M,
+) -> M {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    B::seed(device, seed);
+    let model = build();
+    // Parameters are initialised lazily on first use: force every draw while the lock is held.
+    struct Touch;
+    impl<B: Backend> burn::module::ModuleVisitor<B> for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<B, D>>) {
+            let _ = param.val();
+        }
+    }
+    model.visit(&mut Touch);
+    model
 }
 
 /// A tensor of standard normal numbers from the harness's generator.

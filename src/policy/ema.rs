@@ -32,9 +32,14 @@ impl<B: Backend> ModuleMapper<B> for Blend<B> {
         let src = self.src[self.next].clone();
         self.next += 1;
         let decay = self.decay;
+        // decay * t + (1 - decay) * src, written so that a parameter that did not change (a
+        // frozen encoder) stays bit-identical, as the reference copies such parameters.
         param.map(|t| {
             let dims = t.dims();
-            t * decay + src.reshape(dims) * (1.0 - decay)
+            if decay == 0.0 {
+                return src.reshape(dims);
+            }
+            t.clone() + (src.reshape(dims) - t) * (1.0 - decay)
         })
     }
 }

@@ -7,15 +7,26 @@
 //!   over the backend. `diffusion`: the iDP3 model, its typed config (`paper` and `cpu` profiles),
 //!   loss and sampling. `ema`: the weight average that is evaluated and deployed.
 //! - `runtime`: the `Policy` trait used by evaluation and deployment, `Idp3Policy`, checkpoints.
+//! - `dp`, `resnet`: the image Diffusion Policy baseline (ResNet18 with GroupNorm, optional
+//!   pretrained safetensors weights, frozen or fine-tuned).
+//! - `train`: the training loop all methods share. `registry`: the tagged `PolicyConfig` of every
+//!   method, `train_policy` / `load_policy` and training data from demonstrations.
 
 pub mod diffusion;
+pub mod dp;
 pub mod ema;
 pub mod network;
 pub mod normalizer;
+pub mod registry;
+pub mod resnet;
 pub mod runtime;
 pub mod sampler;
 pub mod scheduler;
 pub mod train;
 
 pub use normalizer::Normalizer;
+pub use registry::{
+    episode_data_from_dataset, load_policy, train_policy, CloudFrame, Method, PolicyConfig,
+    PolicyInputs, Profile,
+};
 pub use scheduler::{DdimScheduler, DdimVariant, Prediction};

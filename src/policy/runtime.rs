@@ -12,7 +12,9 @@ use burn::tensor::{Tensor, TensorData};
 
 use super::diffusion::{Idp3Config, Idp3Model};
 use super::normalizer::Normalizer;
+use super::registry::{CloudFrame, PolicyInputs};
 use super::scheduler::DdimScheduler;
+use crate::record::RgbImage;
 use crate::util::rng::Rng;
 
 #[derive(Debug, thiserror::Error)]
@@ -25,15 +27,21 @@ pub enum PolicyError {
     Observation(String),
     #[error("invalid policy config: {0}")]
     Config(String),
+    #[error(transparent)]
+    Pretrained(#[from] super::resnet::PretrainedError),
 }
 
-/// One observation frame.
+/// One observation frame. Which fields a policy reads is [`Policy::inputs`]: iDP3 takes camera-frame
+/// points, DP3 world-frame points (workspace-cropped, farthest-point sampled), DP the RGB image.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Observation {
-    /// Camera-frame points (x, y, z), exactly `num_points` of them.
+    /// Points (x, y, z), exactly `num_points` of them, in the frame [`Policy::inputs`] names
+    /// (empty for an image policy).
     pub points: Vec<[f32; 3]>,
     /// The 32-d state.
     pub state: Vec<f32>,
+    /// The RGB image (224 x 224 in the demonstrations) for image policies; `None` otherwise.
+    pub image: Option<RgbImage>,
 }
 
 impl Observation {
@@ -52,6 +60,27 @@ impl Observation {
             state: (0..state_dim)
                 .map(|_| rng.range(-1.0, 1.0) as f32)
                 .collect(),
+            image: None,
+        }
+    }
+
+    /// A random frame with a random `size` x `size` image and no points (image policies).
+    pub fn random_image(size: u32, state_dim: usize, rng: &mut Rng) -> Self {
+        Self {
+            points: Vec::new(),
+            state: (0..state_dim)
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect(),
+            image: Some(RgbImage {
+                width: size,
+                height: size,
+                pixels: (0..size * size)
+                    .map(|_| {
+                        let v = rng.next_u64();
+                        [v as u8, (v >> 8) as u8, (v >> 16) as u8]
+                    })
+                    .collect(),
+            }),
         }
     }
 }
@@ -68,6 +97,25 @@ pub trait Policy {
     fn num_points(&self) -> usize;
     /// The next `n_action_steps` actions (absolute joint targets), each `action_dim` wide.
     fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError>;
+    /// Which observation the policy reads (default: iDP3's camera-frame cloud), so evaluation
+    /// renders only what is needed.
+    fn inputs(&self) -> PolicyInputs {
+        PolicyInputs {
+            cloud: Some(CloudFrame::Camera),
+            image: false,
+            num_points: self.num_points(),
+        }
+    }
+}
+
+/// Min-max normalisers of the observation (DP3 normalises state and cloud, DP the state; iDP3
+/// none), stored with the weights as `obs_normalizer.json`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObsNormalizer {
+    pub state: Normalizer,
+    /// Per xyz channel; `None` for image policies.
+    pub points: Option<Normalizer>,
 }
 
 /// iDP3 at inference time. The encoder is deterministic, so the previous frame's features are
@@ -81,6 +129,8 @@ pub struct Idp3Policy<B: Backend> {
     seed: u64,
     rng: Rng,
     history: VecDeque<Tensor<B, 2>>,
+    obs_norm: Option<ObsNormalizer>,
+    cloud: CloudFrame,
 }
 
 impl<B: Backend> Idp3Policy<B> {
@@ -109,7 +159,36 @@ impl<B: Backend> Idp3Policy<B> {
             seed,
             rng: Rng::derive(seed, "policy-sampling"),
             history: VecDeque::new(),
+            obs_norm: None,
+            cloud: CloudFrame::Camera,
         })
+    }
+
+    /// DP3's data path: observations normalised with `norm`, points in `cloud`'s frame.
+    pub fn with_observation(
+        mut self,
+        norm: Option<ObsNormalizer>,
+        cloud: CloudFrame,
+    ) -> Result<Self, PolicyError> {
+        if let Some(n) = &norm {
+            if n.state.dim() != self.config.state_dim
+                || n.points.as_ref().is_some_and(|p| p.dim() != 3)
+            {
+                return Err(PolicyError::Config(format!(
+                    "obs_normalizer: state width {} (policy {}), points width {:?} (3)",
+                    n.state.dim(),
+                    self.config.state_dim,
+                    n.points.as_ref().map(|p| p.dim())
+                )));
+            }
+        }
+        self.obs_norm = norm;
+        self.cloud = cloud;
+        Ok(self)
+    }
+
+    pub fn obs_normalizer(&self) -> Option<&ObsNormalizer> {
+        self.obs_norm.as_ref()
     }
 
     fn check(&self, obs: &Observation) -> Result<(), PolicyError> {
@@ -149,24 +228,31 @@ impl<B: Backend> Idp3Policy<B> {
     /// The features of one frame [1, out + state_out].
     fn encode(&self, obs: &Observation) -> Tensor<B, 2> {
         let n = obs.points.len();
-        let flat: Vec<f32> = obs.points.iter().flatten().copied().collect();
+        let mut flat: Vec<f32> = obs.points.iter().flatten().copied().collect();
+        let mut st = obs.state.clone();
+        if let Some(norm) = &self.obs_norm {
+            norm.state.normalize(&mut st);
+            if let Some(p) = &norm.points {
+                p.normalize(&mut flat);
+            }
+        }
         let points = Tensor::from_data(TensorData::new(flat, [1, n, 3]), &self.device);
-        let state = Tensor::from_data(
-            TensorData::new(obs.state.clone(), [1, obs.state.len()]),
-            &self.device,
-        );
+        let state = Tensor::from_data(TensorData::new(st, [1, obs.state.len()]), &self.device);
         self.model.encode_frames(points, state)
     }
 
     /// Saves weights, config and normaliser into `dir`.
     pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
-        save_checkpoint(&self.model, &self.config, &self.normalizer, dir)
+        save_checkpoint(&self.model, &self.config, &self.normalizer, dir)?;
+        save_obs_normalizer(self.obs_norm.as_ref(), dir)
     }
 
     /// Loads a checkpoint directory.
     pub fn load(dir: &Path, device: B::Device, seed: u64) -> Result<Self, PolicyError> {
         let (model, config, normalizer) = load_checkpoint::<B>(dir, &device)?;
-        Self::new(model, config, normalizer, device, seed)
+        let obs = load_obs_normalizer(dir)?;
+        Self::new(model, config, normalizer, device, seed)?
+            .with_observation(obs, CloudFrame::Camera)
     }
 }
 
@@ -198,6 +284,14 @@ impl<B: Backend> Policy for Idp3Policy<B> {
         self.config.num_points
     }
 
+    fn inputs(&self) -> PolicyInputs {
+        PolicyInputs {
+            cloud: Some(self.cloud),
+            image: false,
+            num_points: self.config.num_points,
+        }
+    }
+
     fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
         self.observe(obs)?;
         let cond = Tensor::cat(self.history.iter().cloned().collect(), 1);
@@ -222,11 +316,39 @@ impl<B: Backend> Policy for Idp3Policy<B> {
     }
 }
 
-fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
+pub(crate) fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Io {
         file: path.display().to_string(),
         message: e.to_string(),
     }
+}
+
+/// Writes `obs_normalizer.json` (or removes a stale one when there is none), atomically.
+pub fn save_obs_normalizer(norm: Option<&ObsNormalizer>, dir: &Path) -> Result<(), PolicyError> {
+    let path = dir.join("obs_normalizer.json");
+    match norm {
+        Some(n) => {
+            let bytes = serde_json::to_vec_pretty(n).map_err(|e| io(&path, e))?;
+            crate::util::write_atomic(&path, &bytes).map_err(|e| io(&path, e))
+        }
+        None if path.exists() => std::fs::remove_file(&path).map_err(|e| io(&path, e)),
+        None => Ok(()),
+    }
+}
+
+/// Reads `obs_normalizer.json` when the checkpoint has one (DP3, DP).
+pub fn load_obs_normalizer(dir: &Path) -> Result<Option<ObsNormalizer>, PolicyError> {
+    let path = dir.join("obs_normalizer.json");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| PolicyError::Checkpoint {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        })
 }
 
 /// Writes `model.mpk`, `config.json` and `normalizer.json` into `dir`, each atomically.
@@ -236,16 +358,7 @@ pub fn save_checkpoint<B: Backend>(
     normalizer: &Normalizer,
     dir: &Path,
 ) -> Result<(), PolicyError> {
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    // Written beside the final file, then renamed over it (the recorder sets the extension).
-    let tmp = dir.join(".model-partial");
-    let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
-    model
-        .clone()
-        .save_file(&tmp, &recorder)
-        .map_err(|e| io(&tmp, format!("{e:?}")))?;
-    let written = tmp.with_extension("mpk");
-    std::fs::rename(&written, dir.join("model.mpk")).map_err(|e| io(&written, e))?;
+    save_weights(model, dir)?;
     let cfg = serde_json::to_vec_pretty(config).map_err(|e| io(dir, e))?;
     crate::util::write_atomic(&dir.join("config.json"), &cfg)
         .map_err(|e| io(&dir.join("config.json"), e))?;
@@ -276,16 +389,46 @@ pub fn load_checkpoint<B: Backend>(
             file: norm_path.display().to_string(),
             message: e.to_string(),
         })?;
+    let model = load_weights(
+        Idp3Model::<B>::new(&config, device),
+        dir,
+        "config.json",
+        device,
+    )?;
+    Ok((model, config, normalizer))
+}
+
+/// Writes `dir/model.mpk` (burn's named MessagePack record) atomically.
+pub fn save_weights<B: Backend, M: Module<B>>(model: &M, dir: &Path) -> Result<(), PolicyError> {
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    // Written beside the final file, then renamed over it (the recorder sets the extension).
+    let tmp = dir.join(".model-partial");
+    let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
+    model
+        .clone()
+        .save_file(&tmp, &recorder)
+        .map_err(|e| io(&tmp, format!("{e:?}")))?;
+    let written = tmp.with_extension("mpk");
+    std::fs::rename(&written, dir.join("model.mpk")).map_err(|e| io(&written, e))
+}
+
+/// Loads `dir/model.mpk` into `fresh` (a model built from the checkpoint's config, named by
+/// `config_name` in errors); weights of other sizes are an error, not a panic.
+pub fn load_weights<B: Backend, M: Module<B>>(
+    fresh: M,
+    dir: &Path,
+    config_name: &str,
+    device: &B::Device,
+) -> Result<M, PolicyError> {
     let weights = dir.join("model.mpk");
     if !weights.exists() {
         return Err(io(&weights, "no such file"));
     }
     let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
-    let fresh = Idp3Model::<B>::new(&config, device);
     let expected = param_shapes(&fresh);
     let mismatch = || PolicyError::Checkpoint {
         file: weights.display().to_string(),
-        message: "the weights do not match config.json (different sizes)".into(),
+        message: format!("the weights do not match {config_name} (different sizes)"),
     };
     // burn takes the record's tensors as they are (or panics on a structural mismatch), so the
     // shapes are compared explicitly.
@@ -300,7 +443,7 @@ pub fn load_checkpoint<B: Backend>(
     if param_shapes(&model) != expected {
         return Err(mismatch());
     }
-    Ok((model, config, normalizer))
+    Ok(model)
 }
 
 /// The shape of every float parameter, in visiting order.

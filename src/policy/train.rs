@@ -85,6 +85,10 @@ pub struct EpisodeData {
     pub action: Vec<f32>,
     /// Cumulative exclusive end index of each episode.
     pub episode_ends: Vec<usize>,
+    /// [frames, image_size, image_size, 3] RGB bytes for image policies (DP); `None` otherwise.
+    pub images: Option<Vec<u8>>,
+    /// Side of the square images (0 without images).
+    pub image_size: usize,
 }
 
 impl EpisodeData {
@@ -94,6 +98,36 @@ impl EpisodeData {
 
     /// Checks every width against the policy config, naming what is wrong.
     pub fn validate(&self, cfg: &Idp3Config) -> Result<(), PolicyError> {
+        self.validate_widths(cfg.state_dim, cfg.action_dim)?;
+        let t = self.frames();
+        if self.points.len() != t * self.points_per_frame * 3 || self.points_per_frame == 0 {
+            return Err(PolicyError::Config(format!(
+                "dataset: point_cloud has {} values for {t} frames of {} points",
+                self.points.len(),
+                self.points_per_frame
+            )));
+        }
+        Ok(())
+    }
+
+    /// Checks the images an image policy needs.
+    pub fn validate_images(&self) -> Result<(), PolicyError> {
+        let t = self.frames();
+        let s = self.image_size;
+        match &self.images {
+            None => Err(PolicyError::Config(
+                "dataset: no images (the image policy needs the demonstrations' rgb)".into(),
+            )),
+            Some(img) if s == 0 || img.len() != t * s * s * 3 => Err(PolicyError::Config(format!(
+                "dataset: images have {} bytes for {t} frames of {s}x{s}x3",
+                img.len()
+            ))),
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// Checks frames, episode ends, state and action widths and finiteness.
+    pub fn validate_widths(&self, state_dim: usize, action_dim: usize) -> Result<(), PolicyError> {
         let bad = |m: String| PolicyError::Config(format!("dataset: {m}"));
         let t = self.frames();
         if t == 0 {
@@ -105,25 +139,16 @@ impl EpisodeData {
                 self.episode_ends
             )));
         }
-        if self.state.len() != t * cfg.state_dim {
+        if self.state.len() != t * state_dim {
             return Err(bad(format!(
-                "state has {} values for {t} frames: width {} expected",
+                "state has {} values for {t} frames: width {state_dim} expected",
                 self.state.len(),
-                cfg.state_dim
             )));
         }
-        if self.action.len() != t * cfg.action_dim {
+        if self.action.len() != t * action_dim {
             return Err(bad(format!(
-                "action has {} values for {t} frames: width {} expected",
+                "action has {} values for {t} frames: width {action_dim} expected",
                 self.action.len(),
-                cfg.action_dim
-            )));
-        }
-        if self.points.len() != t * self.points_per_frame * 3 {
-            return Err(bad(format!(
-                "point_cloud has {} values for {t} frames of {} points",
-                self.points.len(),
-                self.points_per_frame
             )));
         }
         if let Some(i) = self
@@ -163,12 +188,15 @@ fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
     }
 }
 
-/// One batch: points [b, n_obs, num_points, 3], state [b, n_obs, d], normalised actions [b, h, a].
+/// One batch: points [b, n_obs, num_points, 3], state [b, n_obs, d], normalised actions [b, h, a];
+/// with `obs_norm` (DP3) points and state are min-max normalised too.
+#[allow(clippy::too_many_arguments)]
 fn batch<B: burn::tensor::backend::Backend>(
     data: &EpisodeData,
     wins: &[Window],
     cfg: &Idp3Config,
     norm: &Normalizer,
+    obs_norm: Option<&super::runtime::ObsNormalizer>,
     size: usize,
     rng: &mut Rng,
     device: &B::Device,
@@ -198,6 +226,12 @@ fn batch<B: burn::tensor::backend::Backend>(
         }
     }
     norm.normalize(&mut act);
+    if let Some(o) = obs_norm {
+        o.state.normalize(&mut st);
+        if let Some(p) = &o.points {
+            p.normalize(&mut pts);
+        }
+    }
     (
         Tensor::from_data(TensorData::new(pts, [size, n_obs, np, 3]), device),
         Tensor::from_data(TensorData::new(st, [size, n_obs, cfg.state_dim]), device),
@@ -205,8 +239,157 @@ fn batch<B: burn::tensor::backend::Backend>(
     )
 }
 
-/// Trains (or, with `resume`, continues) a policy in `run_dir`. `progress` sees (step, loss) after
-/// every step and returns false to stop early (as an interruption would; resume continues).
+/// What the shared training loop needs from a method: its model, one batch's loss, and how its
+/// deployed (EMA) model is saved and read back. iDP3, DP3 and DP all train through
+/// [`run_training`], so the optimizer, schedules, EMA, metrics, checkpoints and `--resume` are
+/// one code path.
+pub trait TrainTask<B: AutodiffBackend> {
+    type Model: AutodiffModule<B> + Clone;
+    /// A fresh model whose initial weights depend only on `seed`.
+    fn init(&self, device: &B::Device, seed: u64) -> Result<Self::Model, PolicyError>;
+    /// Re-applies what a weight record does not hold (frozen parameters) after a resume.
+    fn prepare(&self, model: Self::Model) -> Self::Model {
+        model
+    }
+    /// The loss of one batch of `size` samples drawn with `rng`.
+    fn loss(
+        &self,
+        model: &Self::Model,
+        size: usize,
+        rng: &mut Rng,
+        device: &B::Device,
+    ) -> Tensor<B, 1>;
+    /// Writes the deployed model (weights, configs, normalisers) into `dir`.
+    fn save(
+        &self,
+        ema: &<Self::Model as AutodiffModule<B>>::InnerModule,
+        dir: &Path,
+    ) -> Result<(), PolicyError>;
+    /// Reads back what [`TrainTask::save`] wrote, checking it was saved by this configuration.
+    fn load(
+        &self,
+        dir: &Path,
+        device: &B::Device,
+    ) -> Result<<Self::Model as AutodiffModule<B>>::InnerModule, PolicyError>;
+    /// The resolved policy config, written to `policy_config.json`.
+    fn config_json(&self) -> serde_json::Value;
+}
+
+/// The point-cloud methods (iDP3 and its ablations; DP3 with `obs_norm`): [`Idp3Model`] on
+/// windows of the episodes.
+pub(crate) struct PointTask<'a> {
+    pub cfg: &'a Idp3Config,
+    pub data: &'a EpisodeData,
+    pub wins: Vec<Window>,
+    pub normalizer: Normalizer,
+    /// DP3 min-max normalises state and cloud; iDP3 leaves them as they are.
+    pub obs_norm: Option<super::runtime::ObsNormalizer>,
+    pub sched: super::scheduler::DdimScheduler,
+    /// The tagged config (registry runs) written as `policy.json`; `None` for plain iDP3 runs.
+    pub tagged: Option<serde_json::Value>,
+}
+
+impl<'a> PointTask<'a> {
+    pub fn new(
+        cfg: &'a Idp3Config,
+        data: &'a EpisodeData,
+        normalize_obs: bool,
+        tagged: Option<serde_json::Value>,
+    ) -> Result<Self, PolicyError> {
+        cfg.validate().map_err(PolicyError::Config)?;
+        data.validate(cfg)?;
+        let normalizer = Normalizer::fit_limits(&data.action, cfg.action_dim)
+            .ok_or_else(|| PolicyError::Config("dataset: no actions".into()))?;
+        let obs_norm = if normalize_obs {
+            Some(super::runtime::ObsNormalizer {
+                state: Normalizer::fit_limits(&data.state, cfg.state_dim)
+                    .ok_or_else(|| PolicyError::Config("dataset: no state".into()))?,
+                points: Some(
+                    Normalizer::fit_limits(&data.points, 3)
+                        .ok_or_else(|| PolicyError::Config("dataset: no points".into()))?,
+                ),
+            })
+        } else {
+            None
+        };
+        Ok(Self {
+            cfg,
+            data,
+            wins: windows(
+                &data.episode_ends,
+                cfg.horizon,
+                cfg.n_obs_steps - 1,
+                cfg.n_action_steps - 1,
+            ),
+            normalizer,
+            obs_norm,
+            sched: cfg.scheduler(),
+            tagged,
+        })
+    }
+}
+
+impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
+    type Model = Idp3Model<B>;
+
+    fn init(&self, device: &B::Device, seed: u64) -> Result<Self::Model, PolicyError> {
+        Ok(Idp3Model::new_seeded(self.cfg, device, seed))
+    }
+
+    fn loss(
+        &self,
+        model: &Self::Model,
+        size: usize,
+        rng: &mut Rng,
+        device: &B::Device,
+    ) -> Tensor<B, 1> {
+        let (pts, st, act) = batch::<B>(
+            self.data,
+            &self.wins,
+            self.cfg,
+            &self.normalizer,
+            self.obs_norm.as_ref(),
+            size,
+            rng,
+            device,
+        );
+        let cond = model.global_cond(pts, st);
+        model.loss(&self.sched, cond, act, rng)
+    }
+
+    fn save(&self, ema: &Idp3Model<B::InnerBackend>, dir: &Path) -> Result<(), PolicyError> {
+        save_checkpoint(ema, self.cfg, &self.normalizer, dir)?;
+        super::runtime::save_obs_normalizer(self.obs_norm.as_ref(), dir)?;
+        if let Some(t) = &self.tagged {
+            write_json(&dir.join("policy.json"), t)?;
+        }
+        Ok(())
+    }
+
+    fn load(
+        &self,
+        dir: &Path,
+        device: &B::Device,
+    ) -> Result<Idp3Model<B::InnerBackend>, PolicyError> {
+        let (ema_model, saved_cfg, _) = load_checkpoint::<B::InnerBackend>(dir, device)?;
+        if &saved_cfg != self.cfg {
+            return Err(PolicyError::Checkpoint {
+                file: dir.join("config.json").display().to_string(),
+                message: "the run was started with another policy config".into(),
+            });
+        }
+        Ok(ema_model)
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        self.tagged
+            .clone()
+            .unwrap_or_else(|| serde_json::to_value(self.cfg).unwrap_or_default())
+    }
+}
+
+/// Trains (or, with `resume`, continues) an iDP3 policy in `run_dir`. `progress` sees (step, loss)
+/// after every step and returns false to stop early (as an interruption would; resume continues).
 pub fn train<B: AutodiffBackend>(
     policy: &Idp3Config,
     tc: &TrainConfig,
@@ -214,10 +397,21 @@ pub fn train<B: AutodiffBackend>(
     run_dir: &Path,
     resume: bool,
     device: &B::Device,
+    progress: impl FnMut(usize, f32) -> bool,
+) -> Result<TrainSummary, PolicyError> {
+    let task = PointTask::new(policy, data, false, None)?;
+    run_training::<B, _>(&task, tc, run_dir, resume, device, progress)
+}
+
+/// The training loop every method shares (see [`TrainTask`]).
+pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
+    task: &T,
+    tc: &TrainConfig,
+    run_dir: &Path,
+    resume: bool,
+    device: &B::Device,
     mut progress: impl FnMut(usize, f32) -> bool,
 ) -> Result<TrainSummary, PolicyError> {
-    policy.validate().map_err(PolicyError::Config)?;
-    data.validate(policy)?;
     if tc.batch_size == 0 || tc.steps == 0 {
         return Err(PolicyError::Config(
             "train: steps and batch_size must be positive".into(),
@@ -225,32 +419,17 @@ pub fn train<B: AutodiffBackend>(
     }
     let ckpt = run_dir.join("checkpoint");
     std::fs::create_dir_all(run_dir).map_err(|e| io(run_dir, e))?;
-    let normalizer = Normalizer::fit_limits(&data.action, policy.action_dim)
-        .ok_or_else(|| PolicyError::Config("dataset: no actions".into()))?;
-    let wins = windows(
-        &data.episode_ends,
-        policy.horizon,
-        policy.n_obs_steps - 1,
-        policy.n_action_steps - 1,
-    );
-    let sched = policy.scheduler();
     let recorder = BinFileRecorder::<FullPrecisionSettings>::new();
-    let mut optim = tc.optimizer().init::<B, Idp3Model<B>>();
+    let mut optim = tc.optimizer().init::<B, T::Model>();
 
     let (mut model, mut ema, mut state) = if resume && ckpt.join("state.json").exists() {
         let st: TrainState = serde_json::from_slice(
             &std::fs::read(ckpt.join("state.json")).map_err(|e| io(&ckpt, e))?,
         )
         .map_err(|e| io(&ckpt.join("state.json"), e))?;
-        let (ema_model, saved_cfg, _) = load_checkpoint::<B::InnerBackend>(&ckpt, device)?;
-        if &saved_cfg != policy {
-            return Err(PolicyError::Checkpoint {
-                file: ckpt.join("config.json").display().to_string(),
-                message: "the run was started with another policy config".into(),
-            });
-        }
+        let ema_model = task.load(&ckpt, device)?;
         let model = burn::module::Module::load_file(
-            Idp3Model::<B>::new(policy, device),
+            task.init(device, tc.seed)?,
             ckpt.join("train_model"),
             &recorder,
             device,
@@ -260,9 +439,9 @@ pub fn train<B: AutodiffBackend>(
             .load(ckpt.join("optimizer"), device)
             .map_err(|e| io(&ckpt.join("optimizer.bin"), format!("{e:?}")))?;
         optim = optim.load_record(record);
-        (model, Ema::new(ema_model), st)
+        (task.prepare(model), Ema::new(ema_model), st)
     } else {
-        let model = Idp3Model::<B>::new_seeded(policy, device, tc.seed);
+        let model = task.init(device, tc.seed)?;
         let ema = Ema::new(model.valid());
         (
             model,
@@ -276,7 +455,7 @@ pub fn train<B: AutodiffBackend>(
     };
     let resumed_from = state.step;
     write_json(&run_dir.join("train_config.json"), tc)?;
-    write_json(&run_dir.join("policy_config.json"), policy)?;
+    write_json(&run_dir.join("policy_config.json"), &task.config_json())?;
     let metrics_path = run_dir.join("metrics.jsonl");
     truncate_metrics(&metrics_path, state.step)?;
     let mut metrics = std::fs::OpenOptions::new()
@@ -286,17 +465,7 @@ pub fn train<B: AutodiffBackend>(
         .map_err(|e| io(&metrics_path, e))?;
 
     while state.step < tc.steps {
-        let (pts, st, act) = batch::<B>(
-            data,
-            &wins,
-            policy,
-            &normalizer,
-            tc.batch_size,
-            &mut state.rng,
-            device,
-        );
-        let cond = model.global_cond(pts, st);
-        let loss = model.loss(&sched, cond, act, &mut state.rng);
+        let loss = task.loss(&model, tc.batch_size, &mut state.rng, device);
         let value: f32 = loss.clone().into_scalar().elem();
         if !value.is_finite() {
             return Err(PolicyError::Config(format!(
@@ -320,16 +489,7 @@ pub fn train<B: AutodiffBackend>(
             metrics.flush().map_err(|e| io(&metrics_path, e))?;
         }
         if state.step % tc.checkpoint_every.max(1) == 0 || state.step == tc.steps {
-            write_checkpoint(
-                &ckpt,
-                &model,
-                &ema.model,
-                &optim,
-                policy,
-                &normalizer,
-                &state,
-                &recorder,
-            )?;
+            write_checkpoint(task, &ckpt, &model, &ema.model, &optim, &state, &recorder)?;
         }
         if !progress(state.step, value) {
             break;
@@ -365,7 +525,7 @@ pub fn write_loss_curve(metrics: &Path, png: &Path) -> Result<(), PolicyError> {
     crate::sensor::output::write_rgb_png(png, 640, 400, &img).map_err(|e| io(png, e))
 }
 
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyError> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyError> {
     let bytes = serde_json::to_vec_pretty(v).map_err(|e| io(path, e))?;
     crate::util::write_atomic(path, &bytes).map_err(|e| io(path, e))
 }
@@ -388,21 +548,19 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<(), PolicyError> {
     crate::util::write_atomic(path, kept.as_bytes()).map_err(|e| io(path, e))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn write_checkpoint<B: AutodiffBackend, O: Optimizer<Idp3Model<B>, B>>(
+fn write_checkpoint<B: AutodiffBackend, T: TrainTask<B>, O: Optimizer<T::Model, B>>(
+    task: &T,
     dir: &Path,
-    model: &Idp3Model<B>,
-    ema: &Idp3Model<B::InnerBackend>,
+    model: &T::Model,
+    ema: &<T::Model as AutodiffModule<B>>::InnerModule,
     optim: &O,
-    cfg: &Idp3Config,
-    norm: &Normalizer,
     state: &TrainState,
     recorder: &BinFileRecorder<FullPrecisionSettings>,
 ) -> Result<(), PolicyError> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     let tmp = parent.join(".checkpoint-partial");
     let _ = std::fs::remove_dir_all(&tmp);
-    save_checkpoint(ema, cfg, norm, &tmp)?;
+    task.save(ema, &tmp)?;
     burn::module::Module::save_file(model.clone(), tmp.join("train_model"), recorder)
         .map_err(|e| io(&tmp, format!("{e:?}")))?;
     recorder

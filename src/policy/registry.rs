@@ -1,0 +1,434 @@
+//! One entry point for every method: a tagged, self-describing [`PolicyConfig`] (iDP3 with its
+//! ablations, DP3, DP), what observation each needs ([`PolicyInputs`]), training
+//! ([`train_policy`]) and loading ([`load_policy`]) through one code path, and the training data
+//! built from recorded demonstrations ([`episode_data_from_dataset`]).
+//!
+//! A run directory keeps the resolved tagged config (`policy_config.json`, and `policy.json` in
+//! its `checkpoint/`), so loading needs nothing but the directory. Checkpoints from before the
+//! registry (a plain `Idp3Config` in `config.json`, no `policy.json`) load as iDP3.
+//!
+//! Config files (JSON or TOML) name the method in `type`:
+//! `{"type": "dp3", "horizon": 4, ...}` or, in TOML, `type = "dp"` followed by the `DpConfig`
+//! fields. Unknown fields and unknown types are errors that name them.
+
+use std::path::Path;
+
+use burn::backend::{Autodiff, Flex};
+use burn::module::Module;
+use burn::tensor::backend::{AutodiffBackend, Backend};
+use serde::{Deserialize, Serialize};
+
+use super::diffusion::{Idp3Config, Idp3Model};
+use super::dp::{DpConfig, DpModel, DpPolicy, DpTask};
+use super::runtime::{load_obs_normalizer, Idp3Policy, Policy, PolicyError};
+use super::train::{run_training, EpisodeData, PointTask, TrainConfig, TrainSummary};
+
+/// The methods the paper compares.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// iDP3: egocentric camera-frame clouds, the pyramid encoder.
+    Idp3,
+    /// DP3: world-frame cropped FPS clouds, the MLP encoder, normalised observations.
+    Dp3,
+    /// Diffusion Policy on RGB images (ResNet18 with GroupNorm).
+    Dp,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Idp3 => "idp3",
+            Method::Dp3 => "dp3",
+            Method::Dp => "dp",
+        }
+    }
+}
+
+/// Size profiles: the published sizes (for GPUs) or scaled down to train in minutes on 2 cores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Profile {
+    Cpu,
+    Paper,
+}
+
+/// The frame a policy's point cloud is expressed in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CloudFrame {
+    /// The camera's optical frame, depth-range cropped (iDP3's egocentric cloud).
+    Camera,
+    /// The world frame, workspace-cropped and farthest-point sampled (DP3).
+    World,
+}
+
+/// Which observation a policy reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PolicyInputs {
+    /// The point cloud and its frame; `None` for image policies.
+    pub cloud: Option<CloudFrame>,
+    /// Whether the RGB image is read.
+    pub image: bool,
+    /// Points per frame (0 without a cloud).
+    pub num_points: usize,
+}
+
+/// A policy of any method, tagged by `type`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum PolicyConfig {
+    /// iDP3 or one of its encoder ablations (camera-frame clouds, action-only normalisation).
+    Idp3(Idp3Config),
+    /// DP3: the same network family, run on world-frame clouds with state and cloud normalised.
+    Dp3(Idp3Config),
+    /// The image Diffusion Policy baseline.
+    Dp(DpConfig),
+}
+
+impl PolicyConfig {
+    pub fn profile(method: Method, profile: Profile) -> PolicyConfig {
+        match (method, profile) {
+            (Method::Idp3, Profile::Paper) => PolicyConfig::Idp3(Idp3Config::paper()),
+            (Method::Idp3, Profile::Cpu) => PolicyConfig::Idp3(Idp3Config::cpu()),
+            (Method::Dp3, Profile::Paper) => PolicyConfig::Dp3(Idp3Config::dp3()),
+            (Method::Dp3, Profile::Cpu) => PolicyConfig::Dp3(Idp3Config {
+                down_dims: vec![64, 128, 256],
+                step_embed_dim: 64,
+                ..Idp3Config::dp3()
+            }),
+            (Method::Dp, Profile::Paper) => PolicyConfig::Dp(DpConfig::paper()),
+            (Method::Dp, Profile::Cpu) => PolicyConfig::Dp(DpConfig::cpu()),
+        }
+    }
+
+    pub fn method(&self) -> Method {
+        match self {
+            PolicyConfig::Idp3(_) => Method::Idp3,
+            PolicyConfig::Dp3(_) => Method::Dp3,
+            PolicyConfig::Dp(_) => Method::Dp,
+        }
+    }
+
+    pub fn inputs(&self) -> PolicyInputs {
+        match self {
+            PolicyConfig::Idp3(c) => PolicyInputs {
+                cloud: Some(CloudFrame::Camera),
+                image: false,
+                num_points: c.num_points,
+            },
+            PolicyConfig::Dp3(c) => PolicyInputs {
+                cloud: Some(CloudFrame::World),
+                image: false,
+                num_points: c.num_points,
+            },
+            PolicyConfig::Dp(_) => PolicyInputs {
+                cloud: None,
+                image: true,
+                num_points: 0,
+            },
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        match self {
+            PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => c.validate(),
+            PolicyConfig::Dp(c) => c.validate(),
+        }
+        .map_err(|m| PolicyError::Config(format!("{}: {m}", self.method().name())))
+    }
+
+    /// (horizon, n_obs_steps, n_action_steps, action_dim, state_dim).
+    pub fn shape(&self) -> (usize, usize, usize, usize, usize) {
+        match self {
+            PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => (
+                c.horizon,
+                c.n_obs_steps,
+                c.n_action_steps,
+                c.action_dim,
+                c.state_dim,
+            ),
+            PolicyConfig::Dp(c) => (
+                c.horizon,
+                c.n_obs_steps,
+                c.n_action_steps,
+                c.action_dim,
+                c.state_dim,
+            ),
+        }
+    }
+
+    /// Parses a config file's text: JSON when `json`, TOML otherwise. A file without `type` is
+    /// read as a plain `Idp3Config` (the format before the registry). Errors name the file.
+    pub fn parse(text: &str, json: bool, file: &str) -> Result<PolicyConfig, PolicyError> {
+        let value: serde_json::Value = if json {
+            serde_json::from_str(text).map_err(|e| bad_file(file, e))?
+        } else {
+            let t: toml::Value = toml::from_str(text).map_err(|e| bad_file(file, e))?;
+            serde_json::to_value(t).map_err(|e| bad_file(file, e))?
+        };
+        let cfg = if value.get("type").is_some() {
+            serde_json::from_value::<PolicyConfig>(value).map_err(|e| bad_file(file, e))?
+        } else {
+            PolicyConfig::Idp3(serde_json::from_value(value).map_err(|e| bad_file(file, e))?)
+        };
+        cfg.validate()
+            .map_err(|e| PolicyError::Config(format!("{file}: {e}")))?;
+        Ok(cfg)
+    }
+
+    /// Reads a config file (`.json` as JSON, anything else as TOML); see [`Self::parse`].
+    pub fn load(path: &Path) -> Result<PolicyConfig, PolicyError> {
+        let text = std::fs::read_to_string(path).map_err(|e| super::runtime::io(path, e))?;
+        let json = path.extension().is_some_and(|e| e == "json");
+        Self::parse(&text, json, &path.display().to_string())
+    }
+
+    /// Parameter counts per module, the global condition width and the config, as JSON.
+    pub fn describe(&self) -> serde_json::Value {
+        let d = Default::default();
+        let cfg = serde_json::to_value(self).unwrap_or_default();
+        match self {
+            PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+                let m = Idp3Model::<Flex>::new(c, &d);
+                let (p, s, u) = (
+                    m.points.num_params(),
+                    m.state.num_params(),
+                    m.unet.num_params(),
+                );
+                serde_json::json!({
+                    "policy": self.method().name(),
+                    "point_encoder": p, "state_mlp": s, "encoder": p + s, "unet": u,
+                    "total": p + s + u, "global_cond_dim": c.global_cond_dim(), "config": cfg,
+                })
+            }
+            PolicyConfig::Dp(c) => {
+                let m = DpModel::<Flex>::new_seeded(c, &d, 0);
+                let (e, u) = (m.encoder.num_params(), m.unet.num_params());
+                serde_json::json!({
+                    "policy": "dp",
+                    "image_encoder": e, "encoder": e, "unet": u, "total": e + u,
+                    "global_cond_dim": c.global_cond_dim(), "config": cfg,
+                })
+            }
+        }
+    }
+}
+
+fn bad_file(file: &str, e: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Config(format!(
+        "malformed policy config {file}: {}",
+        e.to_string().trim_end()
+    ))
+}
+
+/// The CPU backend everything defaults to.
+pub type CpuBackend = Flex;
+
+/// Trains any method on the default CPU backend (`Autodiff<Flex>`); see [`train_policy_on`].
+pub fn train_policy(
+    cfg: &PolicyConfig,
+    tc: &TrainConfig,
+    data: &EpisodeData,
+    run_dir: &Path,
+    resume: bool,
+    progress: impl FnMut(usize, f32) -> bool,
+) -> Result<TrainSummary, PolicyError> {
+    train_policy_on::<Autodiff<Flex>>(
+        cfg,
+        tc,
+        data,
+        run_dir,
+        resume,
+        &Default::default(),
+        progress,
+    )
+}
+
+/// Trains (or, with `resume`, continues) any method in `run_dir` on backend `B`. The run
+/// directory's `policy_config.json` and `checkpoint/policy.json` hold the tagged config.
+pub fn train_policy_on<B: AutodiffBackend>(
+    cfg: &PolicyConfig,
+    tc: &TrainConfig,
+    data: &EpisodeData,
+    run_dir: &Path,
+    resume: bool,
+    device: &B::Device,
+    progress: impl FnMut(usize, f32) -> bool,
+) -> Result<TrainSummary, PolicyError> {
+    cfg.validate()?;
+    let tagged = serde_json::to_value(cfg).map_err(|e| PolicyError::Config(e.to_string()))?;
+    match cfg {
+        PolicyConfig::Idp3(c) => {
+            let task = PointTask::new(c, data, false, Some(tagged))?;
+            run_training::<B, _>(&task, tc, run_dir, resume, device, progress)
+        }
+        PolicyConfig::Dp3(c) => {
+            let task = PointTask::new(c, data, true, Some(tagged))?;
+            run_training::<B, _>(&task, tc, run_dir, resume, device, progress)
+        }
+        PolicyConfig::Dp(c) => {
+            let task = DpTask::new(c, data, tagged)?;
+            run_training::<B, _>(&task, tc, run_dir, resume, device, progress)
+        }
+    }
+}
+
+/// The checkpoint directory of a run directory (or the directory itself).
+pub fn checkpoint_dir(dir: &Path) -> std::path::PathBuf {
+    if dir.join("checkpoint").is_dir() {
+        dir.join("checkpoint")
+    } else {
+        dir.to_path_buf()
+    }
+}
+
+/// The tagged config of a run or checkpoint directory (plain iDP3 checkpoints read as iDP3).
+pub fn stored_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
+    let dir = checkpoint_dir(dir);
+    let tagged = dir.join("policy.json");
+    let (path, legacy) = if tagged.exists() {
+        (tagged, false)
+    } else {
+        (dir.join("config.json"), true)
+    };
+    let bytes = std::fs::read(&path).map_err(|e| super::runtime::io(&path, e))?;
+    let err = |e: serde_json::Error| PolicyError::Checkpoint {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    };
+    if legacy {
+        Ok(PolicyConfig::Idp3(
+            serde_json::from_slice(&bytes).map_err(err)?,
+        ))
+    } else {
+        serde_json::from_slice(&bytes).map_err(err)
+    }
+}
+
+/// Loads the EMA policy of a run directory (or its `checkpoint/`) on the CPU backend.
+pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, PolicyError> {
+    load_policy_on::<Flex>(run_dir, Default::default(), seed)
+}
+
+/// Loads the EMA policy of a run directory on backend `B`, picking the model from the stored
+/// config.
+pub fn load_policy_on<B: Backend>(
+    run_dir: &Path,
+    device: B::Device,
+    seed: u64,
+) -> Result<Box<dyn Policy>, PolicyError>
+where
+    B::Device: 'static,
+{
+    let dir = checkpoint_dir(run_dir);
+    let cfg = stored_config(&dir)?;
+    let world = matches!(cfg, PolicyConfig::Dp3(_));
+    Ok(match cfg {
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+            let p = Idp3Policy::<B>::load(&dir, device, seed)?;
+            if p.config != c {
+                return Err(PolicyError::Checkpoint {
+                    file: dir.join("policy.json").display().to_string(),
+                    message: "does not match config.json".into(),
+                });
+            }
+            let frame = if world {
+                CloudFrame::World
+            } else {
+                CloudFrame::Camera
+            };
+            Box::new(p.with_observation(load_obs_normalizer(&dir)?, frame)?)
+        }
+        PolicyConfig::Dp(_) => Box::new(DpPolicy::<B>::load(&dir, device, seed)?),
+    })
+}
+
+/// Training data from loaded demonstrations with the cloud and image `inputs` name: the
+/// camera-frame cloud of the recorded view (`ego_cloud`, or `third_cloud` for third-person
+/// recordings), DP3's `world_cloud`, or the 224 x 224 `rgb`. A frame without what is needed is
+/// an error naming the episode file and frame.
+pub fn episode_data_from_dataset(
+    ds: &crate::record::Dataset,
+    inputs: &PolicyInputs,
+) -> Result<EpisodeData, PolicyError> {
+    let mut data = EpisodeData {
+        points: Vec::new(),
+        points_per_frame: 0,
+        state: Vec::new(),
+        action: Vec::new(),
+        episode_ends: ds.episode_ends(),
+        images: inputs.image.then(Vec::new),
+        image_size: 0,
+    };
+    let mut first_frame = true;
+    for ep in ds.episodes() {
+        let third = ep.meta.view == "third";
+        for (i, f) in ep.frames.iter().enumerate() {
+            let bad = |m: String| {
+                PolicyError::Config(format!(
+                    "demonstrations {} frame {i}: {m}",
+                    ep.path.display()
+                ))
+            };
+            data.state.extend_from_slice(&f.state);
+            data.action.extend_from_slice(&f.action);
+            if let Some(frame) = inputs.cloud {
+                let cloud = match frame {
+                    CloudFrame::Camera if third => f.third_cloud.as_ref(),
+                    CloudFrame::Camera => Some(&f.ego_cloud),
+                    CloudFrame::World => f.world_cloud.as_ref(),
+                }
+                .ok_or_else(|| {
+                    bad(match frame {
+                        CloudFrame::World => "no world_cloud (DP3 needs demonstrations recorded with the third-person view)".into(),
+                        CloudFrame::Camera => "no third_cloud for a third-person recording".into(),
+                    })
+                })?;
+                if first_frame {
+                    data.points_per_frame = cloud.len();
+                }
+                if cloud.len() != data.points_per_frame || cloud.is_empty() {
+                    return Err(bad(format!(
+                        "{} points where the first frame has {}",
+                        cloud.len(),
+                        data.points_per_frame
+                    )));
+                }
+                data.points
+                    .extend(cloud.iter().flat_map(|p| [p[0], p[1], p[2]]));
+            }
+            if let Some(images) = &mut data.images {
+                let img = f
+                    .rgb
+                    .as_ref()
+                    .ok_or_else(|| bad("no rgb image (the image policy needs it)".into()))?;
+                if first_frame {
+                    data.image_size = img.width as usize;
+                }
+                if img.width != img.height
+                    || img.width as usize != data.image_size
+                    || img.pixels.len() != (img.width * img.height) as usize
+                {
+                    return Err(bad(format!(
+                        "rgb {}x{} ({} pixels): square {}x{} expected",
+                        img.width,
+                        img.height,
+                        img.pixels.len(),
+                        data.image_size,
+                        data.image_size
+                    )));
+                }
+                images.extend(img.pixels.iter().flatten());
+            }
+            first_frame = false;
+        }
+    }
+    if data.state.is_empty() {
+        return Err(PolicyError::Config(format!(
+            "demonstrations {}: no frames",
+            ds.dir().display()
+        )));
+    }
+    Ok(data)
+}

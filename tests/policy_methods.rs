@@ -1,0 +1,492 @@
+//! Every method (iDP3, DP3, DP) through the registry's one code path: training lowers the loss,
+//! checkpoints round-trip, training is deterministic, config errors are named, DP augments only
+//! in training, and pretrained ResNet18 weights load (frozen or fine-tuned) with named errors.
+
+use std::path::{Path, PathBuf};
+
+use burn::backend::Flex;
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::backend::Backend;
+use burn::tensor::Tensor;
+use idp3::policy::diffusion::{EncoderKind, Idp3Config};
+use idp3::policy::dp::{
+    init_dp_model, load_dp_checkpoint, DpConfig, DpModel, DpPolicy, ImagePipeline,
+    PretrainedEncoder, PretrainedMode,
+};
+use idp3::policy::registry::{stored_config, train_policy, CloudFrame, Method, PolicyConfig};
+use idp3::policy::resnet::{torchvision_keys, PretrainedError};
+use idp3::policy::runtime::{Idp3Policy, Observation, Policy, PolicyError};
+use idp3::policy::train::{EpisodeData, TrainConfig};
+use idp3::policy::{load_policy, Normalizer, Profile};
+use idp3::util::rng::Rng;
+
+mod common;
+
+fn tiny_idp3() -> Idp3Config {
+    common::tiny_policy()
+}
+
+fn tiny_dp3() -> Idp3Config {
+    Idp3Config {
+        horizon: 4,
+        n_action_steps: 3,
+        encoder: EncoderKind::Linear,
+        train_timesteps: 100,
+        ..common::tiny_policy()
+    }
+}
+
+fn tiny_dp() -> DpConfig {
+    DpConfig {
+        horizon: 8,
+        n_action_steps: 7,
+        action_dim: 4,
+        state_dim: 3,
+        image_size: 24,
+        crop_size: 20,
+        resnet_width: 8,
+        down_dims: vec![16, 32],
+        n_groups: 4,
+        step_embed_dim: 8,
+        ..DpConfig::paper()
+    }
+}
+
+fn tiny(method: Method) -> PolicyConfig {
+    match method {
+        Method::Idp3 => PolicyConfig::Idp3(tiny_idp3()),
+        Method::Dp3 => PolicyConfig::Dp3(tiny_dp3()),
+        Method::Dp => PolicyConfig::Dp(tiny_dp()),
+    }
+}
+
+const IMG: usize = 24;
+
+/// Two short episodes whose actions follow the state; every frame has a cloud and an image.
+fn data() -> EpisodeData {
+    let mut rng = Rng::new(2);
+    let (frames, ppf) = (24, 40);
+    EpisodeData {
+        points: (0..frames * ppf * 3)
+            .map(|_| rng.range(-0.4, 0.4) as f32)
+            .collect(),
+        points_per_frame: ppf,
+        state: (0..frames * 3).map(|k| (k as f32 * 0.05).sin()).collect(),
+        action: (0..frames * 4)
+            .map(|k| (k as f32 * 0.07).cos() * 0.5)
+            .collect(),
+        episode_ends: vec![12, 24],
+        images: Some(
+            (0..frames * IMG * IMG * 3)
+                .map(|_| rng.below(256) as u8)
+                .collect(),
+        ),
+        image_size: IMG,
+    }
+}
+
+fn tc(steps: usize) -> TrainConfig {
+    TrainConfig {
+        steps,
+        batch_size: 8,
+        lr: 2e-3,
+        warmup_steps: 2,
+        checkpoint_every: 1000,
+        log_every: 1,
+        ..TrainConfig::default()
+    }
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("idp3-methods-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn obs(cfg: &PolicyConfig, k: u64) -> Observation {
+    let mut rng = Rng::new(100 + k);
+    match cfg {
+        PolicyConfig::Dp(c) => Observation::random_image(IMG as u32, c.state_dim, &mut rng),
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+            Observation::random(c.num_points, c.state_dim, &mut rng)
+        }
+    }
+}
+
+fn actions(p: &mut dyn Policy, cfg: &PolicyConfig) -> Vec<u32> {
+    p.reset();
+    (0..3)
+        .flat_map(|k| p.act(&obs(cfg, k)).unwrap())
+        .flatten()
+        .map(f32::to_bits)
+        .collect()
+}
+
+fn mean(v: &[f32]) -> f32 {
+    v.iter().sum::<f32>() / v.len() as f32
+}
+
+#[test]
+fn every_method_trains_and_its_loss_falls() {
+    for method in [Method::Idp3, Method::Dp3, Method::Dp] {
+        let cfg = tiny(method);
+        let run = temp(&format!("loss-{}", method.name()));
+        let mut losses = Vec::new();
+        let s = train_policy(&cfg, &tc(30), &data(), &run, false, |_, l| {
+            losses.push(l);
+            true
+        })
+        .unwrap();
+        assert_eq!(s.steps, 30);
+        assert!(
+            losses.iter().all(|l| l.is_finite()),
+            "{method:?}: {losses:?}"
+        );
+        let (first, last) = (mean(&losses[..6]), mean(&losses[24..]));
+        // DP's epsilon-prediction loss starts near 1 (the noise variance) and falls more slowly
+        // than the sample-prediction loss of the point-cloud methods.
+        let factor = if method == Method::Dp { 0.95 } else { 0.8 };
+        assert!(
+            last < factor * first,
+            "{method:?}: loss {first} -> {last} ({losses:?})"
+        );
+        // The run directory describes itself.
+        assert_eq!(stored_config(&run).unwrap(), cfg);
+        let _ = std::fs::remove_dir_all(&run);
+    }
+}
+
+#[test]
+fn checkpoints_round_trip_and_training_is_deterministic() {
+    for method in [Method::Idp3, Method::Dp3, Method::Dp] {
+        let cfg = tiny(method);
+        let (a, b) = (
+            temp(&format!("det-a-{}", method.name())),
+            temp(&format!("det-b-{}", method.name())),
+        );
+        let sa = train_policy(&cfg, &tc(3), &data(), &a, false, |_, _| true).unwrap();
+        let sb = train_policy(&cfg, &tc(3), &data(), &b, false, |_, _| true).unwrap();
+        assert_eq!(sa.final_loss.to_bits(), sb.final_loss.to_bits());
+        // The run directory and its checkpoint directory load the same policy.
+        let mut pa = load_policy(&a, 7).unwrap();
+        let mut pa2 = load_policy(&a.join("checkpoint"), 7).unwrap();
+        let mut pb = load_policy(&b, 7).unwrap();
+        assert_eq!(pa.inputs(), cfg.inputs(), "{method:?}");
+        let x = actions(pa.as_mut(), &cfg);
+        assert_eq!(x, actions(pa2.as_mut(), &cfg), "{method:?}: reload");
+        assert_eq!(
+            x,
+            actions(pb.as_mut(), &cfg),
+            "{method:?}: same seed, same weights"
+        );
+        let mut other = load_policy(&a, 8).unwrap();
+        assert_ne!(
+            x,
+            actions(other.as_mut(), &cfg),
+            "{method:?}: the seed matters"
+        );
+        let _ = std::fs::remove_dir_all(&a);
+        let _ = std::fs::remove_dir_all(&b);
+    }
+}
+
+#[test]
+fn dp3_normalises_observations_and_reads_world_clouds() {
+    let run = temp("dp3-norm");
+    train_policy(&tiny(Method::Dp3), &tc(1), &data(), &run, false, |_, _| {
+        true
+    })
+    .unwrap();
+    let p = Idp3Policy::<Flex>::load(&run.join("checkpoint"), Default::default(), 0).unwrap();
+    let norm = p
+        .obs_normalizer()
+        .expect("DP3 stores its observation normaliser");
+    assert_eq!(norm.state.dim(), 3);
+    assert_eq!(norm.points.as_ref().map(|n| n.dim()), Some(3));
+    let loaded = load_policy(&run, 0).unwrap();
+    assert_eq!(loaded.inputs().cloud, Some(CloudFrame::World));
+    let _ = std::fs::remove_dir_all(&run);
+}
+
+#[test]
+fn plain_idp3_checkpoints_still_load() {
+    let cfg = tiny_idp3();
+    let d = Default::default();
+    let model = idp3::policy::diffusion::Idp3Model::<Flex>::new_seeded(&cfg, &d, 3);
+    let norm = Normalizer::fit_limits(&data().action, 4).unwrap();
+    let mut p = Idp3Policy::new(model, cfg.clone(), norm, d, 1).unwrap();
+    let dir = temp("legacy");
+    p.save(&dir).unwrap();
+    assert!(!dir.join("policy.json").exists());
+    let mut back = load_policy(&dir, 1).unwrap();
+    let pc = PolicyConfig::Idp3(cfg);
+    assert_eq!(actions(&mut p, &pc), actions(back.as_mut(), &pc));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn configs_are_tagged_and_their_errors_named() {
+    for m in [Method::Idp3, Method::Dp3, Method::Dp] {
+        for p in [Profile::Cpu, Profile::Paper] {
+            let c = PolicyConfig::profile(m, p);
+            c.validate().unwrap();
+            let json = serde_json::to_string(&c).unwrap();
+            assert!(json.contains(&format!("\"type\":\"{}\"", m.name())));
+            assert_eq!(PolicyConfig::parse(&json, true, "x.json").unwrap(), c);
+        }
+    }
+    // DP3's published sizes.
+    let PolicyConfig::Dp3(d) = PolicyConfig::profile(Method::Dp3, Profile::Paper) else {
+        unreachable!()
+    };
+    assert_eq!(
+        (
+            d.down_dims.clone(),
+            d.train_timesteps,
+            d.horizon,
+            d.n_obs_steps,
+            d.n_action_steps,
+            d.encoder_out
+        ),
+        (vec![512, 1024, 2048], 100, 4, 2, 3, 64)
+    );
+    // TOML with the tag, and the plain iDP3 config of older runs.
+    let toml_text = "type = \"dp\"\n".to_string() + &toml::to_string(&DpConfig::cpu()).unwrap();
+    assert_eq!(
+        PolicyConfig::parse(&toml_text, false, "dp.toml").unwrap(),
+        PolicyConfig::Dp(DpConfig::cpu())
+    );
+    let plain = toml::to_string(&Idp3Config::cpu()).unwrap();
+    assert_eq!(
+        PolicyConfig::parse(&plain, false, "old.toml").unwrap(),
+        PolicyConfig::Idp3(Idp3Config::cpu())
+    );
+    // Unknown field, unknown type, wrong value: each named.
+    let mut v = serde_json::to_value(PolicyConfig::profile(Method::Dp, Profile::Cpu)).unwrap();
+    v["resnet_depth"] = serde_json::json!(34);
+    let e = PolicyConfig::parse(&v.to_string(), true, "bad.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("resnet_depth") && e.contains("bad.json"), "{e}");
+    let mut v = serde_json::to_value(PolicyConfig::profile(Method::Dp3, Profile::Cpu)).unwrap();
+    v["type"] = serde_json::json!("dp4");
+    let e = PolicyConfig::parse(&v.to_string(), true, "tag.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("dp4"), "{e}");
+    let mut v = serde_json::to_value(PolicyConfig::profile(Method::Dp, Profile::Cpu)).unwrap();
+    v["crop_size"] = serde_json::json!(500);
+    let e = PolicyConfig::parse(&v.to_string(), true, "crop.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("crop_size 500"), "{e}");
+    // A dataset without the images DP needs.
+    let mut d = data();
+    d.images = None;
+    let e = train_policy(
+        &tiny(Method::Dp),
+        &tc(1),
+        &d,
+        &temp("noimg"),
+        false,
+        |_, _| true,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no images"), "{e}");
+}
+
+#[test]
+fn dp_augments_only_in_training() {
+    let cfg = tiny_dp();
+    let pipe = ImagePipeline::new(&cfg);
+    let img: Vec<u8> = (0..IMG * IMG * 3).map(|k| (k * 7 % 251) as u8).collect();
+    let eval = pipe.eval_augment();
+    assert_eq!(
+        (eval.x, eval.y, eval.brightness, eval.hue),
+        (2, 2, 1.0, 0.0)
+    );
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    pipe.apply(&img, &eval, &mut a);
+    pipe.apply(&img, &eval, &mut b);
+    assert_eq!(a, b);
+    // The centre crop, mapped to [-1, 1], nothing else.
+    assert_eq!(a.len(), 3 * 20 * 20);
+    assert_eq!(a[0], img[(2 * IMG + 2) * 3] as f32 / 255.0 * 2.0 - 1.0);
+    let mut rng = Rng::new(4);
+    let (t1, t2) = (pipe.train_augment(&mut rng), pipe.train_augment(&mut rng));
+    assert_ne!(t1, t2);
+    let (mut c, mut d) = (Vec::new(), Vec::new());
+    pipe.apply(&img, &t1, &mut c);
+    pipe.apply(&img, &t2, &mut d);
+    assert_ne!(c, a);
+    assert_ne!(c, d);
+    // Seeded: the same generator state gives the same augmentation.
+    assert_eq!(Rng::new(4).clone().below(5), Rng::new(4).below(5));
+    // Inference is deterministic: the same frames give the same actions after a reset.
+    let d0 = Default::default();
+    let model = DpModel::<Flex>::new_seeded(&cfg, &d0, 1);
+    let norm = Normalizer::fit_limits(&data().action, 4).unwrap();
+    let sn = Normalizer::fit_limits(&data().state, 3).unwrap();
+    let mut p = DpPolicy::new(model, cfg.clone(), norm, sn, d0, 3).unwrap();
+    let pc = PolicyConfig::Dp(cfg);
+    assert_eq!(actions(&mut p, &pc), actions(&mut p, &pc));
+    // A frame without an image is a named error.
+    let e = p.act(&Observation::random(0, 3, &mut rng)).unwrap_err();
+    assert!(e.to_string().contains("RGB image"), "{e}");
+}
+
+/// Writes a ResNet18 file of `width` with torchvision's names (plus BatchNorm statistics and a
+/// classifier, which are ignored), values from `seed`; `edit` may change the tensor list.
+fn write_resnet(
+    path: &Path,
+    width: usize,
+    seed: u64,
+    edit: impl FnOnce(&mut Vec<(String, Vec<usize>)>),
+) -> Vec<(String, Vec<f32>)> {
+    let mut keys = torchvision_keys(width);
+    keys.push(("bn1.running_mean".into(), vec![width]));
+    keys.push(("bn1.num_batches_tracked".into(), vec![1]));
+    keys.push(("fc.weight".into(), vec![10, 8 * width]));
+    edit(&mut keys);
+    let mut rng = Rng::new(seed);
+    type Entry = (String, Vec<usize>, Vec<u8>, Vec<f32>);
+    let values: Vec<Entry> = keys
+        .into_iter()
+        .map(|(k, shape)| {
+            let n: usize = shape.iter().product();
+            let v: Vec<f32> = (0..n).map(|_| rng.range(-0.1, 0.1) as f32).collect();
+            let bytes = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            (k, shape, bytes, v)
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = values
+        .iter()
+        .map(|(k, s, b, _)| {
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .unwrap(),
+            )
+        })
+        .collect();
+    let bytes = safetensors::serialize(views, None).unwrap();
+    std::fs::write(path, bytes).unwrap();
+    values.into_iter().map(|(k, _, _, v)| (k, v)).collect()
+}
+
+fn with_pretrained(path: &Path, mode: PretrainedMode) -> DpConfig {
+    DpConfig {
+        pretrained: Some(PretrainedEncoder {
+            path: path.to_path_buf(),
+            mode,
+            prefix: String::new(),
+        }),
+        ..tiny_dp()
+    }
+}
+
+#[test]
+fn pretrained_weights_load_by_torchvision_names() {
+    let dir = temp("pretrained");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("resnet18.safetensors");
+    let written = write_resnet(&file, 8, 5, |_| {});
+    let cfg = with_pretrained(&file, PretrainedMode::FineTuned);
+    let model = init_dp_model::<Flex>(&cfg, &Default::default(), 0).unwrap();
+    let loaded = model.encoder.torchvision_tensors();
+    assert_eq!(loaded.len(), torchvision_keys(8).len());
+    for (name, _, values) in &loaded {
+        let (_, want) = written.iter().find(|(k, _)| k == name).unwrap();
+        assert_eq!(values, want, "{name}");
+    }
+
+    let err = |cfg: &DpConfig| init_dp_model::<Flex>(cfg, &Default::default(), 0).unwrap_err();
+    // A missing file.
+    let e = err(&with_pretrained(
+        &dir.join("none.safetensors"),
+        PretrainedMode::Frozen,
+    ));
+    assert!(
+        matches!(&e, PolicyError::Pretrained(PretrainedError::MissingFile { file, .. }) if file.contains("none.safetensors")),
+        "{e}"
+    );
+    // A wrong shape.
+    let bad = dir.join("shape.safetensors");
+    write_resnet(&bad, 8, 5, |k| {
+        k.iter_mut()
+            .find(|(n, _)| n == "layer3.0.conv1.weight")
+            .unwrap()
+            .1 = vec![32, 16, 5, 5];
+    });
+    let e = err(&with_pretrained(&bad, PretrainedMode::Frozen));
+    assert!(
+        matches!(&e, PolicyError::Pretrained(PretrainedError::WrongShape { key, .. }) if key == "layer3.0.conv1.weight"),
+        "{e}"
+    );
+    assert!(e.to_string().contains("[32, 16, 3, 3]"), "{e}");
+    // A missing key.
+    let bad = dir.join("key.safetensors");
+    write_resnet(&bad, 8, 5, |k| {
+        k.retain(|(n, _)| n != "layer2.0.downsample.1.bias")
+    });
+    let e = err(&with_pretrained(&bad, PretrainedMode::Frozen));
+    assert!(
+        matches!(&e, PolicyError::Pretrained(PretrainedError::MissingKey { key, .. }) if key == "layer2.0.downsample.1.bias"),
+        "{e}"
+    );
+    // Not a safetensors file.
+    let bad = dir.join("junk.safetensors");
+    std::fs::write(&bad, b"not a tensor file").unwrap();
+    let e = err(&with_pretrained(&bad, PretrainedMode::Frozen));
+    assert!(
+        matches!(&e, PolicyError::Pretrained(PretrainedError::Format { .. })),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Every float parameter of a module, flattened, in visiting order.
+fn values<B: Backend, M: Module<B>>(m: &M) -> Vec<f32> {
+    struct V(Vec<f32>);
+    impl<B: Backend> ModuleVisitor<B> for V {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
+            self.0.extend(p.val().into_data().to_vec::<f32>().unwrap());
+        }
+    }
+    let mut v = V(Vec::new());
+    m.visit(&mut v);
+    v.0
+}
+
+#[test]
+fn a_frozen_encoder_stays_fixed_while_the_rest_trains() {
+    let dir = temp("frozen");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("resnet18.safetensors");
+    write_resnet(&file, 8, 6, |_| {});
+    let d = Default::default();
+    for mode in [PretrainedMode::Frozen, PretrainedMode::FineTuned] {
+        let cfg = with_pretrained(&file, mode);
+        let initial = init_dp_model::<Flex>(&cfg, &d, 0).unwrap();
+        let run = dir.join(format!("{mode:?}"));
+        train_policy(
+            &PolicyConfig::Dp(cfg),
+            &tc(2),
+            &data(),
+            &run,
+            false,
+            |_, _| true,
+        )
+        .unwrap();
+        let (trained, _, _, _) = load_dp_checkpoint::<Flex>(&run.join("checkpoint"), &d).unwrap();
+        assert_ne!(
+            values(&trained.unet),
+            values(&initial.unet),
+            "{mode:?}: the U-Net trains"
+        );
+        let same = values(&trained.encoder) == values(&initial.encoder);
+        assert_eq!(same, mode == PretrainedMode::Frozen, "{mode:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
