@@ -113,3 +113,107 @@ fn evaluation_counts_what_the_staged_episode_counted() {
     assert_eq!(results[0], results[1]);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Each method trains on recorded third-person demonstrations (camera-frame cloud, world-frame
+/// FPS cloud, RGB image) and drives the simulated robot through `evaluate`, which renders the
+/// observation each one asks for.
+#[test]
+fn every_method_trains_on_demonstrations_and_evaluates() {
+    use idp3::policy::diffusion::{EncoderKind, Idp3Config};
+    use idp3::policy::dp::DpConfig;
+    use idp3::policy::{
+        episode_data_from_dataset, load_policy, train_policy, CloudFrame, PolicyConfig,
+    };
+    let scene = Scene::lab();
+    let dir = std::env::temp_dir().join(format!("idp3-eval-methods-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("demos")).unwrap();
+    let config = DemoConfig {
+        rounds: 1,
+        max_seconds: 80.0,
+        points: 300,
+        world_points: 128,
+        ..DemoConfig::default()
+    };
+    generate_one(
+        &scene,
+        "lab",
+        TaskKind::PickPlace,
+        View::Third,
+        5,
+        0,
+        &config,
+        &dir.join("demos/demo-000.mcap"),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let ds = idp3::record::Dataset::load(&dir.join("demos")).unwrap();
+    let small = Idp3Config {
+        horizon: 8,
+        n_action_steps: 7,
+        num_points: 64,
+        encoder_hidden: 8,
+        encoder_out: 8,
+        encoder_stages: 2,
+        state_hidden: 8,
+        state_out: 8,
+        down_dims: vec![16, 32],
+        n_groups: 4,
+        step_embed_dim: 8,
+        ..Idp3Config::paper()
+    };
+    let methods = [
+        PolicyConfig::Idp3(small.clone()),
+        PolicyConfig::Dp3(Idp3Config {
+            encoder: EncoderKind::Linear,
+            ..small.clone()
+        }),
+        PolicyConfig::Dp(DpConfig {
+            horizon: 8,
+            n_action_steps: 7,
+            image_size: 32,
+            crop_size: 28,
+            resnet_width: 8,
+            down_dims: vec![16, 32],
+            n_groups: 4,
+            step_embed_dim: 8,
+            ..DpConfig::paper()
+        }),
+    ];
+    for cfg in methods {
+        let inputs = cfg.inputs();
+        let data = episode_data_from_dataset(&ds, &inputs).unwrap();
+        assert_eq!(data.frames(), ds.num_frames());
+        match inputs.cloud {
+            Some(CloudFrame::World) => assert_eq!(data.points_per_frame, 128),
+            Some(CloudFrame::Camera) => assert_eq!(data.points_per_frame, 300),
+            None => assert_eq!((data.image_size, data.points.len()), (224, 0)),
+        }
+        let run = dir.join(cfg.method().name());
+        let tc = idp3::policy::train::TrainConfig {
+            steps: 2,
+            batch_size: 4,
+            ..Default::default()
+        };
+        train_policy(&cfg, &tc, &data, &run, false, |_, _| true).unwrap();
+        let mut policy = load_policy(&run, 0).unwrap();
+        assert_eq!(policy.inputs(), inputs);
+        let s = evaluate(
+            policy.as_mut(),
+            &scene,
+            TaskKind::PickPlace,
+            View::Third,
+            3,
+            &EvalConfig {
+                episodes: 1,
+                steps: 16,
+                ..EvalConfig::default()
+            },
+            &run.join("eval"),
+            |_, _, _| {},
+        )
+        .unwrap();
+        assert_eq!(s.episodes[0].policy_calls, 3, "{:?}", cfg.method());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

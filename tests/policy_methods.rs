@@ -490,3 +490,69 @@ fn a_frozen_encoder_stays_fixed_while_the_rest_trains() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Speed of each method's `cpu` profile (not a timed test: it prints, it asserts nothing about
+/// time). Run with `cargo test --release --test policy_methods measure -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn measure_cpu_profiles() {
+    let (frames, ppf, s) = (40, 1024, 224);
+    let mut rng = Rng::new(1);
+    let data = EpisodeData {
+        points: (0..frames * ppf * 3)
+            .map(|_| rng.range(-0.4, 0.9) as f32)
+            .collect(),
+        points_per_frame: ppf,
+        state: (0..frames * 32).map(|k| (k as f32 * 0.01).sin()).collect(),
+        action: (0..frames * 25).map(|k| (k as f32 * 0.02).cos()).collect(),
+        episode_ends: vec![20, 40],
+        images: Some(
+            (0..frames * s * s * 3)
+                .map(|_| rng.below(256) as u8)
+                .collect(),
+        ),
+        image_size: s,
+    };
+    let batch = 32;
+    for method in [Method::Idp3, Method::Dp3, Method::Dp] {
+        let cfg = PolicyConfig::profile(method, Profile::Cpu);
+        let run = temp(&format!("measure-{}", method.name()));
+        let mut stamps = Vec::new();
+        let tc = TrainConfig {
+            steps: 4,
+            batch_size: batch,
+            checkpoint_every: 1000,
+            ..TrainConfig::default()
+        };
+        train_policy(&cfg, &tc, &data, &run, false, |_, _| {
+            stamps.push(std::time::Instant::now());
+            true
+        })
+        .unwrap();
+        // Steps 2..4 (the first includes setup).
+        let per_step = (stamps[3] - stamps[0]).as_secs_f64() / 3.0;
+        let mut p = load_policy(&run, 0).unwrap();
+        let mut rng = Rng::new(2);
+        let o = match &cfg {
+            PolicyConfig::Dp(c) => Observation::random_image(224, c.state_dim, &mut rng),
+            PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+                Observation::random(c.num_points, c.state_dim, &mut rng)
+            }
+        };
+        p.act(&o).unwrap();
+        let mut ms = Vec::new();
+        for _ in 0..5 {
+            let t = std::time::Instant::now();
+            p.act(&o).unwrap();
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        println!(
+            "{:>5} cpu profile: {:.1} train samples/s (batch {batch}), {:.1} ms per action chunk (median of 5, batch 1, frame cache)",
+            method.name(),
+            batch as f64 / per_step,
+            ms[2]
+        );
+        let _ = std::fs::remove_dir_all(&run);
+    }
+}
