@@ -71,6 +71,9 @@ struct EvalArgs {
     /// Output directory (default: RUN_DIR/eval-TASK-SCENE-sSEED).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Inference backend: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
+    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    backend: BackendArg,
     #[arg(long)]
     json: bool,
 }
@@ -933,8 +936,24 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         None => Scene::lab(),
     };
     let ckpt = idp3::policy::registry::checkpoint_dir(&a.checkpoint);
-    let mut policy = idp3::policy::load_policy(&ckpt, a.seed)
-        .with_context(|| format!("cannot load the policy from {}", ckpt.display()))?;
+    let mut policy = match a.backend {
+        BackendArg::Cpu => idp3::policy::load_policy(&ckpt, a.seed),
+        #[cfg(feature = "cuda")]
+        BackendArg::Cuda => idp3::policy::registry::load_policy_on::<burn::backend::Cuda>(
+            &ckpt,
+            Default::default(),
+            a.seed,
+        ),
+        #[cfg(feature = "wgpu")]
+        BackendArg::Wgpu => idp3::policy::registry::load_policy_on::<burn::backend::Wgpu>(
+            &ckpt,
+            Default::default(),
+            a.seed,
+        ),
+        #[allow(unreachable_patterns)]
+        other => return Err(other.missing()),
+    }
+    .with_context(|| format!("cannot load the policy from {}", ckpt.display()))?;
     let out = a.out.clone().unwrap_or_else(|| {
         a.checkpoint
             .join(format!("eval-{}-{}-s{}", a.task.name(), scene.name, a.seed))

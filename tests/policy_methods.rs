@@ -556,3 +556,63 @@ fn measure_cpu_profiles() {
         let _ = std::fs::remove_dir_all(&run);
     }
 }
+
+#[test]
+fn describe_covers_every_method_and_pins_resnet18() {
+    let d = PolicyConfig::profile(Method::Dp, Profile::Paper).describe();
+    // torchvision's ResNet18 without its classifier: 11,689,512 - 513,000 (GroupNorm's affine
+    // parameters replace BatchNorm's one for one).
+    assert_eq!(d["image_encoder"], 11_176_512);
+    assert_eq!(d["global_cond_dim"], (512 + 32) * 2);
+    let d3 = PolicyConfig::profile(Method::Dp3, Profile::Paper).describe();
+    assert_eq!(d3["policy"], "dp3");
+    assert_eq!(d3["global_cond_dim"], 256);
+}
+
+fn idp3_cli(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_idp3"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn cli_describes_every_method_and_names_bad_input() {
+    let o = idp3_cli(&[
+        "policy",
+        "describe",
+        "--method",
+        "dp",
+        "--profile",
+        "cpu",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["policy"], "dp");
+    assert_eq!(v["config"]["type"], "dp");
+    let dir = temp("cli");
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "type = \"dp3\"\nhorizon = 4\nwarp_speed = 9\n").unwrap();
+    let o = idp3_cli(&["policy", "describe", "--config", bad.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("warp_speed"), "{err}");
+    if !cfg!(feature = "cuda") {
+        let o = idp3_cli(&[
+            "train",
+            "--data",
+            dir.to_str().unwrap(),
+            "--out",
+            dir.join("run").to_str().unwrap(),
+            "--backend",
+            "cuda",
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("--features cuda"),
+            "{err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
