@@ -215,5 +215,53 @@ fn every_method_trains_on_demonstrations_and_evaluates() {
         .unwrap();
         assert_eq!(s.episodes[0].policy_calls, 3, "{:?}", cfg.method());
     }
+    // The same through the command line: `train --demos` and `eval` of the stored config.
+    let run = dir.join("cli-dp3");
+    let cfg_file = dir.join("dp3.json");
+    let tagged = PolicyConfig::Dp3(Idp3Config {
+        encoder: EncoderKind::Linear,
+        ..small
+    });
+    std::fs::write(&cfg_file, serde_json::to_vec(&tagged).unwrap()).unwrap();
+    let cli = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_idp3"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        o.stdout
+    };
+    let (demos, run_s) = (dir.join("demos"), run.to_str().unwrap().to_string());
+    cli(&[
+        "train",
+        "--config",
+        cfg_file.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--out",
+        &run_s,
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+    ]);
+    let out = cli(&[
+        "eval",
+        "--checkpoint",
+        &run_s,
+        "--view",
+        "third",
+        "--episodes",
+        "1",
+        "--steps",
+        "4",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
+    assert_eq!(v["episodes"][0]["policy_calls"], 1);
     std::fs::remove_dir_all(&dir).ok();
 }
