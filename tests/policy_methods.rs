@@ -616,3 +616,64 @@ fn cli_describes_every_method_and_names_bad_input() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// An in-memory demonstration of `frames` egocentric frames (no third-person view).
+fn ego_dataset(frames: usize) -> idp3::record::Dataset {
+    use idp3::record::{Episode, EpisodeMeta, FrameRecord};
+    let meta = EpisodeMeta {
+        task: "pick_place".into(),
+        scene: "lab".into(),
+        scene_file: String::new(),
+        seed: 0,
+        view: "ego".into(),
+        control_period: 1.0 / 15.0,
+        config: serde_json::Value::Null,
+        crate_version: String::new(),
+        state_names: Vec::new(),
+        action_names: Vec::new(),
+    };
+    let frames = (0..frames)
+        .map(|k| FrameRecord {
+            tick: k as u64,
+            time: k as f64 / 15.0,
+            state: vec![k as f32; 3],
+            action: vec![0.1 * k as f32; 4],
+            ego_cloud: vec![[0.0, 0.1, 0.5, 1.0, 2.0, 3.0]; 20],
+            third_cloud: None,
+            world_cloud: None,
+            rgb: None,
+            events: Vec::new(),
+            poses: Vec::new(),
+        })
+        .collect();
+    idp3::record::Dataset::from_episodes(
+        PathBuf::from("mem"),
+        vec![Episode {
+            path: PathBuf::from("mem/demo-000.mcap"),
+            meta,
+            frames,
+        }],
+    )
+}
+
+#[test]
+fn demonstrations_give_each_method_its_input_or_a_named_error() {
+    use idp3::policy::episode_data_from_dataset;
+    let ds = ego_dataset(5);
+    let d = episode_data_from_dataset(&ds, &tiny(Method::Idp3).inputs()).unwrap();
+    assert_eq!(
+        (d.frames(), d.points_per_frame, d.points.len()),
+        (5, 20, 5 * 20 * 3)
+    );
+    assert_eq!(&d.points[..3], &[0.0, 0.1, 0.5], "xyz only");
+    assert_eq!(d.state[3..6], [1.0; 3]);
+    for (m, what) in [(Method::Dp3, "world_cloud"), (Method::Dp, "rgb")] {
+        let e = episode_data_from_dataset(&ds, &tiny(m).inputs())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(what) && e.contains("demo-000.mcap") && e.contains("frame 0"),
+            "{e}"
+        );
+    }
+}

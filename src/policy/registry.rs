@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::diffusion::{Idp3Config, Idp3Model};
 use super::dp::{DpConfig, DpModel, DpPolicy, DpTask};
-use super::runtime::{load_obs_normalizer, Idp3Policy, Policy, PolicyError};
+use super::runtime::{Idp3Policy, Policy, PolicyError};
 use super::train::{run_training, EpisodeData, PointTask, TrainConfig, TrainSummary};
 
 /// The methods the paper compares.
@@ -215,6 +215,19 @@ impl PolicyConfig {
     }
 }
 
+/// The reference's training hyper-parameters for a method: AdamW 1e-4 (0.95, 0.999), weight
+/// decay 1e-6, 500 warm-up steps, with its batch size (iDP3 64, DP3 128, DP 32).
+pub fn reference_train_config(method: Method) -> TrainConfig {
+    TrainConfig {
+        batch_size: match method {
+            Method::Idp3 => 64,
+            Method::Dp3 => 128,
+            Method::Dp => 32,
+        },
+        ..TrainConfig::default()
+    }
+}
+
 fn bad_file(file: &str, e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Config(format!(
         "malformed policy config {file}: {}",
@@ -323,9 +336,9 @@ where
 {
     let dir = checkpoint_dir(run_dir);
     let cfg = stored_config(&dir)?;
-    let world = matches!(cfg, PolicyConfig::Dp3(_));
     Ok(match cfg {
         PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+            // Reads the observation normaliser and the cloud frame too (see `Idp3Policy::load`).
             let p = Idp3Policy::<B>::load(&dir, device, seed)?;
             if p.config != c {
                 return Err(PolicyError::Checkpoint {
@@ -333,12 +346,7 @@ where
                     message: "does not match config.json".into(),
                 });
             }
-            let frame = if world {
-                CloudFrame::World
-            } else {
-                CloudFrame::Camera
-            };
-            Box::new(p.with_observation(load_obs_normalizer(&dir)?, frame)?)
+            Box::new(p)
         }
         PolicyConfig::Dp(_) => Box::new(DpPolicy::<B>::load(&dir, device, seed)?),
     })

@@ -251,8 +251,12 @@ impl<B: Backend> Idp3Policy<B> {
     pub fn load(dir: &Path, device: B::Device, seed: u64) -> Result<Self, PolicyError> {
         let (model, config, normalizer) = load_checkpoint::<B>(dir, &device)?;
         let obs = load_obs_normalizer(dir)?;
-        Self::new(model, config, normalizer, device, seed)?
-            .with_observation(obs, CloudFrame::Camera)
+        // A registry checkpoint says which frame its clouds are in (DP3: world).
+        let frame = match super::registry::stored_config(dir)? {
+            super::registry::PolicyConfig::Dp3(_) => CloudFrame::World,
+            _ => CloudFrame::Camera,
+        };
+        Self::new(model, config, normalizer, device, seed)?.with_observation(obs, frame)
     }
 }
 
