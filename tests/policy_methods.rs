@@ -677,3 +677,43 @@ fn demonstrations_give_each_method_its_input_or_a_named_error() {
         );
     }
 }
+
+/// DP's epsilon-prediction loss on one fixed batch (same images, timesteps and noise every step)
+/// falls steadily: the model and its gradients are wired end to end.
+#[test]
+fn dp_overfits_a_fixed_batch() {
+    use burn::backend::Autodiff;
+    use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+    use burn::tensor::TensorData;
+    type A = Autodiff<Flex>;
+    let cfg = tiny_dp();
+    let d = Default::default();
+    let mut model = DpModel::<A>::new_seeded(&cfg, &d, 0);
+    let mut optim = AdamWConfig::new().init::<A, DpModel<A>>();
+    let mut rng = Rng::new(9);
+    let (b, c) = (4, cfg.crop_size);
+    let img: Vec<f32> = (0..b * 2 * 3 * c * c)
+        .map(|_| rng.range(-1.0, 1.0) as f32)
+        .collect();
+    let st: Vec<f32> = (0..b * 2 * 3)
+        .map(|_| rng.range(-1.0, 1.0) as f32)
+        .collect();
+    let act: Vec<f32> = (0..b * 8 * 4).map(|k| (k as f32 * 0.3).sin()).collect();
+    let sched = cfg.scheduler();
+    let mut losses = Vec::new();
+    for _ in 0..30 {
+        let f = model.encode_frames(
+            Tensor::from_data(TensorData::new(img.clone(), [b * 2, 3, c, c]), &d),
+            Tensor::from_data(TensorData::new(st.clone(), [b * 2, 3]), &d),
+        );
+        let w = f.dims()[1];
+        let cond = f.reshape([b, 2 * w]);
+        let a = Tensor::from_data(TensorData::new(act.clone(), [b, 8, 4]), &d);
+        let loss = model.loss(&sched, cond, a, &mut Rng::new(3));
+        losses.push(loss.clone().into_scalar());
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(1e-3, model, grads);
+    }
+    assert!(losses.iter().all(|l| l.is_finite()));
+    assert!(losses[29] < 0.3 * losses[0], "{losses:?}");
+}
