@@ -37,7 +37,7 @@ enum Cmd {
     /// Policy tools.
     #[command(subcommand)]
     Policy(PolicyCmd),
-    /// Train an iDP3 policy on a zarr training store into a run directory.
+    /// Train a policy (iDP3, DP3 or DP) on a zarr store or MCAP demonstrations into a run directory.
     Train(TrainArgs),
     /// Generate synthetic demonstrations with the scripted teleoperator, one MCAP file each.
     Demos(DemosArgs),
@@ -305,7 +305,7 @@ impl BackendArg {
 
 #[derive(Subcommand)]
 enum PolicyCmd {
-    /// Parameter count of each module of the iDP3 policy.
+    /// Parameter count of each module of a policy (any method).
     Describe(DescribeArgs),
 }
 
@@ -327,9 +327,9 @@ struct DescribeArgs {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum ProfileArg {
-    /// iDP3 at the published sizes.
+    /// The published sizes.
     Paper,
-    /// iDP3 scaled down to train in minutes on two cores.
+    /// Scaled down to train in minutes on two cores.
     Cpu,
     /// DP3's network (MLP encoder, U-Net [512, 1024, 2048], horizon 4); for `train` and
     /// `describe` the same as `--method dp3 --profile paper`.
