@@ -39,8 +39,12 @@ pub struct DemoConfig {
     pub max_seconds: f64,
     /// Points per recorded egocentric / third-person cloud (iDP3 records 10000).
     pub points: usize,
-    /// Points of DP3's world-frame cloud (third view only).
+    /// Points of DP3's world-frame cloud.
     pub world_points: usize,
+    /// Also record DP3's world-frame cloud from the head camera in the egocentric view (the
+    /// third-person view always records it). Off by default: its farthest-point sampling costs
+    /// about as much as the rest of the sensing.
+    pub world_cloud_in_ego: bool,
     /// Side of the recorded RGB image (224 for the image baseline), resized from the recorded
     /// view's colour frame.
     pub rgb_size: u32,
@@ -59,6 +63,7 @@ impl Default for DemoConfig {
             max_seconds: 600.0,
             points: 10_000,
             world_points: 1024,
+            world_cloud_in_ego: false,
             rgb_size: 224,
             camera_mode: L515Mode::Qvga,
             noise: NoiseConfig::default(),
@@ -465,7 +470,19 @@ pub fn generate_one(
                 );
                 (Some(c), Some(w), f)
             }
-            None => (None, None, ego_frame),
+            None => {
+                let w = config.world_cloud_in_ego.then(|| {
+                    world_cloud(
+                        &ego_frame.depth,
+                        Some(&ego_frame.color),
+                        &ego_frame.intrinsics,
+                        &ego_pose,
+                        workspace,
+                        config.world_points,
+                    )
+                });
+                (None, w, ego_frame)
+            }
         };
         let t_rgb = Instant::now();
         stages.sensing += (t_rgb - t_sense).as_secs_f64();

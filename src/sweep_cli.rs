@@ -8,7 +8,7 @@ use idp3::experiment::plan::{plan, Plan};
 use idp3::experiment::report::{collect, write_report};
 use idp3::experiment::run::{self, SweepDirs};
 use idp3::experiment::slurm::{script, SlurmOptions};
-use idp3::experiment::{Experiment, ProfileName, QUICK_EXPERIMENT_NAME};
+use idp3::experiment::{Experiment, Profile, QUICK_EXPERIMENT_NAME};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args)]
@@ -24,8 +24,8 @@ pub struct SweepArgs {
 struct SweepRunArgs {
     /// Experiment file (`experiments/*.toml`); default: the embedded quick grid.
     file: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = ProfileName::Cpu)]
-    profile: ProfileName,
+    #[arg(long, value_enum, default_value_t = Profile::Cpu)]
+    profile: Profile,
     /// Sweep directory (default: runs/NAME-PROFILE).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -55,8 +55,8 @@ enum SweepCmd {
 #[derive(Args)]
 struct PlanArgs {
     file: PathBuf,
-    #[arg(long, value_enum, default_value_t = ProfileName::Cpu)]
-    profile: ProfileName,
+    #[arg(long, value_enum, default_value_t = Profile::Cpu)]
+    profile: Profile,
     #[arg(long)]
     out: PathBuf,
 }
@@ -98,7 +98,7 @@ struct CollectArgs {
     json: bool,
 }
 
-fn load(file: Option<&Path>, profile: ProfileName) -> Result<Plan> {
+fn load(file: Option<&Path>, profile: Profile) -> Result<Plan> {
     Ok(match file {
         Some(f) => {
             let (e, base) = Experiment::load(f)?;

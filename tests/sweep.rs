@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 
 use idp3::experiment::plan::{plan, Plan};
 use idp3::experiment::report::{mean_ci95, paper_rate, t95};
-use idp3::experiment::{Experiment, ProfileName};
+use idp3::experiment::{Experiment, Profile};
+use idp3::policy::PolicyConfig;
 
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_idp3")
@@ -22,9 +23,10 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
-/// Two methods in one setting at a budget that runs in seconds: one demonstration of one round,
+/// Three methods in one setting at a budget that runs in seconds: one demonstration of one round,
 /// a few training steps with a checkpoint every two, a 45-step evaluation. The third method is
-/// the image baseline with pretrained weights from an unset variable: skipped, with a note.
+/// the image baseline with pretrained weights from an unset variable: skipped, with a note. DP3
+/// makes the demonstrations record its world-frame cloud from the head camera.
 const TINY: &str = r#"
 name = "tiny"
 title = "Tiny"
@@ -62,6 +64,11 @@ name = "DP (R3M frozen)"
 policy = "dp"
 pretrained = { env = "IDP3_TEST_WEIGHTS_THAT_ARE_NOT_SET", mode = "frozen" }
 
+[[method]]
+name = "DP3"
+policy = "dp3"
+horizon = 4
+
 [[setting]]
 name = "1st-1"
 task = "pick_place"
@@ -77,7 +84,7 @@ fn write_tiny(dir: &Path) -> PathBuf {
 
 fn tiny_plan() -> Plan {
     let e = Experiment::parse(TINY, "tiny.toml", Path::new(".")).unwrap();
-    plan(&e, ProfileName::Cpu, Path::new("."), "tiny.toml").unwrap()
+    plan(&e, Profile::Cpu, Path::new("."), "tiny.toml").unwrap()
 }
 
 /// The columns of `results.csv` that must not depend on interruptions (not the latency).
@@ -121,14 +128,14 @@ fn a_tiny_sweep_runs_end_to_end_and_a_killed_one_resumes_to_the_same_results() {
     );
     assert!(whole.join("charts/tiny.png").is_file());
     let rows = outcomes(&whole);
-    assert_eq!(rows.len(), 4, "{rows:?}");
+    assert_eq!(rows.len(), 5, "{rows:?}");
     assert_eq!(
         rows.iter().filter(|r| r.contains(",done,")).count(),
-        2,
+        3,
         "{rows:?}"
     );
     assert_eq!(rows.iter().filter(|r| r.contains(",skipped,")).count(), 1);
-    // The two iDP3 variants share one demonstration stage and train twice.
+    // The three methods share one demonstration stage and train once each.
     assert_eq!(
         std::fs::read_dir(whole.join("cache/demos"))
             .unwrap()
@@ -139,7 +146,7 @@ fn a_tiny_sweep_runs_end_to_end_and_a_killed_one_resumes_to_the_same_results() {
         std::fs::read_dir(whole.join("cache/train"))
             .unwrap()
             .count(),
-        2
+        3
     );
     // Running it again does nothing and reports the same.
     let o = sweep(&file, &whole);
@@ -205,16 +212,20 @@ fn plans_are_deterministic_and_seeds_follow_the_cell_identity() {
         serde_json::to_string(&a).unwrap(),
         serde_json::to_string(&b).unwrap()
     );
-    assert_eq!(a.cells.len(), 3);
+    assert_eq!(a.cells.len(), 4);
     assert_eq!(a.demos.len(), 1);
-    assert_eq!(a.trains.len(), 2);
+    assert!(
+        a.demos[0].config.world_cloud_in_ego,
+        "DP3 needs world-frame clouds"
+    );
+    assert_eq!(a.trains.len(), 3);
     // A new method in front and the settings reordered: every old cell keeps its id and seeds.
     let mut e = a.experiment.clone();
     let mut extra = e.methods[1].clone();
     extra.name = "iDP3 2048".into();
     extra.points = Some(2048);
     e.methods.insert(0, extra);
-    let c = plan(&e, ProfileName::Cpu, Path::new("."), "x").unwrap();
+    let c = plan(&e, Profile::Cpu, Path::new("."), "x").unwrap();
     for old in &a.cells {
         let new = c.cells.iter().find(|n| n.method == old.method).unwrap();
         assert_ne!(new.index, old.index);
@@ -228,10 +239,13 @@ fn plans_are_deterministic_and_seeds_follow_the_cell_identity() {
     let seeds: std::collections::BTreeSet<u64> = c.trains.iter().map(|t| t.train.seed).collect();
     assert_eq!(seeds.len(), c.trains.len(), "distinct work, distinct seeds");
     // The paper profile is a different plan with the same grid.
-    let p = plan(&a.experiment, ProfileName::Paper, Path::new("."), "x").unwrap();
+    let p = plan(&a.experiment, Profile::Paper, Path::new("."), "x").unwrap();
     assert_eq!(p.cells.len(), a.cells.len());
     assert_ne!(p.cells[0].id, a.cells[0].id);
-    assert_eq!(p.trains[0].policy.encoder_hidden, 128);
+    match &p.trains[0].policy {
+        PolicyConfig::Idp3(c) => assert_eq!(c.encoder_hidden, 128),
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]
@@ -250,7 +264,7 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("3 cells"));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("4 cells"));
     let first = std::fs::read(out.join("plan.json")).unwrap();
     // Planning again into the same directory is a no-op; a different grid is refused.
     let o = Command::new(exe())
@@ -284,7 +298,7 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
             .unwrap()
             .lines()
             .count(),
-        3
+        4
     );
 
     // Cell 2 (the skipped image baseline) from the Slurm variable: done at once.
@@ -309,8 +323,8 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         ),
         (
             Some("SLURM_ARRAY_TASK_ID"),
-            "3",
-            "out of range: the plan has 3 cells",
+            "4",
+            "out of range: the plan has 4 cells",
         ),
     ] {
         let mut cmd = Command::new(exe());
@@ -334,8 +348,8 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert!(report.contains("Not finished (2 cells)"), "{report}");
-    assert!(report.contains("1 of 3 cells finished"), "{report}");
+    assert!(report.contains("Not finished (3 cells)"), "{report}");
+    assert!(report.contains("1 of 4 cells finished"), "{report}");
     // The sbatch file covers the array.
     let o = Command::new(exe())
         .args([
@@ -351,7 +365,7 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         .unwrap();
     assert!(o.status.success());
     let s = std::fs::read_to_string(out.join("sweep.sbatch")).unwrap();
-    assert!(s.contains("#SBATCH --array=0-2%2"), "{s}");
+    assert!(s.contains("#SBATCH --array=0-3%2"), "{s}");
     assert!(s.contains("#SBATCH --partition=gpu"));
     assert!(s.contains("sweep run-cell"));
     assert!(out.join("logs").is_dir());
@@ -443,7 +457,7 @@ fn shipped_experiments_parse_and_plan() {
         let p = entry.unwrap().path();
         if p.extension().is_some_and(|e| e == "toml") {
             let (e, base) = Experiment::load(&p).unwrap_or_else(|e| panic!("{e}"));
-            for profile in [ProfileName::Cpu, ProfileName::Paper] {
+            for profile in [Profile::Cpu, Profile::Paper] {
                 let pl = plan(&e, profile, &base, &p.display().to_string()).unwrap();
                 assert!(!pl.cells.is_empty());
             }

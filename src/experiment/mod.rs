@@ -23,6 +23,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::policy::diffusion::EncoderKind;
+pub use crate::policy::dp::PretrainedMode;
+pub use crate::policy::{Method, Profile};
 use crate::scene::Scene;
 use crate::sensor::View;
 use crate::sim::task::TaskKind;
@@ -68,27 +70,6 @@ impl ExperimentError {
     }
 }
 
-/// Which sizes and budgets a sweep uses: `cpu` finishes on a 2-core machine, `paper` is the
-/// published configuration for GPUs. The same grid, different numbers.
-#[derive(
-    Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Hash,
-)]
-#[serde(rename_all = "snake_case")]
-pub enum ProfileName {
-    #[default]
-    Cpu,
-    Paper,
-}
-
-impl ProfileName {
-    pub fn name(self) -> &'static str {
-        match self {
-            ProfileName::Cpu => "cpu",
-            ProfileName::Paper => "paper",
-        }
-    }
-}
-
 /// The budget of one profile.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -130,18 +111,6 @@ pub struct Profiles {
     pub paper: ProfileSpec,
 }
 
-/// The policy family a method trains.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
-#[serde(rename_all = "snake_case")]
-pub enum MethodKind {
-    /// iDP3 (the pyramid conv encoder on egocentric camera-frame clouds), or a variant of it.
-    Idp3,
-    /// DP3: world-frame cropped clouds, the MLP encoder, horizon 4.
-    Dp3,
-    /// Image Diffusion Policy (ResNet18 with GroupNorm on 224x224 RGB).
-    Dp,
-}
-
 /// A user-supplied ResNet18 weight file for the image baseline (the paper's R3M variants).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -154,13 +123,9 @@ pub struct PretrainedSpec {
     pub env: Option<String>,
     /// `frozen` or `fine_tuned`.
     pub mode: PretrainedMode,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
-#[serde(rename_all = "snake_case")]
-pub enum PretrainedMode {
-    Frozen,
-    FineTuned,
+    /// Prepended to every key (e.g. `module.convnet.` for R3M's files).
+    #[serde(default)]
+    pub prefix: String,
 }
 
 /// One row of a table: a policy and the values it changes from its family's profile.
@@ -169,7 +134,7 @@ pub enum PretrainedMode {
 pub struct MethodSpec {
     /// The row's name in the report (e.g. "iDP3", "Linear (DP3)").
     pub name: String,
-    pub policy: MethodKind,
+    pub policy: Method,
     /// iDP3 variants: the point encoder of the encoder ablation.
     #[serde(default)]
     pub encoder: Option<EncoderKind>,
@@ -263,10 +228,10 @@ impl Experiment {
         Ok(e)
     }
 
-    pub fn profile(&self, p: ProfileName) -> &ProfileSpec {
+    pub fn profile(&self, p: Profile) -> &ProfileSpec {
         match p {
-            ProfileName::Cpu => &self.profile.cpu,
-            ProfileName::Paper => &self.profile.paper,
+            Profile::Cpu => &self.profile.cpu,
+            Profile::Paper => &self.profile.paper,
         }
     }
 
@@ -351,14 +316,14 @@ impl Experiment {
                     ));
                 }
             }
-            if m.policy != MethodKind::Idp3 && m.encoder.is_some() {
+            if m.policy != Method::Idp3 && m.encoder.is_some() {
                 return Err(bad(
                     f("encoder"),
                     format!("{:?}", m.encoder),
                     "only iDP3 variants choose a point encoder",
                 ));
             }
-            if m.policy == MethodKind::Dp && m.points.is_some() {
+            if m.policy == Method::Dp && m.points.is_some() {
                 return Err(bad(
                     f("points"),
                     format!("{:?}", m.points),
@@ -366,7 +331,7 @@ impl Experiment {
                 ));
             }
             if let Some(p) = &m.pretrained {
-                if m.policy != MethodKind::Dp {
+                if m.policy != Method::Dp {
                     return Err(bad(
                         f("pretrained"),
                         "{..}".into(),

@@ -12,10 +12,13 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Experiment, ExperimentError, MethodKind, MethodSpec, ProfileName, SettingSpec};
+use super::{Experiment, ExperimentError, MethodSpec, Profile, SettingSpec};
 use crate::demos::DemoConfig;
-use crate::policy::diffusion::Idp3Config;
+use std::path::PathBuf;
+
+use crate::policy::dp::PretrainedEncoder;
 use crate::policy::train::TrainConfig;
+use crate::policy::{CloudFrame, PolicyConfig};
 use crate::scene::Scene;
 use crate::sensor::View;
 use crate::sim::task::TaskKind;
@@ -39,7 +42,7 @@ pub struct DemoStage {
 pub struct TrainStage {
     pub key: String,
     pub demo_key: String,
-    pub policy: Idp3Config,
+    pub policy: PolicyConfig,
     /// The training configuration, its seed derived from the key.
     pub train: TrainConfig,
     pub replicate: u32,
@@ -81,7 +84,7 @@ pub struct Plan {
     pub experiment: Experiment,
     /// The file it came from, for the report.
     pub source: String,
-    pub profile: ProfileName,
+    pub profile: Profile,
     pub version: String,
     pub demos: Vec<DemoStage>,
     pub trains: Vec<TrainStage>,
@@ -123,36 +126,46 @@ pub fn seed_of(key: &str) -> u64 {
     u64::from_str_radix(&key[..16.min(key.len())], 16).unwrap_or(0) ^ 0x1d93_5eed
 }
 
-/// The policy a method trains under a profile, or why it cannot run in this build.
-pub fn resolve_policy(m: &MethodSpec, profile: ProfileName) -> Result<Idp3Config, String> {
-    if let Some(p) = &m.pretrained {
-        if let Some(var) = &p.env {
-            if std::env::var_os(var).is_none() {
-                return Err(format!(
-                    "no pretrained weights: set {var} to a ResNet18 safetensors file"
-                ));
+/// The policy a method trains under a profile, with the method's overrides, or why its cells
+/// cannot run (e.g. no pretrained weights were given).
+pub fn resolve_policy(m: &MethodSpec, profile: Profile) -> Result<PolicyConfig, String> {
+    let mut cfg = PolicyConfig::profile(m.policy, profile);
+    let horizon = |h: usize, n_obs: usize| (h, h + 1 - n_obs);
+    match &mut cfg {
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+            if let Some(e) = m.encoder {
+                c.encoder = e;
+            }
+            if let Some(n) = m.points {
+                c.num_points = n;
+            }
+            if let Some(h) = m.horizon {
+                (c.horizon, c.n_action_steps) = horizon(h, c.n_obs_steps);
             }
         }
-    }
-    let mut cfg = match (m.policy, profile) {
-        (MethodKind::Idp3, ProfileName::Cpu) => Idp3Config::cpu(),
-        (MethodKind::Idp3, ProfileName::Paper) => Idp3Config::paper(),
-        (MethodKind::Dp3 | MethodKind::Dp, _) => {
-            return Err(format!(
-                "method '{}' ({:?}) is not available in this build",
-                m.name, m.policy
-            ))
+        PolicyConfig::Dp(c) => {
+            if let Some(h) = m.horizon {
+                (c.horizon, c.n_action_steps) = horizon(h, c.n_obs_steps);
+            }
+            if let Some(p) = &m.pretrained {
+                let path = match (&p.path, &p.env) {
+                    (Some(path), _) => path.clone(),
+                    (None, Some(var)) => {
+                        std::env::var_os(var).map(PathBuf::from).ok_or_else(|| {
+                            format!(
+                                "no pretrained weights: set {var} to a ResNet18 safetensors file"
+                            )
+                        })?
+                    }
+                    (None, None) => return Err("no pretrained weights given".into()),
+                };
+                c.pretrained = Some(PretrainedEncoder {
+                    path,
+                    mode: p.mode,
+                    prefix: p.prefix.clone(),
+                });
+            }
         }
-    };
-    if let Some(e) = m.encoder {
-        cfg.encoder = e;
-    }
-    if let Some(n) = m.points {
-        cfg.num_points = n;
-    }
-    if let Some(h) = m.horizon {
-        cfg.horizon = h;
-        cfg.n_action_steps = h + 1 - cfg.n_obs_steps;
     }
     cfg.validate()
         .map_err(|e| format!("method '{}': {e}", m.name))?;
@@ -174,6 +187,7 @@ fn train_config(p: &super::ProfileSpec) -> TrainConfig {
 fn demo_stage(
     s: &SettingSpec,
     p: &super::ProfileSpec,
+    world_cloud_in_ego: bool,
     base: &std::path::Path,
     file: &str,
 ) -> Result<DemoStage, ExperimentError> {
@@ -186,6 +200,7 @@ fn demo_stage(
     let config = DemoConfig {
         rounds: p.demo_rounds,
         max_seconds: p.demo_max_seconds,
+        world_cloud_in_ego: world_cloud_in_ego && s.view == View::Ego,
         ..DemoConfig::default()
     };
     let key = content_key("demos", &(&s.task, &s.view, s.demos, &scene, &config));
@@ -205,7 +220,7 @@ fn demo_stage(
 /// file in the report. The result depends only on the file's content and the profile.
 pub fn plan(
     experiment: &Experiment,
-    profile: ProfileName,
+    profile: Profile,
     base: &std::path::Path,
     source: &str,
 ) -> Result<Plan, ExperimentError> {
@@ -219,10 +234,20 @@ pub fn plan(
         trains: Vec::new(),
         cells: Vec::new(),
     };
-    for m in &experiment.methods {
-        let policy = resolve_policy(m, profile);
+    let policies: Vec<Result<PolicyConfig, String>> = experiment
+        .methods
+        .iter()
+        .map(|m| resolve_policy(m, profile))
+        .collect();
+    // Every method of a setting trains on the same demonstrations: recorded with DP3's
+    // world-frame cloud when any method needs it.
+    let world = policies
+        .iter()
+        .flatten()
+        .any(|c| c.inputs().cloud == Some(CloudFrame::World));
+    for (m, policy) in experiment.methods.iter().zip(&policies) {
         for s in &experiment.settings {
-            let demo = demo_stage(s, p, base, source)?;
+            let demo = demo_stage(s, p, world, base, source)?;
             let demo_key = demo.key.clone();
             if plan.demo(&demo_key).is_none() {
                 plan.demos.push(demo);
@@ -249,7 +274,7 @@ pub fn plan(
                     eval: None,
                     skip: None,
                 };
-                match &policy {
+                match policy {
                     Err(why) => {
                         cell.id = content_key("skipped", &(&m.name, &s.name, replicate, why));
                         cell.skip = Some(why.clone());

@@ -21,8 +21,6 @@ use serde::{Deserialize, Serialize};
 
 use super::plan::{Cell, DemoStage, Plan, TrainStage};
 use super::ExperimentError;
-use crate::policy::train::EpisodeData;
-use crate::sensor::View;
 
 /// A lock not refreshed for this long belongs to a dead worker.
 pub const STALE_LOCK_SECS: u64 = 300;
@@ -294,53 +292,9 @@ fn demos_stage(
     Ok(dir.join("demos"))
 }
 
-/// Training data from recorded demonstrations: the cloud of the view the policy is trained on.
-fn episode_data(ds: &crate::record::Dataset, view: View) -> Result<EpisodeData, String> {
-    let mut data = EpisodeData {
-        points: Vec::new(),
-        points_per_frame: 0,
-        state: Vec::new(),
-        action: Vec::new(),
-        episode_ends: ds.episode_ends(),
-    };
-    for ep in ds.episodes() {
-        for f in &ep.frames {
-            let cloud = match view {
-                View::Ego => Some(&f.ego_cloud),
-                View::Third => f.third_cloud.as_ref(),
-            }
-            .ok_or_else(|| {
-                format!(
-                    "{}: tick {} has no {view:?} cloud",
-                    ep.path.display(),
-                    f.tick
-                )
-            })?;
-            if data.points_per_frame == 0 {
-                data.points_per_frame = cloud.len();
-            }
-            if cloud.len() != data.points_per_frame {
-                return Err(format!(
-                    "{}: tick {} has {} points, earlier frames {}",
-                    ep.path.display(),
-                    f.tick,
-                    cloud.len(),
-                    data.points_per_frame
-                ));
-            }
-            data.points
-                .extend(cloud.iter().flat_map(|p| [p[0], p[1], p[2]]));
-            data.state.extend_from_slice(&f.state);
-            data.action.extend_from_slice(&f.action);
-        }
-    }
-    Ok(data)
-}
-
 fn train_stage(
     stage: &TrainStage,
     demos_dir: &Path,
-    view: View,
     dirs: &SweepDirs,
     status: Status<'_>,
 ) -> Result<(PathBuf, f32), ExperimentError> {
@@ -353,16 +307,15 @@ fn train_stage(
     };
     let done = run_stage(&dir, &what, status, |dir| {
         let ds = crate::record::Dataset::load(demos_dir).map_err(|e| cell_err(e.to_string()))?;
-        let data = episode_data(&ds, view).map_err(&cell_err)?;
-        let device = Default::default();
+        let data = crate::policy::episode_data_from_dataset(&ds, &stage.policy.inputs())
+            .map_err(|e| cell_err(e.to_string()))?;
         let steps = stage.train.steps;
-        let summary = crate::policy::train::train::<burn::backend::Autodiff<burn::backend::Flex>>(
+        let summary = crate::policy::train_policy(
             &stage.policy,
             &stage.train,
             &data,
             dir,
             true,
-            &device,
             |step, loss| {
                 if step % 5 == 0 {
                     status(&format!("training: step {step}/{steps}, loss {loss:.4}"));
@@ -439,18 +392,14 @@ pub fn run_cell(
         let label = format!("cell {index} {} / {}", cell.method, cell.setting);
         let tagged = |m: &str| status(&format!("{label}: {m}"));
         let demos_dir = demos_stage(demo, dirs, &tagged)?;
-        let (run_dir, loss) = train_stage(train, &demos_dir, demo.view, dirs, &tagged)?;
+        let (run_dir, loss) = train_stage(train, &demos_dir, dirs, &tagged)?;
         tagged("evaluating");
-        let mut policy = crate::policy::runtime::Idp3Policy::<burn::backend::Flex>::load(
-            &run_dir.join("checkpoint"),
-            Default::default(),
-            eval.seed,
-        )
-        .map_err(|e| ExperimentError::Cell {
-            cell: cell.id[..12].to_string(),
-            what: "loading the trained policy".into(),
-            message: e.to_string(),
-        })?;
+        let mut policy =
+            crate::policy::load_policy(&run_dir, eval.seed).map_err(|e| ExperimentError::Cell {
+                cell: cell.id[..12].to_string(),
+                what: "loading the trained policy".into(),
+                message: e.to_string(),
+            })?;
         let config = crate::eval::EvalConfig {
             episodes: eval.episodes,
             steps: eval.steps,
@@ -458,7 +407,7 @@ pub fn run_cell(
         };
         let steps = eval.steps;
         let s = crate::eval::evaluate(
-            &mut policy,
+            policy.as_mut(),
             &eval.scene,
             cell.task,
             eval.view,
