@@ -239,7 +239,7 @@ impl Controller for TeleopController {
 }
 
 /// Ground-truth poses recorded each tick: cameras, the hands' base links and the objects.
-fn world_poses(sim: &Simulator, cameras: &[(&str, Pose)]) -> Vec<WorldPose> {
+pub(crate) fn world_poses(sim: &Simulator, cameras: &[(&str, Pose)]) -> Vec<WorldPose> {
     let wp = |name: &str, p: Pose| WorldPose {
         name: name.to_string(),
         parent: "world".into(),

@@ -17,7 +17,9 @@ use serde::{Deserialize, Serialize};
 use crate::hardware::{ControlLoop, Controller, JointState, SafetyConfig, SafetyLayer, SimBackend};
 use crate::policy::registry::CloudFrame;
 use crate::policy::runtime::{Observation, Policy};
-use crate::record::RgbImage;
+use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord, RgbImage};
+use crate::sensor::pointcloud::Point;
+use rapier3d::math::Pose;
 use crate::robot::{JointLayout, RobotModel};
 use crate::scene::Scene;
 use crate::sensor::pointcloud::{egocentric_cloud, world_cloud};
@@ -40,6 +42,9 @@ pub struct EvalConfig {
     pub camera_mode: L515Mode,
     pub noise: NoiseConfig,
     pub sim: SimConfig,
+    /// Record every episode as `episode_NNN.mcap` in the output directory (the same format as
+    /// demonstrations: the frames the policy saw, state, action, task events, ground truth).
+    pub record: bool,
 }
 
 impl Default for EvalConfig {
@@ -50,6 +55,7 @@ impl Default for EvalConfig {
             camera_mode: L515Mode::Qvga,
             noise: NoiseConfig::default(),
             sim: SimConfig::default(),
+            record: false,
         }
     }
 }
@@ -102,6 +108,8 @@ pub enum EvalError {
     Robot(#[from] crate::robot::RobotError),
     #[error("cannot write {file}: {message}")]
     Io { file: String, message: String },
+    #[error(transparent)]
+    Record(#[from] crate::record::RecordError),
 }
 
 /// The policy as a HAL controller: it plays its action chunk tick by tick and asks for a new one
@@ -243,7 +251,35 @@ pub fn evaluate(
         let mut rng = Rng::derive(ep_seed, "eval-cloud");
         let inputs = controller.policy.inputs();
         let workspace = workspace_box(scene);
+        let state_layout = controller.state_layout.clone();
+        let to_action = state_layout.mapping_into(&controller.action_layout);
+        let action_len = controller.action_layout.len();
+        let mut writer = match config.record {
+            true => Some(EpisodeWriter::create(
+                &out.join(format!("episode_{episode:03}.mcap")),
+                &EpisodeMeta {
+                    task: task_kind.name().into(),
+                    scene: scene.name.clone(),
+                    scene_file: scene.name.clone(),
+                    seed: ep_seed,
+                    view: summary.view.clone(),
+                    control_period: config.sim.control_period,
+                    config: serde_json::json!({ "eval_episode": episode, "steps": config.steps }),
+                    crate_version: env!("CARGO_PKG_VERSION").into(),
+                    state_names: state_layout.names().iter().map(|s| s.to_string()).collect(),
+                    action_names: controller
+                        .action_layout
+                        .names()
+                        .iter()
+                        .map(|s| s.to_string())
+                        .collect(),
+                },
+            )?),
+            false => None,
+        };
         for tick in 0..config.steps {
+            // What this tick's record shows: the cloud and image the policy saw, if it saw one.
+            let mut seen: Option<(Vec<Point>, Option<RgbImage>, Pose)> = None;
             if controller.needs_frame() {
                 let sim = &backend.inner().sim;
                 let geo = SceneGeometry::from_sim(sim);
@@ -271,12 +307,66 @@ pub fn evaluate(
                         RGB_SIZE,
                     ),
                 });
-                controller.frame =
-                    Some((cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(), image));
+                controller.frame = Some((
+                    cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(),
+                    image.clone(),
+                ));
+                if writer.is_some() {
+                    seen = Some((cloud, image, pose));
+                }
             }
-            control.tick(&mut backend, &mut controller, start, tick, &mut |_| {})?;
-            task.update(&mut backend.inner_mut().sim);
+            let time = backend.inner().sim.time();
+            let poses = match (&writer, &seen) {
+                (Some(_), Some((_, _, pose))) => {
+                    crate::demos::world_poses(&backend.inner().sim, &[("camera_optical_frame", *pose)])
+                }
+                (Some(_), None) => crate::demos::world_poses(&backend.inner().sim, &[]),
+                (None, _) => Vec::new(),
+            };
+            let mut sent: Option<(Vec<f32>, Vec<f32>)> = None;
+            control.tick(&mut backend, &mut controller, start, tick, &mut |r| {
+                if config.record {
+                    let mut action = vec![0.0f32; action_len];
+                    for (i, m) in to_action.iter().enumerate() {
+                        if let (Some(a), Some(v)) = (m, r.sent.get(i)) {
+                            action[*a] = *v;
+                        }
+                    }
+                    sent = Some((r.state.positions.clone(), action));
+                }
+            })?;
+            let events = task.update(&mut backend.inner_mut().sim);
+            if let Some(w) = writer.as_mut() {
+                let (state, action) = sent.unwrap_or_default();
+                let (cloud, rgb, world) = match seen {
+                    Some((c, i, _)) if inputs.cloud == Some(CloudFrame::World) => (Vec::new(), i, Some(c)),
+                    Some((c, i, _)) => (c, i, None),
+                    None => (Vec::new(), None, None),
+                };
+                let (ego_cloud, third_cloud) = match view {
+                    View::Ego => (cloud, None),
+                    View::Third => (Vec::new(), Some(cloud)),
+                };
+                w.write_frame(&FrameRecord {
+                    tick,
+                    time,
+                    state,
+                    action,
+                    ego_cloud,
+                    third_cloud,
+                    world_cloud: world,
+                    rgb,
+                    events: events
+                        .iter()
+                        .filter_map(|e| serde_json::to_value(e).ok())
+                        .collect(),
+                    poses,
+                })?;
+            }
             progress(episode, tick, task.stats());
+        }
+        if let Some(w) = writer {
+            w.finish()?;
         }
         let st = task.stats().clone();
         let r = EpisodeResult {

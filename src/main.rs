@@ -76,6 +76,9 @@ struct EvalArgs {
     /// Output directory (default: RUN_DIR/eval-TASK-SCENE-sSEED).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Also record every episode as OUT/episode_NNN.mcap (opens in Foxglove or Rerun).
+    #[arg(long)]
+    record: bool,
     /// Inference backend: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
     #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
     backend: BackendArg,
@@ -967,6 +970,7 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     let config = idp3::eval::EvalConfig {
         episodes: a.episodes,
         steps: a.steps,
+        record: a.record,
         ..Default::default()
     };
     let pb = ProgressBar::new(a.episodes as u64 * a.steps);

@@ -94,12 +94,29 @@ fn evaluation_counts_what_the_staged_episode_counted() {
             &EvalConfig {
                 episodes: 1,
                 steps: ticks,
+                // The second run records its episode: the recording changes nothing.
+                record: run == 1,
                 ..EvalConfig::default()
             },
             &out,
             |_, _, _| {},
         )
         .unwrap();
+        if run == 1 {
+            let (meta, rec) = idp3::record::read_episode(&out.join("episode_000.mcap")).unwrap();
+            assert_eq!(meta.task, "pick_place");
+            assert_eq!(rec.len() as u64, ticks);
+            let ends = rec
+                .iter()
+                .flat_map(|f| &f.events)
+                .filter(|e| e["event"] == "round_end")
+                .count();
+            assert_eq!(ends as u32, s.rounds);
+            // The frames the policy saw carry their cloud; the others none.
+            let seen = rec.iter().filter(|f| !f.ego_cloud.is_empty()).count();
+            assert_eq!(seen, policy.frames_seen);
+            assert!(rec.iter().all(|f| f.action.len() == 25 && f.state.len() == 32));
+        }
         assert_eq!(
             (s.rounds, s.successes, s.attempts),
             (stats.rounds, stats.successes, stats.attempts)
