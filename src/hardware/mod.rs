@@ -12,8 +12,14 @@
 //!
 //! Decorators wrap a backend and are backends themselves: [`safety::SafetyLayer`] limits every
 //! command.
+//!
+//! Protocol codecs ([`msgpack`], [`gr1_protocol`], [`inspire`]) are always compiled so CI tests
+//! them byte for byte.
 
 pub mod control_loop;
+pub mod gr1_protocol;
+pub mod inspire;
+pub mod msgpack;
 pub mod safety;
 pub mod sim_backend;
 
