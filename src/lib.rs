@@ -8,6 +8,7 @@ pub mod bench;
 pub mod control;
 pub mod data;
 pub mod demos;
+pub mod deploy;
 pub mod eval;
 pub mod hardware;
 pub mod policy;

@@ -45,6 +45,34 @@ enum Cmd {
     /// Convert recordings to other formats.
     #[command(subcommand)]
     Export(ExportCmd),
+    /// Run a trained policy on the simulated or the real GR1 through the safety layer and
+    /// watchdog (`--dry-run`: read state and print the commands instead of sending them).
+    Deploy(DeployArgs),
+}
+
+#[derive(Args)]
+struct DeployArgs {
+    #[arg(long, value_enum)]
+    backend: idp3::deploy::BackendKind,
+    /// A run directory from `idp3 train` (its `checkpoint/`) or a checkpoint directory.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Deploy configuration (TOML); default: the embedded one (`idp3::deploy::DEFAULT_CONFIG`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Policy control ticks after the start-up ramp.
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    /// Connect and read, print the commands, send nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Record the run as an MCAP episode (the format `idp3 demos` writes).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -940,6 +968,49 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn cmd_deploy(a: DeployArgs) -> Result<()> {
+    let config = match &a.config {
+        Some(p) => idp3::deploy::DeployConfig::load(p)?,
+        None => idp3::deploy::DeployConfig::embedded()?,
+    };
+    let opts = idp3::deploy::DeployOptions {
+        backend: a.backend,
+        checkpoint: a.checkpoint,
+        config,
+        steps: a.steps,
+        dry_run: a.dry_run,
+        record: a.record,
+        seed: a.seed,
+    };
+    let stop = idp3::deploy::ctrl_c_flag()?;
+    let r = idp3::deploy::deploy(&opts, Box::new(std::io::stdout()), stop)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "deploy on {}{}: {} start-up ticks, {} policy ticks, {} policy calls, {} safety events{}{}",
+            r.backend,
+            if r.dry_run { " (dry run)" } else { "" },
+            r.startup_ticks,
+            r.policy_ticks,
+            r.policy_calls,
+            r.safety_events,
+            r.stopped
+                .as_ref()
+                .map(|s| format!("; stopped: {s}"))
+                .unwrap_or_default(),
+            r.record
+                .as_ref()
+                .map(|p| format!("; recorded to {}", p.display()))
+                .unwrap_or_default(),
+        );
+    }
+    if let Some(s) = &r.stopped {
+        anyhow::bail!("the deployment stopped early: {s}");
+    }
+    Ok(())
+}
+
 fn cmd_export_zarr(a: ExportZarrArgs) -> Result<()> {
     let ds = idp3::record::Dataset::load(&a.dir)?;
     let mut store = idp3::data::ReplayStore {
@@ -1037,6 +1108,7 @@ fn main() -> Result<()> {
         Cmd::Demos(a) => cmd_demos(a),
         Cmd::Export(ExportCmd::Zarr(a)) => cmd_export_zarr(a),
         Cmd::Eval(a) => cmd_eval(a),
+        Cmd::Deploy(a) => cmd_deploy(a),
         Cmd::Bench(BenchCmd::Sim(a)) => cmd_bench_sim(a),
         Cmd::Bench(BenchCmd::Render(a)) => cmd_bench_render(a),
         Cmd::Bench(BenchCmd::Policy(a)) => cmd_bench_policy(a),

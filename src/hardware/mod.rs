@@ -10,24 +10,37 @@
 //! - [`DepthCamera`]: named depth cameras (the L515 on the head, a third-person one), each frame
 //!   in the same form whether rendered or read from a device.
 //!
-//! Decorators wrap a backend and are backends themselves: [`safety::SafetyLayer`] limits every
-//! command.
+//! - [`MotorPower`]: enable, hold position, disable; every backend has it, so every stop path
+//!   (watchdog, Ctrl-C, a lost link) ends the same way: hold, then disable.
 //!
-//! Protocol codecs ([`msgpack`], [`gr1_protocol`], [`inspire`]) are always compiled so CI tests
-//! them byte for byte.
+//! Decorators wrap a backend and are backends themselves: [`safety::SafetyLayer`] limits every
+//! command, [`watchdog::Watchdog`] stops on stale inputs, [`decorators::Recording`] logs what
+//! reaches the backend and [`decorators::DryRun`] prints commands instead of sending them.
+//!
+//! Backends: [`SimBackend`] and [`gr1::Gr1Backend`] (the Fourier robot server over a
+//! [`gr1::Gr1Transport`], zenoh behind the `gr1` feature, plus the Inspire hands over UDP).
+//! Protocol codecs ([`msgpack`], [`gr1_protocol`], [`inspire`], [`realsense`]'s frame stream) are
+//! always compiled so CI tests them byte for byte.
 
 pub mod control_loop;
+pub mod decorators;
+pub mod gr1;
 pub mod gr1_protocol;
+#[cfg(feature = "gr1")]
+pub mod gr1_zenoh;
 pub mod inspire;
 pub mod msgpack;
+pub mod realsense;
 pub mod safety;
 pub mod sim_backend;
+pub mod watchdog;
 
 use crate::robot::JointLayout;
 
 pub use control_loop::{ControlLoop, Controller, LoopSummary, TickRecord};
 pub use safety::{SafetyConfig, SafetyEvent, SafetyLayer};
 pub use sim_backend::SimBackend;
+pub use watchdog::{Watchdog, WatchdogConfig};
 
 /// Errors a backend or the loop reports.
 #[derive(Debug, thiserror::Error)]
@@ -40,6 +53,19 @@ pub enum HalError {
     WidthMismatch { expected: usize, got: usize },
     #[error("controller failed at tick {tick}: {message}")]
     Controller { tick: u64, message: String },
+    #[error("backend '{backend}': connection lost: {message}")]
+    Disconnected { backend: String, message: String },
+    #[error("backend '{backend}': the motors are disabled")]
+    MotorsDisabled { backend: String },
+    #[error("safety stop: {reason}; the motors were held, then disabled")]
+    SafetyStop { reason: String },
+    #[error(
+        "{what} is not in this build: rebuild with `cargo build --release --features {feature}`"
+    )]
+    FeatureMissing {
+        feature: &'static str,
+        what: &'static str,
+    },
     #[error("backend '{backend}' has no camera '{camera}' (it has: {available})")]
     NoSuchCamera {
         backend: String,
@@ -86,4 +112,70 @@ pub trait DepthCamera {
 pub trait RobotBackend: JointStateReader + JointCommander + Clock {
     fn name(&self) -> &str;
     fn layout(&self) -> &JointLayout;
+}
+
+/// Whether the motors are driven.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PowerState {
+    Enabled,
+    /// Commanded to stay where they are; new targets are not followed.
+    Holding,
+    Disabled,
+}
+
+/// Motor power: the capability every stop path needs.
+pub trait MotorPower {
+    /// Powers the motors on at their measured position (nothing moves).
+    fn enable(&mut self) -> Result<(), HalError>;
+    /// Keeps the current position.
+    fn hold(&mut self) -> Result<(), HalError>;
+    /// Turns the motors off (robot: `control/enable OFF`). Further commands fail.
+    fn disable(&mut self) -> Result<(), HalError>;
+    fn power(&self) -> PowerState;
+}
+
+/// The wall clock from construction, for real hardware: waiting sleeps.
+#[derive(Clone, Debug)]
+pub struct WallClock {
+    start: std::time::Instant,
+}
+
+impl Default for WallClock {
+    fn default() -> Self {
+        Self {
+            start: std::time::Instant::now(),
+        }
+    }
+}
+
+impl Clock for WallClock {
+    fn now(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        let dt = t - self.now();
+        if dt > 0.0 {
+            std::thread::sleep(std::time::Duration::from_secs_f64(dt));
+        }
+        Ok(())
+    }
+}
+
+/// A clock that jumps to whatever time is awaited: deterministic tests of wall-clock backends.
+#[derive(Clone, Debug, Default)]
+pub struct ManualClock {
+    pub t: f64,
+}
+
+impl Clock for ManualClock {
+    fn now(&self) -> f64 {
+        self.t
+    }
+
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.t = self.t.max(t);
+        Ok(())
+    }
 }

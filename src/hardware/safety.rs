@@ -3,6 +3,10 @@
 //! stays in force), targets are clamped to the joint position limits (optionally tighter practical
 //! limits) and to a per-tick step derived from the joint speed limits. What it changed is recorded
 //! as [`SafetyEvent`]s.
+//!
+//! [`SafetyConfig::gr1_practical`] is the profile for the real robot: the narrower position and
+//! velocity limits Fourier's own GR1T2 teleoperation uses (reference section 1.7) on top of the
+//! URDF ones, and half the URDF speed per tick.
 
 use serde::{Deserialize, Serialize};
 
@@ -18,6 +22,8 @@ pub struct SafetyConfig {
     pub speed_fraction: f32,
     /// Tighter position limits by channel name: (name, low, high).
     pub position_overrides: Vec<(String, f32, f32)>,
+    /// Tighter speed limits (channel units per second) by channel name: (name, max speed).
+    pub velocity_overrides: Vec<(String, f32)>,
 }
 
 impl Default for SafetyConfig {
@@ -26,7 +32,83 @@ impl Default for SafetyConfig {
             period: 1.0 / 15.0,
             speed_fraction: 1.0,
             position_overrides: Vec::new(),
+            velocity_overrides: Vec::new(),
         }
+    }
+}
+
+impl SafetyConfig {
+    /// The real robot's profile (reference 1.7, Fourier `gr1t2_legacy_inspire.yaml`): shoulder
+    /// pitch [-2.27, 0.3], shoulder roll L [0, 1.57] / R [-1.57, 0], shoulder yaw [-2.09, 2.09],
+    /// elbow [-2.27, 0.3], waist yaw [-0.5, 0.5], waist pitch [-0.08, 0.35], wrist pitch
+    /// [-0.6, 0.6], wrist roll [-0.87, 0.87]; speeds waist yaw 1.0, waist pitch 0.3, head 1.0,
+    /// arms 2 pi rad/s; and half the URDF speed at most.
+    pub fn gr1_practical(period: f64) -> Self {
+        let mut position_overrides = vec![
+            ("waist_yaw".to_string(), -0.5, 0.5),
+            ("waist_pitch".to_string(), -0.08, 0.35),
+        ];
+        let mut velocity_overrides = vec![
+            ("waist_yaw".to_string(), 1.0),
+            ("waist_pitch".to_string(), 0.3),
+            ("head_pitch".to_string(), 1.0),
+            ("head_roll".to_string(), 1.0),
+            ("head_yaw".to_string(), 1.0),
+        ];
+        for side in ["left", "right"] {
+            let roll = if side == "left" {
+                (0.0, 1.57)
+            } else {
+                (-1.57, 0.0)
+            };
+            for (joint, lo, hi) in [
+                ("shoulder_pitch", -2.27, 0.3),
+                ("shoulder_roll", roll.0, roll.1),
+                ("shoulder_yaw", -2.09, 2.09),
+                ("elbow_pitch", -2.27, 0.3),
+                ("wrist_pitch", -0.6, 0.6),
+                ("wrist_roll", -0.87, 0.87),
+            ] {
+                position_overrides.push((format!("{side}_{joint}"), lo, hi));
+            }
+            for joint in [
+                "shoulder_pitch",
+                "shoulder_roll",
+                "shoulder_yaw",
+                "elbow_pitch",
+                "wrist_yaw",
+                "wrist_roll",
+                "wrist_pitch",
+            ] {
+                velocity_overrides.push((format!("{side}_{joint}"), std::f32::consts::TAU));
+            }
+        }
+        Self {
+            period,
+            speed_fraction: 0.5,
+            position_overrides,
+            velocity_overrides,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.period > 0.0 && self.period.is_finite()) {
+            return Err(format!("`period` = {}: must be positive", self.period));
+        }
+        if !(self.speed_fraction > 0.0 && self.speed_fraction <= 1.0) {
+            return Err(format!(
+                "`speed_fraction` = {}: must be in (0, 1]",
+                self.speed_fraction
+            ));
+        }
+        for (name, v) in &self.velocity_overrides {
+            if !(*v > 0.0 && v.is_finite()) {
+                return Err(format!(
+                    "`velocity_overrides` for '{name}' = {v}: must be positive"
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -48,6 +130,70 @@ pub enum SafetyEvent {
     RejectedNonFinite { channel: String, value: f32 },
 }
 
+/// The limits a [`SafetyConfig`] gives on a layout, per channel.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Limits {
+    pub lower: Vec<f32>,
+    pub upper: Vec<f32>,
+    /// Largest change per tick.
+    pub max_step: Vec<f32>,
+}
+
+/// Resolves the URDF limits of `layout` with the config's overrides; errors name the channel.
+pub fn resolve_limits(
+    layout: &JointLayout,
+    config: &SafetyConfig,
+    backend: &str,
+) -> Result<Limits, HalError> {
+    let err = |message: String| HalError::Backend {
+        backend: backend.into(),
+        message,
+    };
+    config
+        .validate()
+        .map_err(|m| err(format!("safety config: {m}")))?;
+    let mut lower: Vec<f32> = layout.channels().iter().map(|c| c.lower).collect();
+    let mut upper: Vec<f32> = layout.channels().iter().map(|c| c.upper).collect();
+    for (name, lo, hi) in &config.position_overrides {
+        let i = layout
+            .index_of(name)
+            .ok_or_else(|| err(format!("safety override names unknown channel '{name}'")))?;
+        if !(lo <= hi) {
+            return Err(err(format!(
+                "safety override for '{name}' has low {lo} above high {hi}"
+            )));
+        }
+        let (l, u) = (lower[i].max(*lo), upper[i].min(*hi));
+        if !(l <= u) {
+            return Err(err(format!(
+                "safety override for '{name}' [{lo}, {hi}] does not overlap its limits [{}, {}]",
+                lower[i], upper[i]
+            )));
+        }
+        lower[i] = l;
+        upper[i] = u;
+    }
+    let mut speed: Vec<f32> = layout
+        .channels()
+        .iter()
+        .map(|c| c.max_speed * config.speed_fraction)
+        .collect();
+    for (name, v) in &config.velocity_overrides {
+        let i = layout.index_of(name).ok_or_else(|| {
+            err(format!(
+                "safety velocity override names unknown channel '{name}'"
+            ))
+        })?;
+        speed[i] = speed[i].min(*v);
+    }
+    let max_step = speed.iter().map(|v| v * config.period as f32).collect();
+    Ok(Limits {
+        lower,
+        upper,
+        max_step,
+    })
+}
+
 pub struct SafetyLayer<B> {
     inner: B,
     lower: Vec<f32>,
@@ -60,34 +206,13 @@ pub struct SafetyLayer<B> {
 
 impl<B: RobotBackend> SafetyLayer<B> {
     pub fn new(inner: B, config: &SafetyConfig) -> Result<Self, HalError> {
-        let layout = inner.layout();
-        let mut lower: Vec<f32> = layout.channels().iter().map(|c| c.lower).collect();
-        let mut upper: Vec<f32> = layout.channels().iter().map(|c| c.upper).collect();
-        for (name, lo, hi) in &config.position_overrides {
-            let i = layout.index_of(name).ok_or_else(|| HalError::Backend {
-                backend: inner.name().into(),
-                message: format!("safety override names unknown channel '{name}'"),
-            })?;
-            if !(lo <= hi) {
-                return Err(HalError::Backend {
-                    backend: inner.name().into(),
-                    message: format!("safety override for '{name}' has low {lo} above high {hi}"),
-                });
-            }
-            lower[i] = lower[i].max(*lo);
-            upper[i] = upper[i].min(*hi);
-        }
-        let max_step = layout
-            .channels()
-            .iter()
-            .map(|c| c.max_speed * config.speed_fraction * config.period as f32)
-            .collect();
-        let names = layout.names();
+        let limits = resolve_limits(inner.layout(), config, inner.name())?;
+        let names = inner.layout().names();
         Ok(Self {
             inner,
-            lower,
-            upper,
-            max_step,
+            lower: limits.lower,
+            upper: limits.upper,
+            max_step: limits.max_step,
             names,
             last_target: None,
             events: Vec::new(),
@@ -212,7 +337,35 @@ impl<B: super::DepthCamera> super::DepthCamera for SafetyLayer<B> {
     }
 }
 
+impl<B: RobotBackend + super::MotorPower> super::MotorPower for SafetyLayer<B> {
+    fn enable(&mut self) -> Result<(), HalError> {
+        self.inner.enable()
+    }
+
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.inner.hold()
+    }
+
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.inner.disable()
+    }
+
+    fn power(&self) -> super::PowerState {
+        self.inner.power()
+    }
+}
+
 impl<B> SafetyLayer<B> {
+    /// The per-channel position limits in force (URDF and overrides), low and high.
+    pub fn limits(&self) -> (&[f32], &[f32]) {
+        (&self.lower, &self.upper)
+    }
+
+    /// The largest change per tick of every channel.
+    pub fn max_step(&self) -> &[f32] {
+        &self.max_step
+    }
+
     /// The last target the layer let through, if any.
     pub fn last_target(&self) -> Option<&[f32]> {
         self.last_target.as_deref()

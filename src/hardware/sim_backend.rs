@@ -1,8 +1,13 @@
 //! The simulator as a HAL backend. Commands start a first-order hold over one control period;
 //! waiting on the clock advances physics.
+//!
+//! Motor power: the simulated servos have no torque-off mode, so [`MotorPower::disable`] freezes
+//! the servo reference at the measured pose and refuses further commands
+//! ([`HalError::MotorsDisabled`]), the observable part of a disabled robot that tests rely on.
 
 use super::{
-    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, RobotBackend,
+    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
+    PowerState, RobotBackend,
 };
 use crate::robot::JointLayout;
 use crate::sensor::{DepthFrame, SimCamera};
@@ -13,6 +18,7 @@ pub struct SimBackend {
     /// Duration over which a new target is ramped in (the control period).
     hold: f64,
     cameras: Vec<SimCamera>,
+    power: PowerState,
 }
 
 impl SimBackend {
@@ -22,6 +28,7 @@ impl SimBackend {
             sim,
             hold,
             cameras: Vec::new(),
+            power: PowerState::Enabled,
         }
     }
 
@@ -51,7 +58,14 @@ impl JointStateReader for SimBackend {
 
 impl JointCommander for SimBackend {
     fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
-        self.sim.command(targets, self.hold).map_err(Self::err)
+        if self.power == PowerState::Disabled {
+            return Err(HalError::MotorsDisabled {
+                backend: "sim".into(),
+            });
+        }
+        self.sim.command(targets, self.hold).map_err(Self::err)?;
+        self.power = PowerState::Enabled;
+        Ok(())
     }
 }
 
@@ -98,5 +112,39 @@ impl RobotBackend for SimBackend {
 
     fn layout(&self) -> &JointLayout {
         self.sim.layout()
+    }
+}
+
+impl MotorPower for SimBackend {
+    fn enable(&mut self) -> Result<(), HalError> {
+        if self.power == PowerState::Disabled {
+            self.hold_measured()?;
+        }
+        self.power = PowerState::Enabled;
+        Ok(())
+    }
+
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.hold_measured()?;
+        self.power = PowerState::Holding;
+        Ok(())
+    }
+
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.hold_measured()?;
+        self.power = PowerState::Disabled;
+        Ok(())
+    }
+
+    fn power(&self) -> PowerState {
+        self.power
+    }
+}
+
+impl SimBackend {
+    /// Servo reference to the measured pose, at once.
+    fn hold_measured(&mut self) -> Result<(), HalError> {
+        let q = self.sim.channel_positions();
+        self.sim.command(&q, 0.0).map_err(Self::err)
     }
 }

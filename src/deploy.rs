@@ -1,0 +1,711 @@
+//! Deployment: a trained policy drives the simulated or the real GR1 through the same control
+//! loop, safety layer and camera-to-cloud path as evaluation (`idp3 deploy --backend sim|gr1`).
+//!
+//! The stack, outermost first: `SafetyLayer` (position, step and velocity limits, NaN rejection)
+//! -> `Watchdog` (stale state or frames, a frozen clock, Ctrl-C: hold, then disable) ->
+//! `DryRun` (only with `--dry-run`: prints commands instead of sending) -> the backend.
+//!
+//! A run: enable the motors at the measured pose, move to the initial pose slowly (a linear ramp
+//! over [`DeployConfig::startup_seconds`] through the same loop and limits, as iDP3's deployment
+//! interpolates its start), then run the policy for `steps` control ticks. A normal end holds the
+//! last pose with the motors on (disabling would drop the arms); every fault ends in hold, then
+//! disable, and is reported in [`DeployReport::stopped`].
+
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::hardware::decorators::DryRun;
+use crate::hardware::gr1::{self, Gr1Config, HandsConfig};
+use crate::hardware::realsense::{self, RealSenseConfig, WithCamera};
+use crate::hardware::watchdog::{TripReason, WatchdogEvent};
+use crate::hardware::{
+    ControlLoop, Controller, DepthCamera, HalError, JointState, MotorPower, RobotBackend,
+    SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog, WatchdogConfig,
+};
+use crate::policy::runtime::{Observation, Policy};
+use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord};
+use crate::robot::{JointLayout, RobotModel};
+use crate::scene::Scene;
+use crate::sensor::pointcloud::{egocentric_cloud, Point};
+use crate::sensor::{L515Mode, NoiseConfig, SimCamera};
+use crate::sim::{SimConfig, Simulator};
+use crate::util::rng::Rng;
+
+/// The embedded default configuration (`idp3 deploy` without `--config`), documented field by
+/// field; a `--config` file overrides any subset.
+pub const DEFAULT_CONFIG: &str = r#"# idp3 deploy configuration
+# Control period (s): 15 Hz as in the paper.
+control_period = 0.06666666666666667
+# Seconds of the slow start-up ramp from the measured pose to the initial pose.
+startup_seconds = 3.0
+# The camera the policy sees through.
+camera = "ego"
+
+[robot]            # the Fourier robot server (fourier-grx, zenoh 0.11)
+ip = "192.168.137.252"
+port = 7447
+namespace = "gr"
+command_units = "radians"   # fourier-grx-client 0.2; "degrees" for robot_rcs 0.4 as iDP3 ran
+query_timeout_ms = 2000
+first_state_timeout = 2.0
+
+[hands]            # Inspire hands behind the GR1's UDP bridges
+left = "192.168.137.19:2333"
+right = "192.168.137.39:2333"
+id = 1
+timeout_ms = 100
+
+[realsense]        # the L515 through the pyrealsense2 helper
+python = "python3"
+width = 640
+height = 480
+fps = 30
+
+[watchdog]
+state_max_age = 0.2
+frame_max_age = 0.5
+hold_ticks = 8
+clock_tolerance = 1e-6
+
+[limits]
+# Fourier's narrower GR1T2 teleoperation limits on top of the URDF (reference 1.7).
+practical = true
+speed_fraction = 0.5
+position_overrides = []   # [["left_elbow_pitch", -2.0, 0.0], ...]
+velocity_overrides = []   # [["head_yaw", 0.5], ...]
+
+[sim]              # --backend sim
+seed = 0
+camera_mode = "qvga"
+"#;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    pub practical: bool,
+    pub speed_fraction: f32,
+    pub position_overrides: Vec<(String, f32, f32)>,
+    pub velocity_overrides: Vec<(String, f32)>,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self {
+            practical: true,
+            speed_fraction: 0.5,
+            position_overrides: Vec::new(),
+            velocity_overrides: Vec::new(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimDeployConfig {
+    /// Scene file; the embedded lab scene when absent.
+    pub scene: Option<PathBuf>,
+    pub seed: u64,
+    pub camera_mode: L515Mode,
+}
+
+impl Default for SimDeployConfig {
+    fn default() -> Self {
+        Self {
+            scene: None,
+            seed: 0,
+            camera_mode: L515Mode::Qvga,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeployConfig {
+    pub control_period: f64,
+    pub startup_seconds: f64,
+    pub camera: String,
+    pub robot: Gr1Config,
+    pub hands: HandsConfig,
+    pub realsense: RealSenseConfig,
+    pub watchdog: WatchdogConfig,
+    pub limits: LimitsConfig,
+    pub sim: SimDeployConfig,
+}
+
+impl Default for DeployConfig {
+    fn default() -> Self {
+        Self {
+            control_period: 1.0 / 15.0,
+            startup_seconds: 3.0,
+            camera: "ego".into(),
+            robot: Gr1Config::default(),
+            hands: HandsConfig::default(),
+            realsense: RealSenseConfig::default(),
+            watchdog: WatchdogConfig::default(),
+            limits: LimitsConfig::default(),
+            sim: SimDeployConfig::default(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DeployError {
+    #[error("deploy config {file}: {message}")]
+    Config { file: String, message: String },
+    #[error("cannot load the policy from {dir}: {message}")]
+    Policy { dir: String, message: String },
+    #[error(transparent)]
+    Hal(#[from] HalError),
+    #[error("{context}: {message}")]
+    Setup { context: String, message: String },
+    #[error("recording {file}: {message}")]
+    Record { file: String, message: String },
+}
+
+impl DeployConfig {
+    /// The embedded default.
+    pub fn embedded() -> Result<Self, DeployError> {
+        Self::parse(DEFAULT_CONFIG, "<embedded default>")
+    }
+
+    pub fn parse(text: &str, file: &str) -> Result<Self, DeployError> {
+        let c: DeployConfig = toml::from_str(text).map_err(|e| DeployError::Config {
+            file: file.into(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        c.validate().map_err(|message| DeployError::Config {
+            file: file.into(),
+            message,
+        })?;
+        Ok(c)
+    }
+
+    pub fn load(path: &Path) -> Result<Self, DeployError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| DeployError::Config {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+        Self::parse(&text, &file)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.control_period > 0.0 && self.control_period.is_finite()) {
+            return Err(format!(
+                "`control_period` = {}: must be positive",
+                self.control_period
+            ));
+        }
+        if !(self.startup_seconds >= 0.0 && self.startup_seconds.is_finite()) {
+            return Err(format!(
+                "`startup_seconds` = {}: must be >= 0",
+                self.startup_seconds
+            ));
+        }
+        if self.robot.ip.parse::<std::net::IpAddr>().is_err() {
+            return Err(format!(
+                "`robot.ip` = \"{}\": not an IP address",
+                self.robot.ip
+            ));
+        }
+        for (field, v) in [
+            ("hands.left", &self.hands.left),
+            ("hands.right", &self.hands.right),
+        ] {
+            if let Some(a) = v {
+                if a.parse::<std::net::SocketAddr>().is_err() {
+                    return Err(format!("`{field}` = \"{a}\": not an ip:port address"));
+                }
+            }
+        }
+        self.watchdog
+            .validate()
+            .map_err(|e| format!("[watchdog] {e}"))?;
+        let model = RobotModel::default_gr1().map_err(|e| e.to_string())?;
+        let layout = JointLayout::state32(&model).map_err(|e| e.to_string())?;
+        crate::hardware::safety::resolve_limits(&layout, &self.safety(), "deploy")
+            .map(|_| ())
+            .map_err(|e| format!("[limits] {e}"))
+    }
+
+    /// The safety-layer configuration these limits give.
+    pub fn safety(&self) -> SafetyConfig {
+        let mut s = if self.limits.practical {
+            SafetyConfig::gr1_practical(self.control_period)
+        } else {
+            SafetyConfig {
+                period: self.control_period,
+                ..SafetyConfig::default()
+            }
+        };
+        s.speed_fraction = self.limits.speed_fraction;
+        s.position_overrides
+            .extend(self.limits.position_overrides.iter().cloned());
+        s.velocity_overrides
+            .extend(self.limits.velocity_overrides.iter().cloned());
+        s
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    Sim,
+    Gr1,
+}
+
+pub struct DeployOptions {
+    pub backend: BackendKind,
+    pub checkpoint: PathBuf,
+    pub config: DeployConfig,
+    pub steps: u64,
+    pub dry_run: bool,
+    pub record: Option<PathBuf>,
+    pub seed: u64,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct DeployReport {
+    pub backend: String,
+    pub dry_run: bool,
+    pub startup_ticks: u64,
+    pub policy_ticks: u64,
+    pub policy_calls: u64,
+    pub safety_events: usize,
+    pub watchdog_events: Vec<WatchdogEvent>,
+    /// Why the run stopped early (hold, then disable happened), if it did.
+    pub stopped: Option<String>,
+    pub record: Option<PathBuf>,
+}
+
+/// Loads the policy of a run directory (its `checkpoint/`) or a checkpoint directory. One small
+/// function so the loader can be swapped for a generic one.
+pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployError> {
+    let dir = if run_dir.join("checkpoint").is_dir() {
+        run_dir.join("checkpoint")
+    } else {
+        run_dir.to_path_buf()
+    };
+    let p = crate::policy::runtime::Idp3Policy::<burn::backend::Flex>::load(
+        &dir,
+        Default::default(),
+        seed,
+    )
+    .map_err(|e| DeployError::Policy {
+        dir: dir.display().to_string(),
+        message: e.to_string(),
+    })?;
+    if p.config.state_dim != 32 || p.config.action_dim != 25 {
+        return Err(DeployError::Policy {
+            dir: dir.display().to_string(),
+            message: format!(
+                "config.json has state_dim {} and action_dim {}; the robot needs 32 and 25",
+                p.config.state_dim, p.config.action_dim
+            ),
+        });
+    }
+    Ok(Box::new(p))
+}
+
+/// The policy as a controller, as in evaluation: it plays its action chunk tick by tick and
+/// conditions on the frames of the last `n_obs_steps` ticks.
+struct PolicyController<'a> {
+    policy: &'a mut dyn Policy,
+    state_layout: JointLayout,
+    action_layout: JointLayout,
+    queue: VecDeque<Vec<f32>>,
+    frame: Option<Vec<[f32; 3]>>,
+    calls: u64,
+    /// The 25-d action of the last tick (for the recording).
+    last_action: Vec<f32>,
+    /// Channels the policy does not command keep the value they had at start.
+    rest: Vec<f32>,
+}
+
+impl PolicyController<'_> {
+    fn needs_frame(&self) -> bool {
+        self.queue.len() < self.policy.n_obs_steps()
+    }
+}
+
+impl Controller for PolicyController<'_> {
+    fn reset(&mut self, state: &JointState) {
+        self.policy.reset();
+        self.queue.clear();
+        self.rest = state.positions.clone();
+    }
+
+    fn act(&mut self, _tick: u64, _time: f64, state: &JointState) -> Result<Vec<f32>, String> {
+        let frame = self.frame.take();
+        if self.queue.is_empty() {
+            let points = frame.ok_or("no camera frame for a policy call")?;
+            let chunk = self
+                .policy
+                .act(&Observation {
+                    points,
+                    state: state.positions.clone(),
+                })
+                .map_err(|e| e.to_string())?;
+            self.calls += 1;
+            if let Some(a) = chunk.iter().find(|a| a.len() != self.action_layout.len()) {
+                return Err(format!(
+                    "the policy emits {}-d actions; the action layout has {}",
+                    a.len(),
+                    self.action_layout.len()
+                ));
+            }
+            if chunk.is_empty() {
+                return Err("the policy returned an empty action chunk".into());
+            }
+            self.queue.extend(chunk);
+        } else if let Some(points) = frame {
+            self.policy
+                .observe(&Observation {
+                    points,
+                    state: state.positions.clone(),
+                })
+                .map_err(|e| e.to_string())?;
+        }
+        let action = self.queue.pop_front().ok_or("empty action queue")?;
+        let mut targets = self.rest.clone();
+        self.action_layout
+            .scatter_into(&action, &self.state_layout, &mut targets);
+        self.last_action = action;
+        Ok(targets)
+    }
+}
+
+/// A linear ramp from the measured pose to `goal` over `ticks` ticks.
+struct StartupRamp {
+    from: Vec<f32>,
+    goal: Vec<f32>,
+    ticks: u64,
+}
+
+impl Controller for StartupRamp {
+    fn reset(&mut self, state: &JointState) {
+        self.from = state.positions.clone();
+    }
+
+    fn act(&mut self, tick: u64, _time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
+        let s = ((tick + 1) as f32 / self.ticks.max(1) as f32).min(1.0);
+        Ok(self
+            .from
+            .iter()
+            .zip(&self.goal)
+            .map(|(a, b)| a + (b - a) * s)
+            .collect())
+    }
+}
+
+/// The initial pose in channel units: iDP3's deployment start pose (the simulator's).
+pub fn initial_pose(model: &RobotModel, layout: &JointLayout) -> Vec<f32> {
+    let q = crate::sim::initial_pose(model, layout);
+    layout
+        .channels()
+        .iter()
+        .map(|c| c.unit.from_joint(q[c.joint]))
+        .collect()
+}
+
+fn setup(context: &str, e: impl std::fmt::Display) -> DeployError {
+    DeployError::Setup {
+        context: context.into(),
+        message: e.to_string(),
+    }
+}
+
+/// Runs a deployment. `out` receives the dry-run lines; `stop` is the Ctrl-C flag.
+pub fn deploy(
+    opts: &DeployOptions,
+    out: Box<dyn Write + Send>,
+    stop: Arc<AtomicBool>,
+) -> Result<DeployReport, DeployError> {
+    let cfg = &opts.config;
+    match opts.backend {
+        BackendKind::Gr1 => {
+            // Feature checks first: a build without them fails before touching the network.
+            let transport = gr1::open_zenoh(&cfg.robot)?;
+            let camera = realsense::open_l515(&cfg.camera, &cfg.realsense)?;
+            let hands = gr1::open_hands(&cfg.hands)?;
+            let body = gr1::Gr1Backend::connect(
+                transport,
+                cfg.robot.clone(),
+                hands,
+                cfg.hands.id,
+                WallClock::default(),
+            )?;
+            let backend = WithCamera {
+                inner: body,
+                camera,
+            };
+            let mut policy = load_policy(&opts.checkpoint, opts.seed)?;
+            if opts.dry_run {
+                drive(DryRun::new(backend, out), policy.as_mut(), opts, stop)
+            } else {
+                drive(backend, policy.as_mut(), opts, stop)
+            }
+        }
+        BackendKind::Sim => {
+            let mut policy = load_policy(&opts.checkpoint, opts.seed)?;
+            let backend = sim_backend(cfg)?;
+            if opts.dry_run {
+                drive(DryRun::new(backend, out), policy.as_mut(), opts, stop)
+            } else {
+                drive(backend, policy.as_mut(), opts, stop)
+            }
+        }
+    }
+}
+
+/// The simulated GR1 with its noisy head camera, as evaluation builds it.
+pub fn sim_backend(cfg: &DeployConfig) -> Result<SimBackend, DeployError> {
+    let scene = match &cfg.sim.scene {
+        Some(p) => Scene::load(p).map_err(|e| setup("scene", e))?,
+        None => Scene::lab(),
+    };
+    let model = RobotModel::default_gr1().map_err(|e| setup("robot model", e))?;
+    let sim_cfg = SimConfig {
+        control_period: cfg.control_period,
+        ..SimConfig::default()
+    };
+    let sim = Simulator::new(&scene, &scene.sample(cfg.sim.seed), model, sim_cfg)
+        .map_err(|e| setup("simulator", e))?;
+    let mut camera = SimCamera::egocentric(
+        &sim,
+        cfg.sim.camera_mode,
+        NoiseConfig::default(),
+        cfg.sim.seed,
+    )
+    .map_err(|e| setup("camera", e))?;
+    camera.name = cfg.camera.clone();
+    Ok(SimBackend::new(sim).with_camera(camera))
+}
+
+/// The deployment loop on any backend with a camera and motor power.
+pub fn drive<B: RobotBackend + DepthCamera + MotorPower>(
+    backend: B,
+    policy: &mut dyn Policy,
+    opts: &DeployOptions,
+    stop: Arc<AtomicBool>,
+) -> Result<DeployReport, DeployError> {
+    let cfg = &opts.config;
+    let mut report = DeployReport {
+        backend: backend.name().into(),
+        dry_run: opts.dry_run,
+        ..Default::default()
+    };
+    let mut wd = Watchdog::new(backend, cfg.watchdog.clone())?;
+    wd.set_stop_flag(stop);
+    let mut safe = SafetyLayer::new(wd, &cfg.safety())?;
+    let model = RobotModel::default_gr1().map_err(|e| setup("robot model", e))?;
+    let state_layout = JointLayout::state32(&model).map_err(|e| setup("layout", e))?;
+    let action_layout = JointLayout::action25(&model).map_err(|e| setup("layout", e))?;
+    if !safe.camera_names().contains(&cfg.camera) {
+        return Err(setup(
+            "camera",
+            format!(
+                "`camera` = \"{}\": the backend has {:?}",
+                cfg.camera,
+                safe.camera_names()
+            ),
+        ));
+    }
+    let mut writer = match &opts.record {
+        Some(path) => Some(open_recording(path, opts, &state_layout, &action_layout)?),
+        None => None,
+    };
+
+    safe.enable()?;
+    let control = ControlLoop::new(cfg.control_period);
+    let outcome = run_ticks(
+        &mut safe,
+        &control,
+        policy,
+        opts,
+        &model,
+        state_layout,
+        action_layout,
+        &mut report,
+        &mut writer,
+    );
+    if let Err(e) = outcome {
+        let reason = match &e {
+            HalError::SafetyStop { reason } => TripReason::Error {
+                message: reason.clone(),
+            },
+            HalError::Disconnected { message, .. } => TripReason::ConnectionLost {
+                message: message.clone(),
+            },
+            other => TripReason::Error {
+                message: other.to_string(),
+            },
+        };
+        // Idempotent: a watchdog trip already held and disabled.
+        let stop_result = safe.inner_mut().stop(reason);
+        let why = safe
+            .inner()
+            .tripped()
+            .map(|r| r.to_string())
+            .unwrap_or_else(|| e.to_string());
+        tracing::warn!(reason = %why, "deployment stopped");
+        report.stopped = Some(match stop_result {
+            Ok(()) => why,
+            Err(s) => format!("{why}; the stop itself failed: {s}"),
+        });
+    } else {
+        // A normal end keeps the motors on, holding the last target.
+        safe.hold()?;
+    }
+    report.safety_events = safe.events().len();
+    report.watchdog_events = safe.inner().events().to_vec();
+    if let Some(w) = writer {
+        let path = w.finish().map_err(|e| DeployError::Record {
+            file: opts
+                .record
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+            message: e.to_string(),
+        })?;
+        report.record = Some(path);
+    }
+    Ok(report)
+}
+
+fn open_recording(
+    path: &Path,
+    opts: &DeployOptions,
+    state: &JointLayout,
+    action: &JointLayout,
+) -> Result<EpisodeWriter, DeployError> {
+    let meta = EpisodeMeta {
+        task: "deploy".into(),
+        scene: match opts.backend {
+            BackendKind::Sim => "sim".into(),
+            BackendKind::Gr1 => "gr1".into(),
+        },
+        scene_file: String::new(),
+        seed: opts.seed,
+        view: "ego".into(),
+        control_period: opts.config.control_period,
+        config: serde_json::to_value(&opts.config).unwrap_or_default(),
+        crate_version: env!("CARGO_PKG_VERSION").into(),
+        state_names: state.names().iter().map(|s| s.to_string()).collect(),
+        action_names: action.names().iter().map(|s| s.to_string()).collect(),
+    };
+    EpisodeWriter::create(path, &meta).map_err(|e| DeployError::Record {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_ticks<B: RobotBackend + DepthCamera + MotorPower>(
+    safe: &mut SafetyLayer<Watchdog<B>>,
+    control: &ControlLoop,
+    policy: &mut dyn Policy,
+    opts: &DeployOptions,
+    model: &RobotModel,
+    state_layout: JointLayout,
+    action_layout: JointLayout,
+    report: &mut DeployReport,
+    writer: &mut Option<EpisodeWriter>,
+) -> Result<(), HalError> {
+    let cfg = &opts.config;
+    // Start-up: the measured pose to the initial pose, slowly, through the same loop and limits.
+    let startup_ticks = (cfg.startup_seconds / cfg.control_period).ceil() as u64;
+    let mut ramp = StartupRamp {
+        from: Vec::new(),
+        goal: initial_pose(model, &state_layout),
+        ticks: startup_ticks,
+    };
+    control.run(safe, &mut ramp, startup_ticks, |_| {})?;
+    report.startup_ticks = startup_ticks;
+
+    let mut controller = PolicyController {
+        policy,
+        state_layout,
+        action_layout,
+        queue: VecDeque::new(),
+        frame: None,
+        calls: 0,
+        last_action: Vec::new(),
+        rest: Vec::new(),
+    };
+    let start = control.begin(safe, &mut controller)?;
+    let mut rng = Rng::derive(opts.seed, "deploy-cloud");
+    let n = controller.policy.num_points();
+    let mut cloud: Vec<Point> = Vec::new();
+    let (mut safety_seen, mut watchdog_seen) = (safe.events().len(), safe.inner().events().len());
+    for tick in 0..opts.steps {
+        if controller.needs_frame() {
+            let f = safe.capture(&cfg.camera)?;
+            cloud = egocentric_cloud(&f.depth, None, &f.intrinsics, n, &mut rng);
+            controller.frame = Some(cloud.iter().map(|p| [p[0], p[1], p[2]]).collect());
+        }
+        let mut seen: Option<(f64, Vec<f32>)> = None;
+        let result = control.tick(safe, &mut controller, start, tick, &mut |r| {
+            seen = Some((r.time, r.state.positions.clone()));
+        });
+        report.policy_ticks = tick + 1;
+        report.policy_calls = controller.calls;
+        if let (Some(w), Some((time, state))) = (writer.as_mut(), seen) {
+            let mut events: Vec<serde_json::Value> = safe.events()[safety_seen..]
+                .iter()
+                .filter_map(|e| serde_json::to_value(e).ok())
+                .collect();
+            events.extend(
+                safe.inner()
+                    .events_since(watchdog_seen)
+                    .iter()
+                    .filter_map(|e| serde_json::to_value(e).ok()),
+            );
+            let frame = FrameRecord {
+                tick,
+                time,
+                state,
+                action: controller.last_action.clone(),
+                ego_cloud: cloud.clone(),
+                third_cloud: None,
+                world_cloud: None,
+                rgb: None,
+                events,
+                poses: Vec::new(),
+            };
+            w.write_frame(&frame).map_err(|e| HalError::Backend {
+                backend: "recording".into(),
+                message: e.to_string(),
+            })?;
+        }
+        safety_seen = safe.events().len();
+        watchdog_seen = safe.inner().events().len();
+        result?;
+    }
+    Ok(())
+}
+
+/// A flag set by the first Ctrl-C (the run then holds and disables); a second Ctrl-C exits at
+/// once.
+pub fn ctrl_c_flag() -> Result<Arc<AtomicBool>, DeployError> {
+    let flag = Arc::new(AtomicBool::new(false));
+    #[cfg(unix)]
+    {
+        let f = flag.clone();
+        // SAFETY: the handler only touches an atomic and calls `_exit`, both async-signal-safe.
+        unsafe {
+            signal_hook_registry::register(libc::SIGINT, move || {
+                if f.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                    libc::_exit(130);
+                }
+            })
+        }
+        .map_err(|e| setup("Ctrl-C handler", e))?;
+    }
+    Ok(flag)
+}

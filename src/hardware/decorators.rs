@@ -1,0 +1,233 @@
+//! Small backend decorators: [`Recording`] logs everything that reaches the backend it wraps (the
+//! tests assert on it; a deployment can keep it as an audit trail), and [`DryRun`] reads from the
+//! backend but prints the commands it would send instead of sending them.
+
+use std::io::Write;
+use std::sync::{Arc, Mutex};
+
+use super::{
+    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
+    PowerState, RobotBackend,
+};
+use crate::robot::JointLayout;
+use crate::sensor::DepthFrame;
+
+/// One thing that reached the wrapped backend.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Sent {
+    Positions { time: f64, targets: Vec<f32> },
+    Enable { time: f64 },
+    Hold { time: f64 },
+    Disable { time: f64 },
+}
+
+/// A shared log, readable while the decorator is buried under other layers.
+pub type SentLog = Arc<Mutex<Vec<Sent>>>;
+
+pub struct Recording<B> {
+    inner: B,
+    log: SentLog,
+}
+
+impl<B: RobotBackend> Recording<B> {
+    pub fn new(inner: B) -> Self {
+        Self {
+            inner,
+            log: Arc::default(),
+        }
+    }
+
+    /// The log handle (clone it before moving the decorator into the safety layers).
+    pub fn log(&self) -> SentLog {
+        self.log.clone()
+    }
+
+    pub fn inner(&self) -> &B {
+        &self.inner
+    }
+
+    pub fn inner_mut(&mut self) -> &mut B {
+        &mut self.inner
+    }
+
+    fn push(&self, s: Sent) {
+        if let Ok(mut log) = self.log.lock() {
+            log.push(s);
+        }
+    }
+}
+
+impl<B: RobotBackend> JointStateReader for Recording<B> {
+    fn read_joint_state(&mut self) -> Result<JointState, HalError> {
+        self.inner.read_joint_state()
+    }
+}
+
+impl<B: RobotBackend> JointCommander for Recording<B> {
+    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
+        self.push(Sent::Positions {
+            time: self.inner.now(),
+            targets: targets.to_vec(),
+        });
+        self.inner.command_positions(targets)
+    }
+}
+
+impl<B: RobotBackend> Clock for Recording<B> {
+    fn now(&self) -> f64 {
+        self.inner.now()
+    }
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.inner.wait_until(t)
+    }
+}
+
+impl<B: RobotBackend> RobotBackend for Recording<B> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn layout(&self) -> &JointLayout {
+        self.inner.layout()
+    }
+}
+
+impl<B: RobotBackend + DepthCamera> DepthCamera for Recording<B> {
+    fn camera_names(&self) -> Vec<String> {
+        self.inner.camera_names()
+    }
+    fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
+        self.inner.capture(camera)
+    }
+}
+
+impl<B: RobotBackend + MotorPower> MotorPower for Recording<B> {
+    fn enable(&mut self) -> Result<(), HalError> {
+        self.push(Sent::Enable {
+            time: self.inner.now(),
+        });
+        self.inner.enable()
+    }
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.push(Sent::Hold {
+            time: self.inner.now(),
+        });
+        self.inner.hold()
+    }
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.push(Sent::Disable {
+            time: self.inner.now(),
+        });
+        self.inner.disable()
+    }
+    fn power(&self) -> PowerState {
+        self.inner.power()
+    }
+}
+
+/// Reads state, frames and time from the backend; prints commands and power changes to `out`
+/// (one line each) and never sends them. The motors are reported as enabled so the run proceeds
+/// exactly as it would, minus the effect on the robot.
+pub struct DryRun<B> {
+    inner: B,
+    out: Box<dyn Write + Send>,
+    names: Vec<&'static str>,
+    power: PowerState,
+    /// Commands printed so far.
+    pub printed: u64,
+}
+
+impl<B: RobotBackend> DryRun<B> {
+    pub fn new(inner: B, out: Box<dyn Write + Send>) -> Self {
+        let names = inner.layout().names();
+        Self {
+            inner,
+            out,
+            names,
+            power: PowerState::Disabled,
+            printed: 0,
+        }
+    }
+
+    pub fn inner(&self) -> &B {
+        &self.inner
+    }
+
+    pub fn inner_mut(&mut self) -> &mut B {
+        &mut self.inner
+    }
+
+    fn line(&mut self, text: String) -> Result<(), HalError> {
+        self.printed += 1;
+        writeln!(self.out, "{text}").map_err(|e| HalError::Backend {
+            backend: format!("dry-run({})", self.inner.name()),
+            message: format!("cannot print: {e}"),
+        })
+    }
+}
+
+impl<B: RobotBackend> JointStateReader for DryRun<B> {
+    fn read_joint_state(&mut self) -> Result<JointState, HalError> {
+        self.inner.read_joint_state()
+    }
+}
+
+impl<B: RobotBackend> JointCommander for DryRun<B> {
+    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
+        let values: Vec<String> = self
+            .names
+            .iter()
+            .zip(targets)
+            .map(|(n, v)| format!("{n}={v:.4}"))
+            .collect();
+        let t = self.inner.now();
+        self.line(format!(
+            "dry-run t={t:.3} would command {}",
+            values.join(" ")
+        ))
+    }
+}
+
+impl<B: RobotBackend> Clock for DryRun<B> {
+    fn now(&self) -> f64 {
+        self.inner.now()
+    }
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.inner.wait_until(t)
+    }
+}
+
+impl<B: RobotBackend> RobotBackend for DryRun<B> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn layout(&self) -> &JointLayout {
+        self.inner.layout()
+    }
+}
+
+impl<B: RobotBackend + DepthCamera> DepthCamera for DryRun<B> {
+    fn camera_names(&self) -> Vec<String> {
+        self.inner.camera_names()
+    }
+    fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
+        self.inner.capture(camera)
+    }
+}
+
+impl<B: RobotBackend> MotorPower for DryRun<B> {
+    fn enable(&mut self) -> Result<(), HalError> {
+        self.power = PowerState::Enabled;
+        self.line("dry-run would enable the motors".into())
+    }
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.power = PowerState::Holding;
+        self.line("dry-run would hold position".into())
+    }
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.power = PowerState::Disabled;
+        self.line("dry-run would disable the motors".into())
+    }
+    fn power(&self) -> PowerState {
+        self.power
+    }
+}

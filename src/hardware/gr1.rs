@@ -1,0 +1,422 @@
+//! The real GR1 as a HAL backend: the body through the Fourier robot server (pub/sub and queries
+//! over a [`Gr1Transport`]), the two Inspire hands over UDP ([`HandLink`]).
+//!
+//! The transport is a small trait so the backend logic (unit conversion, the leg echo, services,
+//! a dropped connection) is compiled and tested everywhere against an in-process stand-in; the
+//! zenoh 0.11 implementation is behind the `gr1` cargo feature ([`open_zenoh`]).
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use super::gr1_protocol::{
+    self, CommandUnits, ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS,
+};
+use super::inspire::{self, HandLink, UdpHand, DOF};
+use super::{
+    Clock, HalError, JointCommander, JointState, JointStateReader, MotorPower, PowerState,
+    RobotBackend,
+};
+use crate::robot::{JointLayout, RobotModel};
+
+/// Transport errors; [`TransportError::Disconnected`] turns into a clean stop.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum TransportError {
+    #[error("connection to the robot server lost: {0}")]
+    Disconnected(String),
+    #[error("query {key}: no reply within {timeout_ms} ms")]
+    Timeout { key: String, timeout_ms: u64 },
+    #[error("{key}: {message}")]
+    Other { key: String, message: String },
+}
+
+/// What the backend needs from a pub/sub + query transport (zenoh on the robot).
+pub trait Gr1Transport: Send {
+    /// Starts receiving samples on `key`.
+    fn subscribe(&mut self, key: &str) -> Result<(), TransportError>;
+    /// The newest sample on a subscribed key since the previous call, if any arrived.
+    fn take_latest(&mut self, key: &str) -> Result<Option<Vec<u8>>, TransportError>;
+    fn publish(&mut self, key: &str, payload: &[u8]) -> Result<(), TransportError>;
+    /// A service call: the first reply's payload.
+    fn query(&mut self, key: &str, value: Option<&[u8]>) -> Result<Vec<u8>, TransportError>;
+}
+
+/// Addresses and ids of the Inspire hands.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandsConfig {
+    /// `ip:port` of the left hand's bridge; `None` = no left hand (its channels hold 1.0 = open).
+    pub left: Option<String>,
+    pub right: Option<String>,
+    /// Inspire device id on the RS-485 bus behind each bridge.
+    pub id: u8,
+    /// Blocking read timeout (ms); the reference deployment uses 100.
+    pub timeout_ms: u64,
+}
+
+impl Default for HandsConfig {
+    fn default() -> Self {
+        Self {
+            left: Some("192.168.137.19:2333".into()),
+            right: Some("192.168.137.39:2333".into()),
+            id: 1,
+            timeout_ms: 100,
+        }
+    }
+}
+
+/// The robot server side of the configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Gr1Config {
+    /// The robot PC running `grx run`.
+    pub ip: String,
+    pub port: u16,
+    /// The server's namespace (`GRX_ROBOT_ID`), `gr` by default.
+    pub namespace: String,
+    pub command_units: CommandUnits,
+    /// PD gains sent before enabling (32 each, robot order); `None` keeps the server's.
+    pub gains: Option<Gains>,
+    /// Query timeout (ms).
+    pub query_timeout_ms: u64,
+    /// How long to wait for the first joint state at connect (s).
+    pub first_state_timeout: f64,
+}
+
+impl Default for Gr1Config {
+    fn default() -> Self {
+        Self {
+            ip: "192.168.137.252".into(),
+            port: 7447,
+            namespace: "gr".into(),
+            command_units: CommandUnits::Radians,
+            gains: None,
+            query_timeout_ms: 2000,
+            first_state_timeout: 2.0,
+        }
+    }
+}
+
+impl Gr1Config {
+    /// The zenoh endpoint `tcp/<ip>:<port>`.
+    pub fn endpoint(&self) -> String {
+        format!("tcp/{}:{}", self.ip, self.port)
+    }
+}
+
+/// The GR1 backend. `C` is the clock: [`super::WallClock`] on the robot, a manual clock in tests.
+pub struct Gr1Backend<T, C> {
+    transport: T,
+    topics: Topics,
+    config: Gr1Config,
+    hands: [Option<Box<dyn HandLink>>; 2],
+    hand_id: u8,
+    clock: C,
+    layout: JointLayout,
+    state: Option<Gr1State>,
+    velocity_rad: [f64; UPPER_JOINTS],
+    stamp: f64,
+    hand_openings: [[f32; DOF]; 2],
+    power: PowerState,
+}
+
+fn hal(e: TransportError) -> HalError {
+    match e {
+        TransportError::Disconnected(message) => HalError::Disconnected {
+            backend: "gr1".into(),
+            message,
+        },
+        other => HalError::Backend {
+            backend: "gr1".into(),
+            message: other.to_string(),
+        },
+    }
+}
+
+fn protocol(e: gr1_protocol::Gr1ProtocolError) -> HalError {
+    HalError::Backend {
+        backend: "gr1".into(),
+        message: e.to_string(),
+    }
+}
+
+fn hand_err(side: &str, e: inspire::InspireError) -> HalError {
+    HalError::Backend {
+        backend: "gr1".into(),
+        message: format!("{side} hand: {e}"),
+    }
+}
+
+/// Opens UDP links to the configured hands.
+pub fn open_hands(config: &HandsConfig) -> Result<[Option<Box<dyn HandLink>>; 2], HalError> {
+    let open = |side: &str, addr: &Option<String>| -> Result<Option<Box<dyn HandLink>>, HalError> {
+        let Some(addr) = addr else { return Ok(None) };
+        let parsed: SocketAddr = addr.parse().map_err(|_| HalError::Backend {
+            backend: "gr1".into(),
+            message: format!("hands.{side} = \"{addr}\": not an ip:port address"),
+        })?;
+        let hand = UdpHand::connect(
+            parsed,
+            config.id,
+            Duration::from_millis(config.timeout_ms.max(1)),
+        )
+        .map_err(|e| hand_err(side, e))?;
+        Ok(Some(Box::new(hand)))
+    };
+    Ok([open("left", &config.left)?, open("right", &config.right)?])
+}
+
+impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
+    /// Connects: checks the server is alive (`robot/info`), subscribes to the joint state and
+    /// waits for the first sample. Motors are not touched until [`MotorPower::enable`].
+    pub fn connect(
+        mut transport: T,
+        config: Gr1Config,
+        hands: [Option<Box<dyn HandLink>>; 2],
+        hand_id: u8,
+        clock: C,
+    ) -> Result<Self, HalError> {
+        let topics = Topics {
+            namespace: config.namespace.clone(),
+        };
+        transport.query(&topics.info(), None).map_err(hal)?;
+        transport.subscribe(&topics.joint_position()).map_err(hal)?;
+        transport.subscribe(&topics.joint_velocity()).map_err(hal)?;
+        let model = RobotModel::default_gr1().map_err(|e| HalError::Backend {
+            backend: "gr1".into(),
+            message: e.to_string(),
+        })?;
+        let layout = JointLayout::state32(&model).map_err(|e| HalError::Backend {
+            backend: "gr1".into(),
+            message: e.to_string(),
+        })?;
+        let mut b = Self {
+            transport,
+            topics,
+            config,
+            hands,
+            hand_id,
+            clock,
+            layout,
+            state: None,
+            velocity_rad: [0.0; UPPER_JOINTS],
+            stamp: 0.0,
+            hand_openings: [[1.0; DOF]; 2],
+            power: PowerState::Disabled,
+        };
+        let deadline = b.clock.now() + b.config.first_state_timeout;
+        while b.state.is_none() {
+            b.poll()?;
+            if b.state.is_some() {
+                break;
+            }
+            if b.clock.now() >= deadline {
+                return Err(HalError::Disconnected {
+                    backend: "gr1".into(),
+                    message: format!(
+                        "no joint state on {} within {} s",
+                        b.topics.joint_position(),
+                        b.config.first_state_timeout
+                    ),
+                });
+            }
+            let next = b.clock.now() + 0.01;
+            b.clock.wait_until(next)?;
+        }
+        Ok(b)
+    }
+
+    /// Takes the newest samples; a new position sample is stamped with the backend clock.
+    fn poll(&mut self) -> Result<(), HalError> {
+        let pos_key = self.topics.joint_position();
+        if let Some(p) = self.transport.take_latest(&pos_key).map_err(hal)? {
+            self.state = Some(gr1_protocol::decode_joint_state(&pos_key, &p).map_err(protocol)?);
+            self.stamp = self.clock.now();
+        }
+        let vel_key = self.topics.joint_velocity();
+        if let Some(p) = self.transport.take_latest(&vel_key).map_err(hal)? {
+            let deg = gr1_protocol::decode_joint_vector(&vel_key, &p).map_err(protocol)?;
+            for (i, v) in self.velocity_rad.iter_mut().enumerate() {
+                *v = deg[gr1_protocol::UPPER_START + i].to_radians();
+            }
+        }
+        for (side, link) in self.hands.iter_mut().enumerate() {
+            if let Some(link) = link {
+                let name = if side == 0 { "left" } else { "right" };
+                self.hand_openings[side] = inspire::read_openings(link.as_mut(), self.hand_id)
+                    .map_err(|e| hand_err(name, e))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn query(&mut self, key: String, value: &[u8]) -> Result<Vec<u8>, HalError> {
+        tracing::info!(service = %key, "gr1 service call");
+        self.transport.query(&key, Some(value)).map_err(hal)
+    }
+
+    /// Publishes the measured positions as targets (what Fourier's `abort()` does).
+    fn publish_measured(&mut self) -> Result<(), HalError> {
+        let state = self.state.clone().ok_or_else(|| HalError::Disconnected {
+            backend: "gr1".into(),
+            message: "no joint state to hold".into(),
+        })?;
+        let cmd = Gr1Command::new(
+            &UpperBody(state.upper_rad),
+            &state.legs,
+            self.config.command_units,
+        );
+        self.transport
+            .publish(&self.topics.command_position(), &cmd.encode())
+            .map_err(hal)
+    }
+}
+
+impl<T: Gr1Transport, C: Clock> JointStateReader for Gr1Backend<T, C> {
+    fn read_joint_state(&mut self) -> Result<JointState, HalError> {
+        self.poll()?;
+        let state = self.state.as_ref().ok_or_else(|| HalError::Disconnected {
+            backend: "gr1".into(),
+            message: "no joint state received".into(),
+        })?;
+        let mut positions = Vec::with_capacity(32);
+        positions.extend(state.upper_rad.iter().map(|v| *v as f32));
+        positions.extend(self.hand_openings.iter().flatten());
+        let mut velocities: Vec<f32> = self.velocity_rad.iter().map(|v| *v as f32).collect();
+        velocities.resize(32, 0.0);
+        Ok(JointState {
+            positions,
+            velocities,
+            stamp: self.stamp,
+        })
+    }
+}
+
+impl<T: Gr1Transport, C: Clock> JointCommander for Gr1Backend<T, C> {
+    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
+        if targets.len() != self.layout.len() {
+            return Err(HalError::WidthMismatch {
+                expected: self.layout.len(),
+                got: targets.len(),
+            });
+        }
+        if let Some(i) = targets.iter().position(|v| !v.is_finite()) {
+            return Err(HalError::NonFiniteTarget {
+                channel: self.layout.names()[i].into(),
+                value: targets[i],
+            });
+        }
+        if self.power == PowerState::Disabled {
+            return Err(HalError::MotorsDisabled {
+                backend: "gr1".into(),
+            });
+        }
+        let legs =
+            self.state
+                .as_ref()
+                .map(|s| s.legs.clone())
+                .ok_or_else(|| HalError::Disconnected {
+                    backend: "gr1".into(),
+                    message: "no joint state yet: cannot fill the leg echo".into(),
+                })?;
+        let upper = UpperBody(std::array::from_fn(|i| targets[i] as f64));
+        let cmd = Gr1Command::new(&upper, &legs, self.config.command_units);
+        self.transport
+            .publish(&self.topics.command_position(), &cmd.encode())
+            .map_err(hal)?;
+        for (side, link) in self.hands.iter_mut().enumerate() {
+            if let Some(link) = link {
+                let start = UPPER_JOINTS + side * DOF;
+                let openings: [f32; DOF] = std::array::from_fn(|k| targets[start + k]);
+                let name = if side == 0 { "left" } else { "right" };
+                inspire::command_openings(link.as_mut(), self.hand_id, &openings)
+                    .map_err(|e| hand_err(name, e))?;
+            }
+        }
+        self.power = PowerState::Enabled;
+        Ok(())
+    }
+}
+
+impl<T: Gr1Transport, C: Clock> Clock for Gr1Backend<T, C> {
+    fn now(&self) -> f64 {
+        self.clock.now()
+    }
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.clock.wait_until(t)
+    }
+}
+
+impl<T: Gr1Transport, C: Clock> RobotBackend for Gr1Backend<T, C> {
+    fn name(&self) -> &str {
+        "gr1"
+    }
+    fn layout(&self) -> &JointLayout {
+        &self.layout
+    }
+}
+
+impl<T: Gr1Transport, C: Clock> MotorPower for Gr1Backend<T, C> {
+    /// Position mode for the upper body (legs NONE), the configured gains, then `control/enable
+    /// ON`; the first published target is the measured pose, so enabling moves nothing.
+    fn enable(&mut self) -> Result<(), HalError> {
+        let modes = self.topics.modes();
+        self.query(modes, &gr1_protocol::encode_modes(ControlMode::Position))?;
+        if let Some(g) = self.config.gains.clone() {
+            let key = self.topics.gains();
+            self.query(key, &g.encode())?;
+        }
+        self.publish_measured()?;
+        let key = self.topics.enable();
+        self.query(key, &gr1_protocol::encode_enable(true))?;
+        self.power = PowerState::Enabled;
+        Ok(())
+    }
+
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.publish_measured()?;
+        self.power = PowerState::Holding;
+        Ok(())
+    }
+
+    fn disable(&mut self) -> Result<(), HalError> {
+        let key = self.topics.enable();
+        let r = self.query(key, &gr1_protocol::encode_enable(false));
+        self.power = PowerState::Disabled;
+        r.map(|_| ())
+    }
+
+    fn power(&self) -> PowerState {
+        self.power
+    }
+}
+
+/// The zenoh 0.11 transport to `tcp/<ip>:<port>`; needs the `gr1` feature.
+#[cfg(not(feature = "gr1"))]
+pub fn open_zenoh(_config: &Gr1Config) -> Result<Box<dyn Gr1Transport>, HalError> {
+    Err(HalError::FeatureMissing {
+        feature: "gr1",
+        what: "the GR1 backend (zenoh transport to the robot server)",
+    })
+}
+
+#[cfg(feature = "gr1")]
+pub fn open_zenoh(config: &Gr1Config) -> Result<Box<dyn Gr1Transport>, HalError> {
+    super::gr1_zenoh::ZenohTransport::open(config).map(|t| Box::new(t) as Box<dyn Gr1Transport>)
+}
+
+impl Gr1Transport for Box<dyn Gr1Transport> {
+    fn subscribe(&mut self, key: &str) -> Result<(), TransportError> {
+        (**self).subscribe(key)
+    }
+    fn take_latest(&mut self, key: &str) -> Result<Option<Vec<u8>>, TransportError> {
+        (**self).take_latest(key)
+    }
+    fn publish(&mut self, key: &str, payload: &[u8]) -> Result<(), TransportError> {
+        (**self).publish(key, payload)
+    }
+    fn query(&mut self, key: &str, value: Option<&[u8]>) -> Result<Vec<u8>, TransportError> {
+        (**self).query(key, value)
+    }
+}

@@ -1,0 +1,400 @@
+//! The watchdog: a decorator that stops the robot when its inputs go stale. It sits between the
+//! safety layer and the backend (`SafetyLayer<Watchdog<B>>`), so every command it sees is already
+//! limited.
+//!
+//! It trips when the joint state is older than [`WatchdogConfig::state_max_age`], when a camera
+//! frame is older than [`WatchdogConfig::frame_max_age`] on arrival, or when the backend clock did
+//! not reach the time the loop waited for (a frozen clock makes every age look fresh, so it is a
+//! fault of its own). A trip is final for the run: the watchdog holds position, replacing every
+//! command with the last target it let through (already within the limits, so holding never
+//! commands anything new), and after [`WatchdogConfig::hold_ticks`] control ticks of holding it
+//! disables the motors and fails the next command with [`HalError::SafetyStop`]. Ticks, not
+//! seconds, time the hold so that it also ends under a frozen clock.
+//!
+//! [`safe_stop`] is the same hold-then-disable for Ctrl-C and a lost connection.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use super::{
+    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
+    PowerState, RobotBackend,
+};
+use crate::robot::JointLayout;
+use crate::sensor::DepthFrame;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WatchdogConfig {
+    /// Oldest joint state (s, backend clock) a command may be based on.
+    pub state_max_age: f64,
+    /// Oldest camera frame (s) the policy may see.
+    pub frame_max_age: f64,
+    /// Control ticks to hold position before disabling the motors.
+    pub hold_ticks: u32,
+    /// Slack (s) when checking that the clock reached the awaited time.
+    pub clock_tolerance: f64,
+}
+
+impl Default for WatchdogConfig {
+    fn default() -> Self {
+        Self {
+            // Three control periods at 15 Hz; the server publishes state at 400 Hz.
+            state_max_age: 0.2,
+            // The L515 streams at 30 Hz; iDP3's camera loop delivers 12-20 Hz.
+            frame_max_age: 0.5,
+            hold_ticks: 8,
+            clock_tolerance: 1e-6,
+        }
+    }
+}
+
+impl WatchdogConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("state_max_age", self.state_max_age),
+            ("frame_max_age", self.frame_max_age),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!(
+                    "`{name}` = {v}: must be a positive number of seconds"
+                ));
+            }
+        }
+        if !(self.clock_tolerance >= 0.0) {
+            return Err(format!(
+                "`clock_tolerance` = {}: must be >= 0",
+                self.clock_tolerance
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Why the watchdog (or a clean stop) stopped the robot.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum TripReason {
+    StaleState {
+        age: f64,
+        limit: f64,
+    },
+    StaleFrame {
+        camera: String,
+        age: f64,
+        limit: f64,
+    },
+    ClockStalled {
+        now: f64,
+        awaited: f64,
+    },
+    ConnectionLost {
+        message: String,
+    },
+    Interrupted,
+    Error {
+        message: String,
+    },
+}
+
+impl std::fmt::Display for TripReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TripReason::StaleState { age, limit } => {
+                write!(f, "joint state {age:.3} s old (limit {limit} s)")
+            }
+            TripReason::StaleFrame { camera, age, limit } => {
+                write!(
+                    f,
+                    "camera '{camera}' frame {age:.3} s old (limit {limit} s)"
+                )
+            }
+            TripReason::ClockStalled { now, awaited } => write!(
+                f,
+                "the backend clock stands at {now:.3} s after waiting for {awaited:.3} s"
+            ),
+            TripReason::ConnectionLost { message } => write!(f, "connection lost: {message}"),
+            TripReason::Interrupted => write!(f, "interrupted (Ctrl-C)"),
+            TripReason::Error { message } => write!(f, "error: {message}"),
+        }
+    }
+}
+
+/// What the watchdog did, for the event log and the recording.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum WatchdogEvent {
+    Hold { time: f64, reason: TripReason },
+    Disable { time: f64, reason: TripReason },
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum Mode {
+    Running,
+    Holding { reason: TripReason, ticks: u32 },
+    Disabled { reason: TripReason },
+}
+
+pub struct Watchdog<B> {
+    inner: B,
+    config: WatchdogConfig,
+    last_state_stamp: Option<f64>,
+    last_target: Option<Vec<f32>>,
+    mode: Mode,
+    events: Vec<WatchdogEvent>,
+    /// Set from outside (a Ctrl-C handler) to stop at the next tick.
+    stop: Arc<AtomicBool>,
+}
+
+impl<B: RobotBackend + MotorPower> Watchdog<B> {
+    pub fn new(inner: B, config: WatchdogConfig) -> Result<Self, HalError> {
+        config.validate().map_err(|message| HalError::Backend {
+            backend: inner.name().into(),
+            message: format!("watchdog config: {message}"),
+        })?;
+        Ok(Self {
+            inner,
+            config,
+            last_state_stamp: None,
+            last_target: None,
+            mode: Mode::Running,
+            events: Vec::new(),
+            stop: Arc::new(AtomicBool::new(false)),
+        })
+    }
+
+    /// A flag that, once set (e.g. by a Ctrl-C handler), trips the watchdog at the next tick.
+    pub fn stop_flag(&self) -> Arc<AtomicBool> {
+        self.stop.clone()
+    }
+
+    /// Uses `flag` (shared with a Ctrl-C handler) as the stop flag.
+    pub fn set_stop_flag(&mut self, flag: Arc<AtomicBool>) {
+        self.stop = flag;
+    }
+
+    pub fn inner(&self) -> &B {
+        &self.inner
+    }
+
+    pub fn inner_mut(&mut self) -> &mut B {
+        &mut self.inner
+    }
+
+    pub fn events(&self) -> &[WatchdogEvent] {
+        &self.events
+    }
+
+    /// Events recorded since `from` (for per-tick recording).
+    pub fn events_since(&self, from: usize) -> &[WatchdogEvent] {
+        &self.events[from.min(self.events.len())..]
+    }
+
+    /// The reason of the trip, once tripped.
+    pub fn tripped(&self) -> Option<&TripReason> {
+        match &self.mode {
+            Mode::Running => None,
+            Mode::Holding { reason, .. } | Mode::Disabled { reason } => Some(reason),
+        }
+    }
+
+    /// Trips (once): starts holding position.
+    pub fn trip(&mut self, reason: TripReason) -> Result<(), HalError> {
+        if self.mode != Mode::Running {
+            return Ok(());
+        }
+        let time = self.inner.now();
+        tracing::warn!(%reason, time, "watchdog: holding position");
+        self.events.push(WatchdogEvent::Hold {
+            time,
+            reason: reason.clone(),
+        });
+        self.mode = Mode::Holding { reason, ticks: 0 };
+        self.hold_now()
+    }
+
+    /// Trips with `reason` and disables at once: the clean stop for Ctrl-C, a lost connection or
+    /// an error outside the loop. Both steps run even if the first fails.
+    pub fn stop(&mut self, reason: TripReason) -> Result<(), HalError> {
+        let held = self.trip(reason);
+        let disabled = self.disable_now();
+        held.and(disabled)
+    }
+
+    fn hold_now(&mut self) -> Result<(), HalError> {
+        match self.last_target.clone() {
+            Some(t) => self.inner.command_positions(&t),
+            None => self.inner.hold(),
+        }
+    }
+
+    fn disable_now(&mut self) -> Result<(), HalError> {
+        let reason = self.tripped().cloned().unwrap_or(TripReason::Interrupted);
+        if matches!(self.mode, Mode::Disabled { .. }) {
+            return Ok(());
+        }
+        let time = self.inner.now();
+        tracing::warn!(%reason, time, "watchdog: disabling the motors");
+        self.events.push(WatchdogEvent::Disable {
+            time,
+            reason: reason.clone(),
+        });
+        self.mode = Mode::Disabled { reason };
+        self.inner.disable()
+    }
+
+    fn check_stop_flag(&mut self) -> Result<(), HalError> {
+        if self.stop.load(Ordering::SeqCst) {
+            self.trip(TripReason::Interrupted)?;
+        }
+        Ok(())
+    }
+
+    fn check_state_age(&mut self) -> Result<(), HalError> {
+        if let Some(stamp) = self.last_state_stamp {
+            let age = self.inner.now() - stamp;
+            if age > self.config.state_max_age {
+                self.trip(TripReason::StaleState {
+                    age,
+                    limit: self.config.state_max_age,
+                })?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Hold, then disable: the clean stop for Ctrl-C, a lost connection or any error. Errors while
+/// holding (the link may be gone) do not prevent the disable attempt; the first error is returned.
+pub fn safe_stop<B: MotorPower + ?Sized>(
+    backend: &mut B,
+    reason: &TripReason,
+) -> Result<(), HalError> {
+    tracing::warn!(%reason, "clean stop: hold, then disable");
+    let held = backend.hold();
+    let disabled = backend.disable();
+    held.and(disabled)
+}
+
+impl<B: RobotBackend + MotorPower> JointStateReader for Watchdog<B> {
+    fn read_joint_state(&mut self) -> Result<JointState, HalError> {
+        self.check_stop_flag()?;
+        let state = match self.inner.read_joint_state() {
+            Ok(s) => s,
+            Err(e) => {
+                if let HalError::Disconnected { message, .. } = &e {
+                    let reason = TripReason::ConnectionLost {
+                        message: message.clone(),
+                    };
+                    // Best effort: the hold may not reach a robot whose link is gone.
+                    let _ = self.trip(reason);
+                    let _ = self.disable_now();
+                }
+                return Err(e);
+            }
+        };
+        if self.last_state_stamp.is_none_or(|s| state.stamp > s) {
+            self.last_state_stamp = Some(state.stamp);
+        }
+        self.check_state_age()?;
+        Ok(state)
+    }
+}
+
+impl<B: RobotBackend + MotorPower> JointCommander for Watchdog<B> {
+    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
+        self.check_stop_flag()?;
+        self.check_state_age()?;
+        match &self.mode {
+            Mode::Running => {
+                self.inner.command_positions(targets)?;
+                self.last_target = Some(targets.to_vec());
+                Ok(())
+            }
+            Mode::Holding { .. } => self.hold_now(),
+            Mode::Disabled { reason } => Err(HalError::SafetyStop {
+                reason: reason.to_string(),
+            }),
+        }
+    }
+}
+
+impl<B: RobotBackend + MotorPower> Clock for Watchdog<B> {
+    fn now(&self) -> f64 {
+        self.inner.now()
+    }
+
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.inner.wait_until(t)?;
+        let now = self.inner.now();
+        if now + self.config.clock_tolerance < t {
+            self.trip(TripReason::ClockStalled { now, awaited: t })?;
+        }
+        if let Mode::Holding { ticks, .. } = &mut self.mode {
+            *ticks += 1;
+            if *ticks >= self.config.hold_ticks {
+                self.disable_now()?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl<B: RobotBackend + MotorPower> RobotBackend for Watchdog<B> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn layout(&self) -> &JointLayout {
+        self.inner.layout()
+    }
+}
+
+impl<B: RobotBackend + MotorPower + DepthCamera> DepthCamera for Watchdog<B> {
+    fn camera_names(&self) -> Vec<String> {
+        self.inner.camera_names()
+    }
+
+    fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
+        let frame = self.inner.capture(camera)?;
+        let age = self.inner.now() - frame.stamp;
+        if age > self.config.frame_max_age {
+            self.trip(TripReason::StaleFrame {
+                camera: camera.into(),
+                age,
+                limit: self.config.frame_max_age,
+            })?;
+        }
+        Ok(frame)
+    }
+}
+
+impl<B: RobotBackend + MotorPower> MotorPower for Watchdog<B> {
+    fn enable(&mut self) -> Result<(), HalError> {
+        if let Mode::Disabled { reason } = &self.mode {
+            return Err(HalError::SafetyStop {
+                reason: reason.to_string(),
+            });
+        }
+        self.inner.enable()
+    }
+
+    /// Re-commands the last target (a normal end of run); not a trip, so no event.
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.hold_now()
+    }
+
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.disable_now()
+    }
+
+    fn power(&self) -> PowerState {
+        match self.mode {
+            Mode::Running => self.inner.power(),
+            Mode::Holding { .. } => PowerState::Holding,
+            Mode::Disabled { .. } => PowerState::Disabled,
+        }
+    }
+}

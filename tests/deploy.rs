@@ -1,0 +1,148 @@
+//! `idp3 deploy` end to end on a fresh checkout: a tiny 32-state / 25-action checkpoint is made
+//! here, `--backend sim --dry-run` runs it through the start-up ramp and the policy and prints
+//! the commands, `--record` writes an episode the reader reads back, and `--backend gr1` on a
+//! build without the `gr1` feature fails naming the feature.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use burn::backend::Flex;
+use idp3::deploy::DeployConfig;
+use idp3::policy::diffusion::{Idp3Config, Idp3Model};
+use idp3::policy::normalizer::Normalizer;
+use idp3::policy::runtime::save_checkpoint;
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("idp3-deploy-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// An untrained policy of the robot's sizes, small enough to run fast.
+fn tiny_checkpoint(run: &Path) {
+    let cfg = Idp3Config {
+        horizon: 8,
+        n_action_steps: 4,
+        action_dim: 25,
+        state_dim: 32,
+        num_points: 32,
+        encoder_hidden: 8,
+        encoder_out: 8,
+        encoder_stages: 2,
+        state_hidden: 8,
+        state_out: 8,
+        down_dims: vec![16, 32],
+        n_groups: 4,
+        step_embed_dim: 8,
+        inference_steps: 2,
+        ..Idp3Config::paper()
+    };
+    let model = Idp3Model::<Flex>::new(&cfg, &Default::default());
+    save_checkpoint(
+        &model,
+        &cfg,
+        &Normalizer::identity(25),
+        &run.join("checkpoint"),
+    )
+    .unwrap();
+}
+
+fn idp3(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_idp3"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn the_embedded_config_is_the_default() {
+    assert_eq!(DeployConfig::embedded().unwrap(), DeployConfig::default());
+}
+
+#[test]
+fn config_errors_name_file_and_field() {
+    let e = DeployConfig::parse("[watchdog]\nstate_max_agee = 1.0\n", "x.toml").unwrap_err();
+    let m = e.to_string();
+    assert!(m.contains("x.toml") && m.contains("state_max_agee"), "{m}");
+    let e = DeployConfig::parse("[robot]\nip = \"robot.local\"\n", "y.toml").unwrap_err();
+    assert!(
+        e.to_string().contains("`robot.ip` = \"robot.local\""),
+        "{e}"
+    );
+    let e = DeployConfig::parse("[watchdog]\nstate_max_age = -1.0\n", "z.toml").unwrap_err();
+    assert!(e.to_string().contains("state_max_age"), "{e}");
+    let e = DeployConfig::parse(
+        "[limits]\nposition_overrides = [[\"left_knee\", 0.0, 1.0]]\n",
+        "w.toml",
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("left_knee"), "{e}");
+}
+
+#[test]
+fn sim_dry_run_end_to_end_with_a_recording() {
+    let dir = temp("dry");
+    tiny_checkpoint(&dir);
+    let cfg = dir.join("deploy.toml");
+    std::fs::write(&cfg, "startup_seconds = 0.2\n").unwrap();
+    let mcap = dir.join("run.mcap");
+    let out = idp3(&[
+        "deploy",
+        "--backend",
+        "sim",
+        "--dry-run",
+        "--checkpoint",
+        dir.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--steps",
+        "10",
+        "--record",
+        mcap.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout: {stdout}\nstderr: {stderr}");
+    assert!(
+        stdout.contains("dry-run would enable the motors"),
+        "{stdout}"
+    );
+    // 3 start-up ticks, 10 policy ticks and the final hold.
+    let commands = stdout
+        .lines()
+        .filter(|l| l.contains("would command"))
+        .count();
+    assert_eq!(commands, 14, "{stdout}");
+    assert!(stdout.contains("left_elbow_pitch="), "{stdout}");
+    assert!(
+        stdout.contains("(dry run): 3 start-up ticks, 10 policy ticks"),
+        "{stdout}"
+    );
+    let (meta, frames) = idp3::record::read_episode(&mcap).unwrap();
+    assert_eq!(meta.task, "deploy");
+    assert_eq!(frames.len(), 10);
+    assert_eq!(frames[0].state.len(), 32);
+    assert_eq!(frames[0].action.len(), 25);
+    assert_eq!(frames[0].ego_cloud.len(), 32);
+}
+
+#[cfg(not(feature = "gr1"))]
+#[test]
+fn gr1_without_the_feature_names_it() {
+    let dir = temp("gr1");
+    let out = idp3(&[
+        "deploy",
+        "--backend",
+        "gr1",
+        "--dry-run",
+        "--checkpoint",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--features gr1") && stderr.contains("GR1 backend"),
+        "{stderr}"
+    );
+}

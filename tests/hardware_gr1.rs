@@ -1,0 +1,517 @@
+//! The GR1 backend against stand-ins: an in-process robot server behind the `Gr1Transport` trait
+//! (state publication in degrees, command capture, the enable / gains / modes services, a dropped
+//! connection), a loopback UDP Inspire hand, and, with `--features gr1`, the zenoh 0.11 stand-in
+//! server on a loopback TCP port that starts and stops inside the test.
+
+// Joint indices are the robot's; indexing reads closer to the protocol than iterators.
+#![allow(clippy::needless_range_loop)]
+
+use std::net::UdpSocket;
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use idp3::deploy::{self, BackendKind, DeployConfig, DeployOptions};
+use idp3::hardware::gr1::{Gr1Backend, Gr1Config, Gr1Transport, TransportError};
+use idp3::hardware::gr1_protocol::{Gains, Topics};
+use idp3::hardware::inspire::{self, HandLink, UdpHand};
+use idp3::hardware::msgpack::{self, Value};
+use idp3::hardware::realsense::{self, RawFrame, StreamCamera, WithCamera};
+use idp3::hardware::{
+    HalError, JointCommander, JointStateReader, ManualClock, MotorPower, PowerState,
+};
+use idp3::policy::runtime::{Observation, Policy, PolicyError};
+
+#[derive(Default)]
+struct Server {
+    joints_deg: [f64; 32],
+    enabled: bool,
+    calls: Vec<(String, Option<Value>)>,
+    commands: Vec<Vec<f64>>,
+    subscribed: Vec<String>,
+    dropped: bool,
+    /// Publish a new state sample on every poll (a live server) or not (a frozen one).
+    live: bool,
+}
+
+#[derive(Clone, Default)]
+struct StandIn(Arc<Mutex<Server>>);
+
+fn down() -> TransportError {
+    TransportError::Disconnected("stand-in: link down".into())
+}
+
+impl Gr1Transport for StandIn {
+    fn subscribe(&mut self, key: &str) -> Result<(), TransportError> {
+        self.0.lock().unwrap().subscribed.push(key.into());
+        Ok(())
+    }
+
+    fn take_latest(&mut self, key: &str) -> Result<Option<Vec<u8>>, TransportError> {
+        let s = self.0.lock().unwrap();
+        if s.dropped {
+            return Err(down());
+        }
+        if key == "gr/joint/position" && s.live {
+            return Ok(Some(msgpack::encode(&msgpack::ndarray_f64(&s.joints_deg))));
+        }
+        Ok(None)
+    }
+
+    fn publish(&mut self, key: &str, payload: &[u8]) -> Result<(), TransportError> {
+        let mut s = self.0.lock().unwrap();
+        if s.dropped {
+            return Err(down());
+        }
+        assert_eq!(key, "gr/control/joints/position");
+        let v = msgpack::to_f64_vec(&msgpack::decode(payload).unwrap()).unwrap();
+        assert_eq!(v.len(), 32);
+        if s.enabled {
+            // The server servos the upper body; the legs are not driven (comm disabled).
+            for i in 12..32 {
+                s.joints_deg[i] = v[i].to_degrees();
+            }
+        }
+        s.commands.push(v);
+        Ok(())
+    }
+
+    fn query(&mut self, key: &str, value: Option<&[u8]>) -> Result<Vec<u8>, TransportError> {
+        let mut s = self.0.lock().unwrap();
+        if s.dropped {
+            return Err(down());
+        }
+        let v = value.map(|b| msgpack::decode(b).unwrap());
+        if key == "gr/control/enable" {
+            s.enabled = v == Some(Value::str("ON"));
+        }
+        s.calls.push((key.into(), v));
+        Ok(msgpack::encode(&Value::str("OK")))
+    }
+}
+
+fn server() -> StandIn {
+    let s = StandIn::default();
+    {
+        let mut g = s.0.lock().unwrap();
+        g.live = true;
+        for (i, q) in g.joints_deg.iter_mut().enumerate() {
+            *q = i as f64 - 16.0;
+        }
+        // The upper body at iDP3's start pose-ish: elbows bent.
+        g.joints_deg[21] = -90.0;
+        g.joints_deg[28] = -90.0;
+        g.joints_deg[19] = 5.0;
+        g.joints_deg[26] = -5.0;
+        g.joints_deg[13] = 0.0;
+        g.joints_deg[12] = 0.0;
+        g.joints_deg[14] = 0.0;
+    }
+    s
+}
+
+fn connect(s: &StandIn, gains: Option<Gains>) -> Gr1Backend<StandIn, ManualClock> {
+    let cfg = Gr1Config {
+        gains,
+        ..Gr1Config::default()
+    };
+    Gr1Backend::connect(s.clone(), cfg, [None, None], 1, ManualClock::default()).unwrap()
+}
+
+#[test]
+fn state_arrives_in_degrees_and_reads_in_radians() {
+    let s = server();
+    let mut b = connect(&s, None);
+    {
+        let g = s.0.lock().unwrap();
+        assert_eq!(g.calls[0].0, "gr/robot/info");
+        assert_eq!(g.subscribed, vec!["gr/joint/position", "gr/joint/velocity"]);
+    }
+    let st = b.read_joint_state().unwrap();
+    assert_eq!(st.positions.len(), 32);
+    assert!((st.positions[9] - (-90.0f64).to_radians() as f32).abs() < 1e-6);
+    assert!((st.positions[7] - (5.0f64).to_radians() as f32).abs() < 1e-6);
+    // No hands configured: the hand channels read open.
+    assert!(st.positions[20..].iter().all(|u| *u == 1.0));
+}
+
+#[test]
+fn enable_sets_modes_and_gains_then_holds_the_measured_pose() {
+    let s = server();
+    let gains = Gains {
+        pd_control_kp: vec![0.2; 32],
+        pd_control_kd: vec![0.02; 32],
+    };
+    let mut b = connect(&s, Some(gains.clone()));
+    let targets = b.read_joint_state().unwrap().positions;
+    // Nothing can be commanded before enabling.
+    assert!(matches!(
+        b.command_positions(&targets),
+        Err(HalError::MotorsDisabled { .. })
+    ));
+    b.enable().unwrap();
+    assert_eq!(b.power(), PowerState::Enabled);
+    let g = s.0.lock().unwrap();
+    let keys: Vec<&str> = g.calls.iter().map(|(k, _)| k.as_str()).collect();
+    assert_eq!(
+        keys,
+        [
+            "gr/robot/info",
+            "gr/control/modes",
+            "gr/control/gains",
+            "gr/control/enable"
+        ]
+    );
+    let modes = msgpack::to_f64_vec(g.calls[1].1.as_ref().unwrap()).unwrap();
+    assert_eq!(&modes[..12], &[0.0; 12]);
+    assert_eq!(&modes[12..], &[4.0; 20]);
+    let sent = Gains::decode("gains", &msgpack::encode(g.calls[2].1.as_ref().unwrap())).unwrap();
+    assert_eq!(sent, gains);
+    assert_eq!(g.calls[3].1, Some(Value::str("ON")));
+    // Before enabling, the measured pose was published as the target: enabling moves nothing.
+    assert_eq!(g.commands.len(), 1);
+    for i in 12..32 {
+        assert!((g.commands[0][i].to_degrees() - g.joints_deg[i]).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn commands_are_radians_with_the_legs_echoed() {
+    let s = server();
+    let mut b = connect(&s, None);
+    b.enable().unwrap();
+    let mut t = b.read_joint_state().unwrap().positions;
+    t[9] = -1.2; // left elbow
+    t[0] = 0.1; // waist yaw
+    b.command_positions(&t).unwrap();
+    {
+        let g = s.0.lock().unwrap();
+        let c = g.commands.last().unwrap();
+        assert!((c[21] - -1.2f64).abs() < 1e-6);
+        assert!((c[12] - 0.1f64).abs() < 1e-6);
+        // The legs carry their measured angles back (radians), never anything else.
+        for (i, v) in c[..12].iter().enumerate() {
+            assert!((v - (i as f64 - 16.0).to_radians()).abs() < 1e-12);
+        }
+    }
+    let st = b.read_joint_state().unwrap();
+    assert!((st.positions[9] - -1.2).abs() < 1e-6);
+    b.disable().unwrap();
+    assert_eq!(
+        s.0.lock().unwrap().calls.last().unwrap().1,
+        Some(Value::str("OFF"))
+    );
+    assert!(matches!(
+        b.command_positions(&t),
+        Err(HalError::MotorsDisabled { .. })
+    ));
+}
+
+#[test]
+fn a_dropped_connection_is_a_disconnect() {
+    let s = server();
+    let mut b = connect(&s, None);
+    b.read_joint_state().unwrap();
+    s.0.lock().unwrap().dropped = true;
+    assert!(matches!(
+        b.read_joint_state(),
+        Err(HalError::Disconnected { .. })
+    ));
+}
+
+#[test]
+fn no_state_at_connect_times_out_cleanly() {
+    let s = server();
+    s.0.lock().unwrap().live = false;
+    let cfg = Gr1Config::default();
+    let e = Gr1Backend::connect(s, cfg, [None, None], 1, ManualClock::default())
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string()
+            .contains("no joint state on gr/joint/position"),
+        "{e}"
+    );
+}
+
+/// A loopback Inspire hand: answers ANGLE_ACT reads with its angles and applies ANGLE_SET writes.
+fn spawn_hand() -> (std::net::SocketAddr, Arc<Mutex<Vec<Vec<u8>>>>) {
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let addr = sock.local_addr().unwrap();
+    let seen: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
+    let seen2 = seen.clone();
+    std::thread::spawn(move || {
+        let mut units: [i16; 6] = [1000, 900, 800, 700, 600, 500];
+        let mut buf = [0u8; 256];
+        loop {
+            let Ok((n, from)) = sock.recv_from(&mut buf) else {
+                return;
+            };
+            let frame = buf[..n].to_vec();
+            seen2.lock().unwrap().push(frame.clone());
+            let Ok(f) = inspire::parse_frame(&frame, inspire::REQUEST_HEADER) else {
+                continue;
+            };
+            match (f.cmd, f.register) {
+                (inspire::CMD_READ, inspire::ANGLE_ACT) => {
+                    let data: Vec<u8> = units.iter().flat_map(|v| v.to_le_bytes()).collect();
+                    let r =
+                        inspire::reply_frame(f.id, inspire::CMD_READ, inspire::ANGLE_ACT, &data);
+                    let _ = sock.send_to(&r, from);
+                }
+                (inspire::CMD_WRITE, inspire::ANGLE_SET) => {
+                    for (k, c) in f.payload.chunks_exact(2).enumerate() {
+                        units[k] = i16::from_le_bytes([c[0], c[1]]);
+                    }
+                }
+                _ => {}
+            }
+        }
+    });
+    (addr, seen)
+}
+
+#[test]
+fn hands_over_loopback_udp() {
+    let (addr, seen) = spawn_hand();
+    let left: Box<dyn HandLink> =
+        Box::new(UdpHand::connect(addr, 1, Duration::from_secs(5)).unwrap());
+    let s = server();
+    let mut b = Gr1Backend::connect(
+        s,
+        Gr1Config::default(),
+        [Some(left), None],
+        1,
+        ManualClock::default(),
+    )
+    .unwrap();
+    let st = b.read_joint_state().unwrap();
+    assert_eq!(&st.positions[20..26], &[1.0, 0.9, 0.8, 0.7, 0.6, 0.5]);
+    assert_eq!(&st.positions[26..], &[1.0; 6]);
+    b.enable().unwrap();
+    let mut t = st.positions.clone();
+    t[20..26].copy_from_slice(&[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]);
+    b.command_positions(&t).unwrap();
+    // The next read sees the hand where it was told to go (the write preceded the read).
+    let st = b.read_joint_state().unwrap();
+    assert_eq!(&st.positions[20..26], &[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]);
+    let frames = seen.lock().unwrap();
+    let write = frames
+        .iter()
+        .find(|f| f[4] == inspire::CMD_WRITE)
+        .expect("an ANGLE_SET write");
+    assert_eq!(
+        write,
+        &inspire::angle_set_frame(1, &[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]).unwrap()
+    );
+}
+
+/// Plays the measured pose back, slightly moved.
+struct Nudge;
+
+impl Policy for Nudge {
+    fn reset(&mut self) {}
+    fn observe(&mut self, _obs: &Observation) -> Result<(), PolicyError> {
+        Ok(())
+    }
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn num_points(&self) -> usize {
+        16
+    }
+    fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let mut a = vec![0.0f32; 25];
+        a[6] = obs.state[9] + 0.01; // left elbow
+        a[13..].fill(1.0);
+        Ok(vec![a; 4])
+    }
+}
+
+/// A recorded camera stream of `n` identical flat frames.
+fn recorded_stream(n: usize) -> Vec<u8> {
+    let intr = idp3::sensor::L515Mode::Qvga.intrinsics();
+    let px = intr.pixels();
+    let frame = RawFrame {
+        header: realsense::FrameHeader {
+            width: intr.width,
+            height: intr.height,
+            fx: intr.fx,
+            fy: intr.fy,
+            cx: intr.cx,
+            cy: intr.cy,
+            depth_scale: realsense::L515_DEPTH_SCALE,
+            has_color: false,
+        },
+        depth: vec![2400; px],
+        color: None,
+    };
+    let mut out = Vec::new();
+    for _ in 0..n {
+        realsense::write_frame(&mut out, &frame).unwrap();
+    }
+    out
+}
+
+#[test]
+fn deploy_on_the_stand_in_then_the_link_drops() {
+    let s = server();
+    let body = connect(&s, None);
+    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(2)));
+    camera.join_reader();
+    let backend = WithCamera {
+        inner: body,
+        camera,
+    };
+    let mut cfg = DeployConfig::embedded().unwrap();
+    cfg.startup_seconds = 0.2;
+    // The recorded frame was read once; on the manual clock its age is real time, small.
+    cfg.watchdog.frame_max_age = 60.0;
+    let opts = DeployOptions {
+        backend: BackendKind::Gr1,
+        checkpoint: "unused".into(),
+        config: cfg,
+        steps: 6,
+        dry_run: false,
+        record: None,
+        seed: 0,
+    };
+    let report =
+        deploy::drive(backend, &mut Nudge, &opts, Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(report.stopped, None, "{report:?}");
+    assert_eq!(report.policy_ticks, 6);
+    let before = s.0.lock().unwrap().commands.len();
+    assert!(before >= 1 + 3 + 6);
+
+    // Again, with the link dropping mid-run: hold, then disable (both fail on a dead link, and
+    // the report says so), and nothing more is published.
+    let s2 = server();
+    let body = connect(&s2, None);
+    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(1)));
+    camera.join_reader();
+    let backend = WithCamera {
+        inner: DropAfter {
+            inner: body,
+            server: s2.clone(),
+            after: 5,
+            reads: 0,
+        },
+        camera,
+    };
+    let report =
+        deploy::drive(backend, &mut Nudge, &opts, Arc::new(AtomicBool::new(false))).unwrap();
+    let stopped = report.stopped.unwrap();
+    assert!(stopped.contains("connection lost"), "{stopped}");
+    let g = s2.0.lock().unwrap();
+    assert!(g.dropped);
+    assert!(g.enabled, "the stand-in never got OFF: its link was down");
+}
+
+/// Drops the stand-in's link after `after` state reads.
+struct DropAfter {
+    inner: Gr1Backend<StandIn, ManualClock>,
+    server: StandIn,
+    after: u32,
+    reads: u32,
+}
+
+impl JointStateReader for DropAfter {
+    fn read_joint_state(&mut self) -> Result<idp3::hardware::JointState, HalError> {
+        self.reads += 1;
+        if self.reads > self.after {
+            self.server.0.lock().unwrap().dropped = true;
+        }
+        self.inner.read_joint_state()
+    }
+}
+
+impl JointCommander for DropAfter {
+    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
+        self.inner.command_positions(targets)
+    }
+}
+
+impl idp3::hardware::Clock for DropAfter {
+    fn now(&self) -> f64 {
+        self.inner.now()
+    }
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.inner.wait_until(t)
+    }
+}
+
+impl idp3::hardware::RobotBackend for DropAfter {
+    fn name(&self) -> &str {
+        "gr1"
+    }
+    fn layout(&self) -> &idp3::robot::JointLayout {
+        self.inner.layout()
+    }
+}
+
+impl MotorPower for DropAfter {
+    fn enable(&mut self) -> Result<(), HalError> {
+        self.inner.enable()
+    }
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.inner.hold()
+    }
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.inner.disable()
+    }
+    fn power(&self) -> PowerState {
+        self.inner.power()
+    }
+}
+
+#[test]
+fn topics_follow_the_namespace() {
+    let t = Topics {
+        namespace: "gr/robot7".into(),
+    };
+    assert_eq!(t.joint_position(), "gr/robot7/joint/position");
+}
+
+/// The zenoh 0.11 path on loopback: a stand-in server listening on 127.0.0.1, the real
+/// transport connecting to it. Run with `cargo test --release --features gr1 --test hardware_gr1`.
+#[cfg(feature = "gr1")]
+#[test]
+fn zenoh_loopback_stand_in_server() {
+    use idp3::hardware::gr1_zenoh::{StandInServer, ZenohTransport};
+    use idp3::hardware::WallClock;
+
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut deg = [0.0f64; 32];
+    deg[21] = -90.0;
+    let mut server = StandInServer::start(&endpoint, &Topics::default(), deg).unwrap();
+    let transport = ZenohTransport::connect(&endpoint, Duration::from_secs(5)).unwrap();
+    let cfg = Gr1Config {
+        first_state_timeout: 30.0,
+        ..Gr1Config::default()
+    };
+    let mut b = Gr1Backend::connect(transport, cfg, [None, None], 1, WallClock::default()).unwrap();
+    let st = b.read_joint_state().unwrap();
+    assert!((st.positions[9] - (-90.0f64).to_radians() as f32).abs() < 1e-6);
+    b.enable().unwrap();
+    let mut t = st.positions.clone();
+    t[9] = -1.0;
+    b.command_positions(&t).unwrap();
+    b.disable().unwrap();
+    let log = server.log.lock().unwrap().clone();
+    let keys: Vec<&str> = log.calls.iter().map(|(k, _)| k.as_str()).collect();
+    assert_eq!(
+        keys,
+        [
+            "gr/robot/info",
+            "gr/control/modes",
+            "gr/control/enable",
+            "gr/control/enable"
+        ]
+    );
+    assert!(!log.enabled);
+    server.stop();
+}
