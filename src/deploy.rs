@@ -517,7 +517,12 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower>(
         ));
     }
     let mut writer = match &opts.record {
-        Some(path) => Some(open_recording(path, opts, &state_layout, &action_layout)?),
+        Some(path) => Some(Recorder {
+            writer: open_recording(path, opts, &state_layout, &action_layout)?,
+            safety_seen: 0,
+            watchdog_seen: 0,
+            last: None,
+        }),
         None => None,
     };
 
@@ -564,18 +569,88 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower>(
     }
     report.safety_events = safe.events().len();
     report.watchdog_events = safe.inner().events().to_vec();
-    if let Some(w) = writer {
-        let path = w.finish().map_err(|e| DeployError::Record {
-            file: opts
-                .record
-                .as_ref()
-                .map(|p| p.display().to_string())
-                .unwrap_or_default(),
+    if let Some(mut w) = writer {
+        let file = opts
+            .record
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        let record = |e: crate::record::RecordError| DeployError::Record {
+            file: file.clone(),
             message: e.to_string(),
-        })?;
-        report.record = Some(path);
+        };
+        // The stop's events (hold, disable) after the last complete tick.
+        w.close_events(&safe, cfg.control_period).map_err(record)?;
+        report.record = Some(w.writer.finish().map_err(record)?);
     }
     Ok(report)
+}
+
+/// The episode being recorded, and which safety and watchdog events it already holds.
+struct Recorder {
+    writer: EpisodeWriter,
+    safety_seen: usize,
+    watchdog_seen: usize,
+    last: Option<FrameRecord>,
+}
+
+impl Recorder {
+    fn new_events<B: RobotBackend + MotorPower>(
+        &mut self,
+        safe: &SafetyLayer<Watchdog<B>>,
+    ) -> Vec<serde_json::Value> {
+        let mut events: Vec<serde_json::Value> = safe.events()
+            [self.safety_seen.min(safe.events().len())..]
+            .iter()
+            .filter_map(|e| serde_json::to_value(e).ok())
+            .collect();
+        events.extend(
+            safe.inner()
+                .events_since(self.watchdog_seen)
+                .iter()
+                .filter_map(|e| serde_json::to_value(e).ok()),
+        );
+        self.safety_seen = safe.events().len();
+        self.watchdog_seen = safe.inner().events().len();
+        events
+    }
+
+    /// Writes one tick with the events that happened since the previous one.
+    fn write<B: RobotBackend + MotorPower>(
+        &mut self,
+        safe: &SafetyLayer<Watchdog<B>>,
+        mut frame: FrameRecord,
+    ) -> Result<(), crate::record::RecordError> {
+        frame.events = self.new_events(safe);
+        self.writer.write_frame(&frame)?;
+        self.last = Some(frame);
+        Ok(())
+    }
+
+    /// One closing frame (the last state again, one tick later) carrying events that came after
+    /// the last complete tick, so a recording of a stopped run shows why it stopped.
+    fn close_events<B: RobotBackend + MotorPower>(
+        &mut self,
+        safe: &SafetyLayer<Watchdog<B>>,
+        period: f64,
+    ) -> Result<(), crate::record::RecordError> {
+        let events = self.new_events(safe);
+        if events.is_empty() {
+            return Ok(());
+        }
+        let Some(last) = self.last.clone() else {
+            return Ok(());
+        };
+        let frame = FrameRecord {
+            tick: last.tick + 1,
+            time: last.time + period,
+            events,
+            ..last
+        };
+        self.writer.write_frame(&frame)?;
+        self.last = Some(frame);
+        Ok(())
+    }
 }
 
 fn open_recording(
@@ -615,7 +690,7 @@ fn run_ticks<B: RobotBackend + DepthCamera + MotorPower>(
     state_layout: JointLayout,
     action_layout: JointLayout,
     report: &mut DeployReport,
-    writer: &mut Option<EpisodeWriter>,
+    writer: &mut Option<Recorder>,
 ) -> Result<(), HalError> {
     let cfg = &opts.config;
     // Start-up: the measured pose to the initial pose, slowly, through the same loop and limits.
@@ -642,7 +717,10 @@ fn run_ticks<B: RobotBackend + DepthCamera + MotorPower>(
     let mut rng = Rng::derive(opts.seed, "deploy-cloud");
     let n = controller.policy.num_points();
     let mut cloud: Vec<Point> = Vec::new();
-    let (mut safety_seen, mut watchdog_seen) = (safe.events().len(), safe.inner().events().len());
+    if let Some(w) = writer.as_mut() {
+        w.safety_seen = safe.events().len();
+        w.watchdog_seen = safe.inner().events().len();
+    }
     for tick in 0..opts.steps {
         if controller.needs_frame() {
             let f = safe.capture(&cfg.camera)?;
@@ -656,16 +734,6 @@ fn run_ticks<B: RobotBackend + DepthCamera + MotorPower>(
         report.policy_ticks = tick + 1;
         report.policy_calls = controller.calls;
         if let (Some(w), Some((time, state))) = (writer.as_mut(), seen) {
-            let mut events: Vec<serde_json::Value> = safe.events()[safety_seen..]
-                .iter()
-                .filter_map(|e| serde_json::to_value(e).ok())
-                .collect();
-            events.extend(
-                safe.inner()
-                    .events_since(watchdog_seen)
-                    .iter()
-                    .filter_map(|e| serde_json::to_value(e).ok()),
-            );
             let frame = FrameRecord {
                 tick,
                 time,
@@ -675,16 +743,14 @@ fn run_ticks<B: RobotBackend + DepthCamera + MotorPower>(
                 third_cloud: None,
                 world_cloud: None,
                 rgb: None,
-                events,
+                events: Vec::new(),
                 poses: Vec::new(),
             };
-            w.write_frame(&frame).map_err(|e| HalError::Backend {
+            w.write(safe, frame).map_err(|e| HalError::Backend {
                 backend: "recording".into(),
                 message: e.to_string(),
             })?;
         }
-        safety_seen = safe.events().len();
-        watchdog_seen = safe.inner().events().len();
         result?;
     }
     Ok(())

@@ -170,6 +170,16 @@ fn config() -> DeployConfig {
 }
 
 fn run(fault: Fault, from: u64, nan_call: Option<u64>, steps: u64) -> (DeployReport, Vec<Sent>) {
+    run_recorded(fault, from, nan_call, steps, None)
+}
+
+fn run_recorded(
+    fault: Fault,
+    from: u64,
+    nan_call: Option<u64>,
+    steps: u64,
+    record: Option<std::path::PathBuf>,
+) -> (DeployReport, Vec<Sent>) {
     let cfg = config();
     let ctrl_c = Arc::new(AtomicBool::new(false));
     let sim = deploy::sim_backend(&cfg).unwrap();
@@ -190,7 +200,7 @@ fn run(fault: Fault, from: u64, nan_call: Option<u64>, steps: u64) -> (DeployRep
         config: cfg.clone(),
         steps,
         dry_run: false,
-        record: None,
+        record,
         seed: 0,
     };
     let mut policy = Wild { calls: 0, nan_call };
@@ -341,4 +351,31 @@ fn a_nan_action_is_never_sent_and_stops_the_run() {
     let (report, sent) = run(Fault::None, u64::MAX, Some(2), 40);
     hold_then_disable(&report, &sent, "not a finite number");
     assert!(report.safety_events > 0);
+}
+
+#[test]
+fn a_recorded_stopped_run_shows_why_it_stopped() {
+    let dir = std::env::temp_dir().join(format!("idp3-safety-rec-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("stale.mcap");
+    let (report, _) = run_recorded(Fault::StaleState, 6, None, 40, Some(path.clone()));
+    assert_eq!(report.record.as_deref(), Some(path.as_path()));
+    let (meta, frames) = idp3::record::read_episode(&path).unwrap();
+    assert_eq!(meta.task, "deploy");
+    let events: Vec<String> = frames
+        .iter()
+        .flat_map(|f| f.events.iter().map(|e| e.to_string()))
+        .collect();
+    let hold = events
+        .iter()
+        .position(|e| e.contains("\"hold\""))
+        .expect("a hold event");
+    let disable = events
+        .iter()
+        .position(|e| e.contains("\"disable\"") && e.contains("stale_state"))
+        .expect("a disable event");
+    assert!(hold < disable);
+    assert!(events
+        .iter()
+        .any(|e| e.contains("StepLimited") || e.contains("PositionClamped")));
 }

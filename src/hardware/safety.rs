@@ -245,6 +245,11 @@ impl<B: RobotBackend> SafetyLayer<B> {
             });
         }
         if let Some(i) = targets.iter().position(|v| !v.is_finite()) {
+            tracing::warn!(
+                channel = self.names[i],
+                value = targets[i],
+                "safety: rejected a non-finite target"
+            );
             self.events.push(SafetyEvent::RejectedNonFinite {
                 channel: self.names[i].into(),
                 value: targets[i],
@@ -258,6 +263,12 @@ impl<B: RobotBackend> SafetyLayer<B> {
         for i in 0..out.len() {
             let clamped = out[i].clamp(self.lower[i], self.upper[i]);
             if clamped != out[i] {
+                tracing::debug!(
+                    channel = self.names[i],
+                    requested = out[i],
+                    sent = clamped,
+                    "safety: position clamped"
+                );
                 self.events.push(SafetyEvent::PositionClamped {
                     channel: self.names[i].into(),
                     requested: out[i],
@@ -268,6 +279,12 @@ impl<B: RobotBackend> SafetyLayer<B> {
             if let Some(prev) = &self.last_target {
                 let stepped = out[i].clamp(prev[i] - self.max_step[i], prev[i] + self.max_step[i]);
                 if stepped != out[i] {
+                    tracing::debug!(
+                        channel = self.names[i],
+                        requested = out[i],
+                        sent = stepped,
+                        "safety: step limited"
+                    );
                     self.events.push(SafetyEvent::StepLimited {
                         channel: self.names[i].into(),
                         requested: out[i],
