@@ -223,6 +223,25 @@ impl DeployConfig {
                 }
             }
         }
+        if let Some(g) = &self.robot.gains {
+            for (field, v) in [
+                ("pd_control_kp", &g.pd_control_kp),
+                ("pd_control_kd", &g.pd_control_kd),
+            ] {
+                if v.len() != 32 {
+                    return Err(format!(
+                        "`robot.gains.{field}` has {} values; the robot has 32 joints",
+                        v.len()
+                    ));
+                }
+                if let Some(i) = v.iter().position(|x| !(*x >= 0.0 && x.is_finite())) {
+                    return Err(format!(
+                        "`robot.gains.{field}[{i}]` = {}: gains are finite and >= 0",
+                        v[i]
+                    ));
+                }
+            }
+        }
         self.watchdog
             .validate()
             .map_err(|e| format!("[watchdog] {e}"))?;

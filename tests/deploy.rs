@@ -73,6 +73,16 @@ fn config_errors_name_file_and_field() {
     let e = DeployConfig::parse("[watchdog]\nstate_max_age = -1.0\n", "z.toml").unwrap_err();
     assert!(e.to_string().contains("state_max_age"), "{e}");
     let e = DeployConfig::parse(
+        "[robot.gains]\npd_control_kp = [0.2]\npd_control_kd = [0.02]\n",
+        "g.toml",
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("`robot.gains.pd_control_kp` has 1 values"),
+        "{e}"
+    );
+    let e = DeployConfig::parse(
         "[limits]\nposition_overrides = [[\"left_knee\", 0.0, 1.0]]\n",
         "w.toml",
     )
