@@ -8,26 +8,25 @@
 //! Inference time is measured and reported but never advances simulated time, so an evaluation
 //! is deterministic for a seed.
 
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::hardware::{ControlLoop, Controller, JointState, SafetyConfig, SafetyLayer, SimBackend};
+use crate::control::{PolicyController, Uncommanded};
+use crate::hardware::{ControlLoop, SafetyConfig, SafetyLayer, SimBackend};
 use crate::policy::registry::CloudFrame;
-use crate::policy::runtime::{Observation, Policy};
+use crate::policy::runtime::Policy;
 use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord, RgbImage};
-use crate::sensor::pointcloud::Point;
-use rapier3d::math::Pose;
 use crate::robot::{JointLayout, RobotModel};
 use crate::scene::Scene;
+use crate::sensor::pointcloud::Point;
 use crate::sensor::pointcloud::{egocentric_cloud, world_cloud};
 use crate::sensor::snapshot::workspace_box;
 use crate::sensor::{resize_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
 use crate::sim::task::{self, TaskKind, TaskStats};
 use crate::sim::{SimConfig, Simulator};
 use crate::util::rng::Rng;
+use rapier3d::math::Pose;
 
 /// Side of the RGB image image policies see, as the demonstrations record it.
 const RGB_SIZE: u32 = 224;
@@ -112,76 +111,6 @@ pub enum EvalError {
     Record(#[from] crate::record::RecordError),
 }
 
-/// The policy as a HAL controller: it plays its action chunk tick by tick and asks for a new one
-/// when the chunk runs out, conditioning on the camera frames of the last `n_obs_steps` ticks.
-struct PolicyController<'a> {
-    policy: &'a mut dyn Policy,
-    state_layout: JointLayout,
-    action_layout: JointLayout,
-    queue: VecDeque<Vec<f32>>,
-    /// The observation of this tick (points, image), set by the evaluator when the policy needs it.
-    frame: Option<(Vec<[f32; 3]>, Option<RgbImage>)>,
-    calls: u64,
-    ms_sum: f64,
-    ms_max: f64,
-}
-
-impl PolicyController<'_> {
-    /// Whether this tick's frame is needed: a chunk is due now or within the observation window.
-    fn needs_frame(&self) -> bool {
-        self.queue.len() < self.policy.n_obs_steps()
-    }
-}
-
-impl Controller for PolicyController<'_> {
-    fn reset(&mut self, _state: &JointState) {
-        self.policy.reset();
-        self.queue.clear();
-    }
-
-    fn act(&mut self, _tick: u64, _time: f64, state: &JointState) -> Result<Vec<f32>, String> {
-        let frame = self.frame.take();
-        if self.queue.is_empty() {
-            let (points, image) = frame.ok_or("no camera frame for a policy call")?;
-            let obs = Observation {
-                points,
-                state: state.positions.clone(),
-                image,
-            };
-            let t0 = Instant::now();
-            let chunk = self.policy.act(&obs).map_err(|e| e.to_string())?;
-            let ms = t0.elapsed().as_secs_f64() * 1e3;
-            self.calls += 1;
-            self.ms_sum += ms;
-            self.ms_max = self.ms_max.max(ms);
-            if chunk.is_empty() {
-                return Err("the policy returned an empty action chunk".into());
-            }
-            if let Some(a) = chunk.iter().find(|a| a.len() != self.action_layout.len()) {
-                return Err(format!(
-                    "the policy emits {}-d actions; the action layout has {}",
-                    a.len(),
-                    self.action_layout.len()
-                ));
-            }
-            self.queue.extend(chunk);
-        } else if let Some((points, image)) = frame {
-            self.policy
-                .observe(&Observation {
-                    points,
-                    state: state.positions.clone(),
-                    image,
-                })
-                .map_err(|e| e.to_string())?;
-        }
-        let action = self.queue.pop_front().ok_or("empty action queue")?;
-        let mut targets = vec![0.0f32; self.state_layout.len()];
-        self.action_layout
-            .scatter_into(&action, &self.state_layout, &mut targets);
-        Ok(targets)
-    }
-}
-
 /// Evaluates `policy` on `task` in `scene` for `config.episodes` episodes. Per-episode records go
 /// to `out/episodes.jsonl` as they finish and the aggregate to `out/eval.json`.
 #[allow(clippy::too_many_arguments)]
@@ -229,16 +158,12 @@ pub fn evaluate(
             }
         };
         let mut task = task::build(task_kind, scene, ep_seed)?;
-        let mut controller = PolicyController {
-            state_layout: JointLayout::state32(&model)?,
-            action_layout: JointLayout::action25(&model)?,
-            policy: &mut *policy,
-            queue: VecDeque::new(),
-            frame: None,
-            calls: 0,
-            ms_sum: 0.0,
-            ms_max: 0.0,
-        };
+        let mut controller = PolicyController::new(
+            &mut *policy,
+            JointLayout::state32(&model)?,
+            JointLayout::action25(&model)?,
+            Uncommanded::Zero,
+        );
         let mut backend = SafetyLayer::new(
             SimBackend::new(sim),
             &SafetyConfig {
@@ -307,19 +232,20 @@ pub fn evaluate(
                         RGB_SIZE,
                     ),
                 });
-                controller.frame = Some((
+                controller.set_frame(
                     cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(),
                     image.clone(),
-                ));
+                );
                 if writer.is_some() {
                     seen = Some((cloud, image, pose));
                 }
             }
             let time = backend.inner().sim.time();
             let poses = match (&writer, &seen) {
-                (Some(_), Some((_, _, pose))) => {
-                    crate::demos::world_poses(&backend.inner().sim, &[("camera_optical_frame", *pose)])
-                }
+                (Some(_), Some((_, _, pose))) => crate::demos::world_poses(
+                    &backend.inner().sim,
+                    &[("camera_optical_frame", *pose)],
+                ),
                 (Some(_), None) => crate::demos::world_poses(&backend.inner().sim, &[]),
                 (None, _) => Vec::new(),
             };
@@ -339,7 +265,9 @@ pub fn evaluate(
             if let Some(w) = writer.as_mut() {
                 let (state, action) = sent.unwrap_or_default();
                 let (cloud, rgb, world) = match seen {
-                    Some((c, i, _)) if inputs.cloud == Some(CloudFrame::World) => (Vec::new(), i, Some(c)),
+                    Some((c, i, _)) if inputs.cloud == Some(CloudFrame::World) => {
+                        (Vec::new(), i, Some(c))
+                    }
                     Some((c, i, _)) => (c, i, None),
                     None => (Vec::new(), None, None),
                 };
@@ -377,9 +305,9 @@ pub fn evaluate(
             attempts: st.attempts,
             score_sum: st.score_sum,
             sim_seconds: backend.inner().sim.time(),
-            policy_calls: controller.calls,
-            policy_ms_mean: controller.ms_sum / controller.calls.max(1) as f64,
-            policy_ms_max: controller.ms_max,
+            policy_calls: controller.calls(),
+            policy_ms_mean: controller.ms_mean(),
+            policy_ms_max: controller.ms_max(),
             safety_events: backend.events().len(),
         };
         lines.push_str(&serde_json::to_string(&r).unwrap_or_default());

@@ -115,7 +115,9 @@ fn evaluation_counts_what_the_staged_episode_counted() {
             // The frames the policy saw carry their cloud; the others none.
             let seen = rec.iter().filter(|f| !f.ego_cloud.is_empty()).count();
             assert_eq!(seen, policy.frames_seen);
-            assert!(rec.iter().all(|f| f.action.len() == 25 && f.state.len() == 32));
+            assert!(rec
+                .iter()
+                .all(|f| f.action.len() == 25 && f.state.len() == 32));
         }
         assert_eq!(
             (s.rounds, s.successes, s.attempts),

@@ -1,6 +1,8 @@
-//! Controllers that run through the HAL control loop. Scripted ones live here; the teleoperator and
-//! the policies arrive with their own modules.
+//! Controllers that run through the HAL control loop: scripted ones (`reaching`) and a learned
+//! policy (`policy`, shared by evaluation and deployment). The teleoperator lives in `teleop`.
 
+pub mod policy;
 pub mod reaching;
 
+pub use policy::{PolicyController, Uncommanded};
 pub use reaching::ReachingTrajectory;
