@@ -153,6 +153,22 @@ fn a_tiny_sweep_runs_end_to_end_and_a_killed_one_resumes_to_the_same_results() {
     assert!(o.status.success());
     assert_eq!(outcomes(&whole), rows);
 
+    // Two workers share the demonstration stage through its lock and give the same results.
+    let parallel = d.join("parallel");
+    let o = Command::new(exe())
+        .args(["sweep", file.to_str().unwrap(), "--jobs", "2", "--out"])
+        .arg(&parallel)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(outcomes(&parallel), rows, "--jobs 2 differs");
+    assert_eq!(
+        std::fs::read_dir(parallel.join("cache/demos"))
+            .unwrap()
+            .count(),
+        1
+    );
+
     // Killed with SIGKILL while the first policy trains, then run again.
     let killed = d.join("killed");
     let mut child = Command::new(exe())
