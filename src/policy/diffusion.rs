@@ -261,19 +261,7 @@ impl<B: Backend> Idp3Model<B> {
         actions: Tensor<B, 3>,
         rng: &mut Rng,
     ) -> Tensor<B, 1> {
-        let [b, h, a] = actions.dims();
-        let device = actions.device();
-        let ts: Vec<usize> = (0..b).map(|_| rng.below(sched.train_steps)).collect();
-        let (ca, cb): (Vec<f32>, Vec<f32>) =
-            ts.iter().map(|&t| sched.add_noise_coefficients(t)).unzip();
-        let noise = normal_tensor::<B, 3>([b, h, a], rng, &device);
-        let ca = Tensor::<B, 1>::from_floats(ca.as_slice(), &device).reshape([b, 1, 1]);
-        let cb = Tensor::<B, 1>::from_floats(cb.as_slice(), &device).reshape([b, 1, 1]);
-        let noisy = actions.clone() * ca + noise * cb;
-        let t = Tensor::<B, 1>::from_floats(
-            ts.iter().map(|&t| t as f32).collect::<Vec<_>>().as_slice(),
-            &device,
-        );
+        let (noisy, _, t) = add_training_noise(sched, actions.clone(), rng);
         let pred = self.unet.forward(noisy, t, cond);
         (pred - actions).powi_scalar(2).mean()
     }
@@ -332,6 +320,30 @@ pub fn seeded_init<B: Backend, M: Module<B>>(
 }
 
 /// A tensor of standard normal numbers from the harness's generator.
+/// The forward process of a training step, shared by every diffusion policy: a timestep per
+/// sample and Gaussian noise drawn from `rng` (in that order), and the noised actions. Returns
+/// (noisy actions, the noise, the timesteps as floats).
+pub fn add_training_noise<B: Backend>(
+    sched: &DdimScheduler,
+    actions: Tensor<B, 3>,
+    rng: &mut Rng,
+) -> (Tensor<B, 3>, Tensor<B, 3>, Tensor<B, 1>) {
+    let [b, h, a] = actions.dims();
+    let device = actions.device();
+    let ts: Vec<usize> = (0..b).map(|_| rng.below(sched.train_steps)).collect();
+    let (ca, cb): (Vec<f32>, Vec<f32>) =
+        ts.iter().map(|&t| sched.add_noise_coefficients(t)).unzip();
+    let noise = normal_tensor::<B, 3>([b, h, a], rng, &device);
+    let ca = Tensor::<B, 1>::from_floats(ca.as_slice(), &device).reshape([b, 1, 1]);
+    let cb = Tensor::<B, 1>::from_floats(cb.as_slice(), &device).reshape([b, 1, 1]);
+    let noisy = actions * ca + noise.clone() * cb;
+    let t = Tensor::<B, 1>::from_floats(
+        ts.iter().map(|&t| t as f32).collect::<Vec<_>>().as_slice(),
+        &device,
+    );
+    (noisy, noise, t)
+}
+
 pub fn normal_tensor<B: Backend, const D: usize>(
     shape: [usize; D],
     rng: &mut Rng,

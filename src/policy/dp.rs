@@ -258,19 +258,7 @@ impl<B: Backend> DpModel<B> {
         actions: Tensor<B, 3>,
         rng: &mut Rng,
     ) -> Tensor<B, 1> {
-        let [b, h, a] = actions.dims();
-        let device = actions.device();
-        let ts: Vec<usize> = (0..b).map(|_| rng.below(sched.train_steps)).collect();
-        let (ca, cb): (Vec<f32>, Vec<f32>) =
-            ts.iter().map(|&t| sched.add_noise_coefficients(t)).unzip();
-        let noise = normal_tensor::<B, 3>([b, h, a], rng, &device);
-        let ca = Tensor::<B, 1>::from_floats(ca.as_slice(), &device).reshape([b, 1, 1]);
-        let cb = Tensor::<B, 1>::from_floats(cb.as_slice(), &device).reshape([b, 1, 1]);
-        let noisy = actions * ca + noise.clone() * cb;
-        let t = Tensor::<B, 1>::from_floats(
-            ts.iter().map(|&t| t as f32).collect::<Vec<_>>().as_slice(),
-            &device,
-        );
+        let (noisy, noise, t) = super::diffusion::add_training_noise(sched, actions, rng);
         (self.unet.forward(noisy, t, cond) - noise)
             .powi_scalar(2)
             .mean()
@@ -815,15 +803,12 @@ impl<B: Backend> Policy for DpPolicy<B> {
             self.config.action_dim,
             &mut self.rng,
         );
-        let mut v = x
-            .into_data()
-            .to_vec::<f32>()
-            .map_err(|e| PolicyError::Observation(format!("{e:?}")))?;
-        self.normalizer.unnormalize(&mut v);
-        let a = self.config.action_dim;
-        let first = self.config.n_obs_steps - 1;
-        Ok((first..first + self.config.n_action_steps)
-            .map(|k| v[k * a..(k + 1) * a].to_vec())
-            .collect())
+        super::runtime::executed_actions(
+            x,
+            &self.normalizer,
+            self.config.action_dim,
+            self.config.n_obs_steps,
+            self.config.n_action_steps,
+        )
     }
 }

@@ -85,6 +85,26 @@ impl Observation {
     }
 }
 
+/// The executed part of a sampled chunk: unnormalised, from the last observed step on,
+/// `n_action_steps` actions of `action_dim` (the reference's action slicing).
+pub fn executed_actions<B: Backend>(
+    sampled: Tensor<B, 3>,
+    normalizer: &Normalizer,
+    action_dim: usize,
+    n_obs_steps: usize,
+    n_action_steps: usize,
+) -> Result<Vec<Vec<f32>>, PolicyError> {
+    let mut v = sampled
+        .into_data()
+        .to_vec::<f32>()
+        .map_err(|e| PolicyError::Observation(format!("{e:?}")))?;
+    normalizer.unnormalize(&mut v);
+    let first = n_obs_steps - 1;
+    Ok((first..first + n_action_steps)
+        .map(|k| v[k * action_dim..(k + 1) * action_dim].to_vec())
+        .collect())
+}
+
 /// What evaluation and deployment drive: reset per episode, then an action chunk per observation.
 pub trait Policy {
     fn reset(&mut self);
@@ -307,16 +327,13 @@ impl<B: Backend> Policy for Idp3Policy<B> {
             self.config.action_dim,
             &mut self.rng,
         );
-        let mut v = x
-            .into_data()
-            .to_vec::<f32>()
-            .map_err(|e| PolicyError::Observation(format!("{e:?}")))?;
-        self.normalizer.unnormalize(&mut v);
-        let a = self.config.action_dim;
-        let first = self.config.n_obs_steps - 1;
-        Ok((first..first + self.config.n_action_steps)
-            .map(|k| v[k * a..(k + 1) * a].to_vec())
-            .collect())
+        executed_actions(
+            x,
+            &self.normalizer,
+            self.config.action_dim,
+            self.config.n_obs_steps,
+            self.config.n_action_steps,
+        )
     }
 }
 
