@@ -3,6 +3,8 @@
 //! - `scheduler`: the noise schedule, DDIM steps (the reference's and the textbook one), LR and EMA
 //!   schedules. `normalizer`: per-dimension min-max. `sampler`: training windows with padding.
 //!   These do not depend on the network backend.
+//! - `conv`: the U-Net's 1-D convolutions as one GEMM each (burn's CPU path re-lays out the
+//!   weights on every call).
 //! - `network`: the pyramid point encoder, state MLP and conditional 1-D U-Net in burn, generic
 //!   over the backend. `diffusion`: the iDP3 model, its typed config (`paper` and `cpu` profiles),
 //!   loss and sampling. `ema`: the weight average that is evaluated and deployed.
@@ -12,6 +14,7 @@
 //! - `train`: the training loop all methods share. `registry`: the tagged `PolicyConfig` of every
 //!   method, `train_policy` / `load_policy` and training data from demonstrations.
 
+pub mod conv;
 pub mod diffusion;
 pub mod dp;
 pub mod ema;

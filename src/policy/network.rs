@@ -11,8 +11,35 @@ use burn::tensor::activation::{mish, relu};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
+use super::conv;
+
 fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B> {
     Conv1dConfig::new(cin, cout, 1).init(device)
+}
+
+/// `linear` applied to the concatenation of `parts` along the last axis, as a sum of one matrix
+/// product per part with the matching rows of the weight (the same map and parameters). It keeps
+/// every gradient contiguous: the backward of a concatenation hands each part a strided view,
+/// which burn's CPU backend then adds and masks element by element.
+fn linear_of_concat<B: Backend>(linear: &Linear<B>, parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
+    let weight = linear.weight.val();
+    let mut row = 0;
+    let mut sum: Option<Tensor<B, 3>> = None;
+    for part in parts {
+        let width = part.dims()[2];
+        let rows = weight.clone().narrow(0, row, width).unsqueeze::<3>();
+        row += width;
+        let product = part.matmul(rows);
+        sum = Some(match sum {
+            Some(s) => s + product,
+            None => product,
+        });
+    }
+    let sum = sum.expect("at least one part");
+    match &linear.bias {
+        Some(bias) => sum + bias.val().unsqueeze::<3>(),
+        None => sum,
+    }
 }
 
 /// iDP3's multi-stage ("pyramid") point encoder: per-point linear layers (the reference's 1x1
@@ -76,7 +103,10 @@ impl<B: Backend> PyramidPointEncoder<B> {
             .zip(&self.global_global)
         {
             y = relu(layer.forward(y));
-            let g = global.forward(y.clone().max_dim(1));
+            let n = y.dims()[1];
+            // The global feature repeated per point (a row copy) rather than broadcast: burn's
+            // CPU backend has no fast path for a [b, 1, h] + [b, n, h] broadcast.
+            let g = global.forward(y.clone().max_dim(1)).repeat_dim(1, n);
             y = relu(local.forward(y) + g);
             if self.pyramid {
                 stages.push(y.clone());
@@ -85,7 +115,7 @@ impl<B: Backend> PyramidPointEncoder<B> {
         if !self.pyramid {
             stages.push(y);
         }
-        let x = self.conv_out.forward(Tensor::cat(stages, 2));
+        let x = linear_of_concat(&self.conv_out, stages);
         let c = x.dims()[2];
         x.max_dim(1).reshape([b, c])
     }
@@ -133,14 +163,17 @@ impl<B: Backend> MlpPointEncoder<B> {
                 kept.push(y.clone());
             }
         }
-        let y = if self.pyramid {
-            Tensor::cat(kept, 2)
-        } else {
-            y
-        };
-        let c = y.dims()[2];
+        // Max-pooling commutes with concatenating channels: pool each kept layer, then concatenate
+        // the small [b, c] features instead of the per-point ones.
+        let pooled: Vec<Tensor<B, 2>> = if self.pyramid { kept } else { vec![y] }
+            .into_iter()
+            .map(|y| {
+                let c = y.dims()[2];
+                y.max_dim(1).reshape([b, c])
+            })
+            .collect();
         self.projection_norm
-            .forward(self.projection.forward(y.max_dim(1).reshape([b, c])))
+            .forward(self.projection.forward(Tensor::cat(pooled, 1)))
     }
 }
 
@@ -200,7 +233,11 @@ impl<B: Backend> Conv1dBlock<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
-        mish(self.norm.forward(self.conv.forward(x)))
+        self.forward_concat(vec![x])
+    }
+
+    pub fn forward_concat(&self, parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
+        mish(self.norm.forward(conv::conv1d_concat(&self.conv, parts)))
     }
 }
 
@@ -232,15 +269,22 @@ impl<B: Backend> ConditionalResidualBlock<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 3>, cond: Tensor<B, 2>) -> Tensor<B, 3> {
-        let h = self.block1.forward(x.clone());
+        self.forward_concat(vec![x], cond)
+    }
+
+    /// The block on the channel-concatenation of `parts` (the up levels' `[x, skip]`), without
+    /// materialising it: each convolution unfolds the parts into one matrix.
+    pub fn forward_concat(&self, parts: Vec<Tensor<B, 3>>, cond: Tensor<B, 2>) -> Tensor<B, 3> {
+        let h = self.block1.forward_concat(parts.clone());
         let [b, c, _] = h.dims();
         let film = self.cond_encoder.forward(mish(cond)).reshape([b, 2, c, 1]);
         let scale = film.clone().narrow(1, 0, 1).reshape([b, c, 1]);
         let bias = film.narrow(1, 1, 1).reshape([b, c, 1]);
         let h = self.block2.forward(h * scale + bias);
         let res = match &self.residual {
-            Some(conv) => conv.forward(x),
-            None => x,
+            Some(residual) => conv::conv1d_concat(residual, parts),
+            None if parts.len() == 1 => parts.into_iter().next().expect("one part"),
+            None => Tensor::cat(parts, 1),
         };
         h + res
     }
@@ -383,7 +427,7 @@ impl<B: Backend> ConditionalUnet1d<B> {
             x = level.res2.forward(x, cond.clone());
             skips.push(x.clone());
             if let Some(down) = &level.down {
-                x = down.forward(x);
+                x = conv::conv1d(down, x);
             }
         }
         for m in &self.mids {
@@ -391,16 +435,12 @@ impl<B: Backend> ConditionalUnet1d<B> {
         }
         for level in &self.ups {
             let skip = skips.pop().expect("one skip per down level");
-            x = level
-                .res1
-                .forward(Tensor::cat(vec![x, skip], 1), cond.clone());
+            x = level.res1.forward_concat(vec![x, skip], cond.clone());
             x = level.res2.forward(x, cond.clone());
             if let Some(up) = &level.up {
-                x = up.forward(x);
+                x = conv::conv_transpose1d(up, x);
             }
         }
-        self.final_conv
-            .forward(self.final_block.forward(x))
-            .swap_dims(1, 2)
+        conv::conv1d(&self.final_conv, self.final_block.forward(x)).swap_dims(1, 2)
     }
 }
