@@ -59,6 +59,13 @@ fn unfold<B: Backend>(
     Tensor::stack::<4>(columns, 1).reshape([channels * taps, batch * out_len])
 }
 
+/// From this many output columns (batch x output length) on, the product is computed transposed.
+/// The GEMM (the `gemm` crate, column-major) then streams the weights as they are stored instead
+/// of packing them, which made full-size training 1.55 times faster (25.6 to 16.5 s per batch of
+/// 32, `idp3 bench policy --profile paper`); at batch 1 (a few columns) the plain orientation is
+/// faster (58 against 64 ms per chunk, `--profile cpu`).
+const TRANSPOSED_MIN_COLUMNS: usize = 64;
+
 /// Identity in the forward pass; in the backward pass it makes the incoming gradient contiguous.
 /// The gradient that reaches a convolution's input is a strided view (of the swaps, pads and
 /// slices above), and burn's CPU backend adds and masks strided tensors element by element; one
@@ -118,12 +125,25 @@ pub fn conv1d_concat<B: Backend>(conv: &Conv1d<B>, parts: Vec<Tensor<B, 3>>) -> 
     } else {
         Tensor::cat(columns, 0)
     };
-    let product = weight.reshape([c_out, c_in * taps]).matmul(columns);
+    let weight = weight.reshape([c_out, c_in * taps]);
+    if batch * out_len < TRANSPOSED_MIN_COLUMNS {
+        let product = weight.matmul(columns);
+        let product = match &conv.bias {
+            Some(bias) => product + bias.val().reshape([c_out, 1]),
+            None => product,
+        };
+        return contiguous_batch_major(product.reshape([c_out, batch, out_len]));
+    }
+    // Transposed, [b * o, c_in * k] x [c_in * k, c_out]: both operands are column-major views.
+    let product = columns.transpose().matmul(weight.transpose());
     let product = match &conv.bias {
-        Some(bias) => product + bias.val().reshape([c_out, 1]),
+        Some(bias) => product + bias.val().reshape([1, c_out]),
         None => product,
     };
-    contiguous_batch_major(product.reshape([c_out, batch, out_len]))
+    product
+        .reshape([batch, out_len, c_out])
+        .swap_dims(1, 2)
+        .reshape([batch, c_out, out_len])
 }
 
 /// `[c, b, l]` -> `[b, c, l]`, materialised: the next layers add and normalise it, and burn's CPU
@@ -226,12 +246,15 @@ mod tests {
                 .with_stride(stride)
                 .with_padding(PaddingConfig1d::Explicit(pad, pad))
                 .init::<B>(&device);
-            let x = input([3, c_in, length]);
-            let diff = max_abs_diff(conv.forward(x.clone()), conv1d(&conv, x));
-            assert!(
-                diff < 1e-4,
-                "{c_in}->{c_out} k{kernel} s{stride} p{pad} l{length}: {diff}"
-            );
+            // Batch 3 takes the plain product, batch 11 the transposed one.
+            for batch in [3, 11] {
+                let x = input([batch, c_in, length]);
+                let diff = max_abs_diff(conv.forward(x.clone()), conv1d(&conv, x));
+                assert!(
+                    diff < 1e-4,
+                    "{c_in}->{c_out} k{kernel} s{stride} p{pad} l{length} b{batch}: {diff}"
+                );
+            }
         }
     }
 
@@ -273,6 +296,13 @@ mod tests {
 
     #[test]
     fn gemm_convolutions_have_burns_gradients() {
+        // Batch 2 takes the plain product, batch 12 the transposed one.
+        for batch in [2, 12] {
+            gradients_match(batch);
+        }
+    }
+
+    fn gradients_match(batch: usize) {
         type A = Autodiff<Flex>;
         let device = Default::default();
         let conv = Conv1dConfig::new(6, 8, 5)
@@ -283,7 +313,7 @@ mod tests {
             .with_padding(1)
             .init::<A>(&device);
         let x: Tensor<A, 3> =
-            Tensor::random([2, 6, 8], Distribution::Normal(0.0, 1.0), &device).require_grad();
+            Tensor::random([batch, 6, 8], Distribution::Normal(0.0, 1.0), &device).require_grad();
         let ours = conv_transpose1d(&up, conv1d(&conv, x.clone()))
             .powi_scalar(2)
             .sum();
@@ -305,7 +335,10 @@ mod tests {
             let (a, b) = (a.expect("gradient"), b.expect("gradient"));
             let scale = b.clone().abs().max().into_scalar().max(1.0);
             let diff = (a - b).abs().max().into_scalar() / scale;
-            assert!(diff < 1e-4, "gradient {i}: relative difference {diff}");
+            assert!(
+                diff < 1e-4,
+                "batch {batch}, gradient {i}: relative difference {diff}"
+            );
         }
     }
 }
