@@ -21,13 +21,13 @@ fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B>
 /// product per part with the matching rows of the weight (the same map and parameters). It keeps
 /// every gradient contiguous: the backward of a concatenation hands each part a strided view,
 /// which burn's CPU backend then adds and masks element by element.
-fn linear_of_concat<B: Backend>(linear: &Linear<B>, parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
+fn linear_of_concat<B: Backend>(linear: &Linear<B>, parts: Vec<Tensor<B, 2>>) -> Tensor<B, 2> {
     let weight = linear.weight.val();
     let mut row = 0;
-    let mut sum: Option<Tensor<B, 3>> = None;
+    let mut sum: Option<Tensor<B, 2>> = None;
     for part in parts {
-        let width = part.dims()[2];
-        let rows = weight.clone().narrow(0, row, width).unsqueeze::<3>();
+        let width = part.dims()[1];
+        let rows = weight.clone().narrow(0, row, width);
         row += width;
         let product = part.matmul(rows);
         sum = Some(match sum {
@@ -37,9 +37,23 @@ fn linear_of_concat<B: Backend>(linear: &Linear<B>, parts: Vec<Tensor<B, 3>>) ->
     }
     let sum = sum.expect("at least one part");
     match &linear.bias {
-        Some(bias) => sum + bias.val().unsqueeze::<3>(),
+        Some(bias) => sum + bias.val().unsqueeze::<2>(),
         None => sum,
     }
+}
+
+/// `[batch, n, c]` -> `[batch * n, c]`: the encoders' per-point layers run on one matrix of all
+/// points, so each layer (and its weight gradient) is one large matrix product instead of a
+/// batched one whose per-cloud weight gradients are summed afterwards.
+fn points_as_rows<B: Backend>(points: Tensor<B, 3>) -> Tensor<B, 2> {
+    let [b, n, c] = points.dims();
+    points.reshape([b * n, c])
+}
+
+/// `[batch * n, c]` per-point features -> `[batch, c]`, the max over each cloud's points.
+fn max_over_points<B: Backend>(y: Tensor<B, 2>, batch: usize, n: usize) -> Tensor<B, 2> {
+    let c = y.dims()[1];
+    y.reshape([batch, n, c]).max_dim(1).reshape([batch, c])
 }
 
 /// iDP3's multi-stage ("pyramid") point encoder: per-point linear layers (the reference's 1x1
@@ -93,8 +107,8 @@ impl<B: Backend> PyramidPointEncoder<B> {
 
     /// `points`: [batch, n, 3] (camera frame, metres) -> [batch, out].
     pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
-        let b = points.dims()[0];
-        let mut y = relu(self.conv_in.forward(points));
+        let [b, n, _] = points.dims();
+        let mut y = relu(self.conv_in.forward(points_as_rows(points)));
         let mut stages = Vec::with_capacity(self.layers.len());
         for ((layer, local), global) in self
             .layers
@@ -103,10 +117,14 @@ impl<B: Backend> PyramidPointEncoder<B> {
             .zip(&self.global_global)
         {
             y = relu(layer.forward(y));
-            let n = y.dims()[1];
+            let h = y.dims()[1];
             // The global feature repeated per point (a row copy) rather than broadcast: burn's
             // CPU backend has no fast path for a [b, 1, h] + [b, n, h] broadcast.
-            let g = global.forward(y.clone().max_dim(1)).repeat_dim(1, n);
+            let g = global
+                .forward(max_over_points(y.clone(), b, n))
+                .unsqueeze_dim::<3>(1)
+                .repeat_dim(1, n)
+                .reshape([b * n, h]);
             y = relu(local.forward(y) + g);
             if self.pyramid {
                 stages.push(y.clone());
@@ -115,9 +133,7 @@ impl<B: Backend> PyramidPointEncoder<B> {
         if !self.pyramid {
             stages.push(y);
         }
-        let x = linear_of_concat(&self.conv_out, stages);
-        let c = x.dims()[2];
-        x.max_dim(1).reshape([b, c])
+        max_over_points(linear_of_concat(&self.conv_out, stages), b, n)
     }
 }
 
@@ -154,8 +170,8 @@ impl<B: Backend> MlpPointEncoder<B> {
     }
 
     pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
-        let b = points.dims()[0];
-        let mut y = points;
+        let [b, n, _] = points.dims();
+        let mut y = points_as_rows(points);
         let mut kept = Vec::new();
         for (l, n) in self.layers.iter().zip(&self.norms) {
             y = relu(n.forward(l.forward(y)));
@@ -167,10 +183,7 @@ impl<B: Backend> MlpPointEncoder<B> {
         // the small [b, c] features instead of the per-point ones.
         let pooled: Vec<Tensor<B, 2>> = if self.pyramid { kept } else { vec![y] }
             .into_iter()
-            .map(|y| {
-                let c = y.dims()[2];
-                y.max_dim(1).reshape([b, c])
-            })
+            .map(|y| max_over_points(y, b, n))
             .collect();
         self.projection_norm
             .forward(self.projection.forward(Tensor::cat(pooled, 1)))
