@@ -17,9 +17,11 @@ The config (written by the Rust side; the contract)
      "n_groups": 8, "step_embed_dim": 128, "train_timesteps": 50, "inference_steps": 10,
      "ddim": "reference"}
 
-All fields are integers except ``down_dims`` (a list of integers) and ``ddim`` (``"reference"`` or
+All fields are integers except ``down_dims`` (a list of integers), ``ddim`` (``"reference"`` or
 ``"textbook"``; it only selects the DDIM update formula, which does not change the timing; optional,
-default ``"reference"``). ``n_action_steps`` is read but unused (the network always predicts the
+default ``"reference"``) and ``encoder`` (``"conv_pyramid"``, iDP3's, the default; ``"conv"``;
+``"linear"``, DP3's MLP with LayerNorm, widths 64/128/256; ``"linear_pyramid"``; the paper's
+encoder ablation; ``encoder_hidden`` and ``encoder_stages`` apply to the first two only). ``n_action_steps`` is read but unused (the network always predicts the
 whole horizon). Unknown extra fields are ignored. For these values the parameter counts are: point
 encoder 263,808, state MLP 6,272, U-Net 68,527,257.
 
@@ -64,6 +66,10 @@ REQUIRED_INT_FIELDS = (
 )
 
 
+# The paper's encoder ablation: iDP3's (Conv+Pyramid), Conv, DP3's MLP (Linear), Linear+Pyramid.
+ENCODERS = ("conv_pyramid", "conv", "linear", "linear_pyramid")
+
+
 class ConfigError(Exception):
     """A problem with the config file: reported on stderr, exit code 2."""
 
@@ -97,6 +103,10 @@ def load_config(path):
     if ddim not in ("reference", "textbook"):
         raise ConfigError(f"config file {path!r}: field 'ddim' must be \"reference\" or \"textbook\" (got {ddim!r})")
     out["ddim"] = ddim
+    encoder = cfg.get("encoder", "conv_pyramid")
+    if encoder not in ENCODERS:
+        raise ConfigError(f"config file {path!r}: field 'encoder' must be one of {', '.join(ENCODERS)} (got {encoder!r})")
+    out["encoder"] = encoder
     # Shape checks that would otherwise fail deep inside torch.
     for d in out["down_dims"]:
         if d % out["n_groups"]:
@@ -118,12 +128,15 @@ def build_models(torch, cfg):
     F = torch.nn.functional
 
     class PyramidPointEncoder(nn.Module):
-        def __init__(self, hidden, out, stages):
+        """iDP3's encoder; with pyramid=False the "Conv" ablation (only the last stage projected)."""
+
+        def __init__(self, hidden, out, stages, pyramid=True):
             super().__init__()
+            self.pyramid = pyramid
             self.conv_in = nn.Conv1d(3, hidden, 1)
             self.layers = nn.ModuleList([nn.Conv1d(hidden, hidden, 1) for _ in range(stages)])
             self.global_layers = nn.ModuleList([nn.Conv1d(2 * hidden, hidden, 1) for _ in range(stages)])
-            self.conv_out = nn.Conv1d(stages * hidden, out, 1)
+            self.conv_out = nn.Conv1d((stages if pyramid else 1) * hidden, out, 1)
 
         def forward(self, pts):  # [B, N, 3] -> [B, out]
             y = F.relu(self.conv_in(pts.transpose(1, 2)))
@@ -133,8 +146,29 @@ def build_models(torch, cfg):
                 g = y.amax(dim=2, keepdim=True).expand_as(y)
                 y = F.relu(glayer(torch.cat([y, g], dim=1)))
                 collected.append(y)
-            x = self.conv_out(torch.cat(collected, dim=1))
+            x = self.conv_out(torch.cat(collected, dim=1) if self.pyramid else y)
             return x.amax(dim=2)
+
+    class MlpPointEncoder(nn.Module):
+        """DP3's encoder ("Linear"): per-point Linear -> LayerNorm -> ReLU (64, 128, 256), max-pool,
+        Linear -> LayerNorm; with pyramid=True ("Linear+Pyramid") every layer's output is pooled."""
+
+        def __init__(self, out, pyramid=False, dims=(64, 128, 256)):
+            super().__init__()
+            self.pyramid = pyramid
+            widths = (3,) + tuple(dims)
+            self.layers = nn.ModuleList([nn.Linear(a, b) for a, b in zip(widths, widths[1:])])
+            self.norms = nn.ModuleList([nn.LayerNorm(b) for b in dims])
+            self.projection = nn.Linear(sum(dims) if pyramid else dims[-1], out)
+            self.projection_norm = nn.LayerNorm(out)
+
+        def forward(self, pts):  # [B, N, 3] -> [B, out]
+            y, kept = pts, []
+            for layer, norm in zip(self.layers, self.norms):
+                y = F.relu(norm(layer(y)))
+                kept.append(y)
+            y = torch.cat(kept, dim=2) if self.pyramid else y
+            return self.projection_norm(self.projection(y.amax(dim=1)))
 
     class StateMlp(nn.Module):
         def __init__(self, inp, hidden, out):
@@ -233,7 +267,12 @@ def build_models(torch, cfg):
             x = self.final_conv(self.final_block(x))
             return x.transpose(1, 2)
 
-    enc = PyramidPointEncoder(cfg["encoder_hidden"], cfg["encoder_out"], cfg["encoder_stages"])
+    kind = cfg["encoder"]
+    if kind in ("conv_pyramid", "conv"):
+        enc = PyramidPointEncoder(cfg["encoder_hidden"], cfg["encoder_out"], cfg["encoder_stages"],
+                                  pyramid=kind == "conv_pyramid")
+    else:
+        enc = MlpPointEncoder(cfg["encoder_out"], pyramid=kind == "linear_pyramid")
     smlp = StateMlp(cfg["state_dim"], cfg["state_hidden"], cfg["state_out"])
     global_dim = cfg["n_obs_steps"] * (cfg["encoder_out"] + cfg["state_out"])
     unet = ConditionalUnet1D(cfg["action_dim"], global_dim, cfg["step_embed_dim"], cfg["down_dims"],
@@ -356,6 +395,7 @@ def run(torch, cfg, args):
         "num_points": N,
         "inference_steps": steps,
         "ddim": cfg["ddim"],
+        "encoder": cfg["encoder"],
     }
 
 

@@ -589,9 +589,7 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
         idp3::bench::policy::run(name, &cfg, a.batch, a.iters).map_err(|e| anyhow::anyhow!(e))?;
     let mut out = serde_json::to_value(&bench)?;
     out["benchmark"] = serde_json::json!("policy");
-    if !a.no_peer && cfg.encoder != idp3::policy::diffusion::EncoderKind::ConvPyramid {
-        out["torch"] = serde_json::json!({"available": false, "reason": "the PyTorch peer implements iDP3's encoder only"});
-    } else if !a.no_peer {
+    if !a.no_peer {
         if !a.json {
             eprintln!("running the PyTorch peer");
         }
@@ -606,6 +604,14 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
                     .get("torch_infer_ms")
                     .and_then(|v| v.as_f64())
                     .unwrap_or(f64::NAN);
+                // The peer builds the same network: its parameter count must equal ours.
+                let peer_params: Option<u64> =
+                    ["params_point_encoder", "params_state_mlp", "params_unet"]
+                        .iter()
+                        .map(|k| peer.get(*k).and_then(|v| v.as_u64()))
+                        .sum();
+                out["params_match_peer"] =
+                    serde_json::json!(peer_params == Some(bench.params as u64));
                 out["torch_train_samples_per_s"] = serde_json::json!(tt);
                 out["torch_infer_ms"] = serde_json::json!(ti);
                 // Above 1 means burn is faster.
