@@ -3,6 +3,12 @@
 FiLM-conditioned 1D U-Net) on the same shapes as the Rust/burn implementation, timing one training
 step and one full DDIM inference call on the CPU.
 
+With ``"policy": "dp"`` in the config it is the image Diffusion Policy instead: a ResNet18 with
+GroupNorm (channels/16 groups, no classifier, first-stage width ``resnet_width``) on random
+``crop_size`` RGB crops, the raw state beside its features, epsilon prediction; the config is then
+the Rust ``DpConfig`` (its integer fields ``crop_size`` and ``resnet_width`` replace the point
+encoder's).
+
 Usage:
     python3 bench/torch_peer.py --config CONFIG.json [--threads 2] [--train-batch 32]
         [--train-iters 3] [--infer-iters 3] [--out RESULT.json]
@@ -74,6 +80,15 @@ class ConfigError(Exception):
     """A problem with the config file: reported on stderr, exit code 2."""
 
 
+# The image Diffusion Policy's config (``"policy": "dp"``): a ResNet18 with GroupNorm on
+# ``crop_size`` RGB crops instead of the point encoder and state MLP.
+DP_INT_FIELDS = (
+    "horizon", "n_obs_steps", "n_action_steps", "action_dim", "state_dim", "crop_size",
+    "resnet_width", "kernel_size", "n_groups", "step_embed_dim", "train_timesteps",
+    "inference_steps",
+)
+
+
 def load_config(path):
     try:
         with open(path, "r", encoding="utf-8") as f:
@@ -87,7 +102,11 @@ def load_config(path):
     if not isinstance(cfg, dict):
         raise ConfigError(f"config file {path!r}: top level must be a JSON object")
     out = {}
-    for k in REQUIRED_INT_FIELDS:
+    policy = cfg.get("policy", "idp3")
+    if policy not in ("idp3", "dp"):
+        raise ConfigError(f"config file {path!r}: field 'policy' must be \"idp3\" or \"dp\" (got {policy!r})")
+    out["policy"] = policy
+    for k in (DP_INT_FIELDS if policy == "dp" else REQUIRED_INT_FIELDS):
         v = cfg.get(k)
         if isinstance(v, bool) or not isinstance(v, int):
             raise ConfigError(f"config file {path!r}: field {k!r} missing or not an integer (got {v!r})")
@@ -103,8 +122,10 @@ def load_config(path):
     if ddim not in ("reference", "textbook"):
         raise ConfigError(f"config file {path!r}: field 'ddim' must be \"reference\" or \"textbook\" (got {ddim!r})")
     out["ddim"] = ddim
-    encoder = cfg.get("encoder", "conv_pyramid")
-    if encoder not in ENCODERS:
+    encoder = cfg.get("encoder", "resnet18_gn" if policy == "dp" else "conv_pyramid")
+    if policy == "dp":
+        encoder = "resnet18_gn"
+    elif encoder not in ENCODERS:
         raise ConfigError(f"config file {path!r}: field 'encoder' must be one of {', '.join(ENCODERS)} (got {encoder!r})")
     out["encoder"] = encoder
     # Shape checks that would otherwise fail deep inside torch.
@@ -169,6 +190,42 @@ def build_models(torch, cfg):
                 kept.append(y)
             y = torch.cat(kept, dim=2) if self.pyramid else y
             return self.projection_norm(self.projection(y.amax(dim=1)))
+
+    class BasicBlock(nn.Module):
+        def __init__(self, cin, cout, stride):
+            super().__init__()
+            self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+            self.bn1 = nn.GroupNorm(max(cout // 16, 1), cout)
+            self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+            self.bn2 = nn.GroupNorm(max(cout // 16, 1), cout)
+            self.downsample = None
+            if stride != 1 or cin != cout:
+                self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False),
+                                                nn.GroupNorm(max(cout // 16, 1), cout))
+
+        def forward(self, x):
+            h = F.relu(self.bn1(self.conv1(x)))
+            h = self.bn2(self.conv2(h))
+            return F.relu(h + (x if self.downsample is None else self.downsample(x)))
+
+    class ResNetGn(nn.Module):
+        """DP's image encoder: torchvision's ResNet18 topology, every BatchNorm a GroupNorm of
+        channels/16 groups, no classifier; [n, 3, h, w] -> [n, 8 * width]."""
+
+        def __init__(self, width):
+            super().__init__()
+            self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
+            self.bn1 = nn.GroupNorm(max(width // 16, 1), width)
+            blocks, cin = [], width
+            for stage in range(4):
+                cout = width << stage
+                blocks += [BasicBlock(cin, cout, 1 if stage == 0 else 2), BasicBlock(cout, cout, 1)]
+                cin = cout
+            self.blocks = nn.Sequential(*blocks)
+
+        def forward(self, x):
+            x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
+            return self.blocks(x).mean(dim=(2, 3))
 
     class StateMlp(nn.Module):
         def __init__(self, inp, hidden, out):
@@ -268,6 +325,14 @@ def build_models(torch, cfg):
             return x.transpose(1, 2)
 
     kind = cfg["encoder"]
+    if cfg["policy"] == "dp":
+        # DP conditions on the image features and the raw (normalised) state.
+        enc = ResNetGn(cfg["resnet_width"])
+        smlp = nn.Identity()
+        global_dim = cfg["n_obs_steps"] * (8 * cfg["resnet_width"] + cfg["state_dim"])
+        unet = ConditionalUnet1D(cfg["action_dim"], global_dim, cfg["step_embed_dim"],
+                                 cfg["down_dims"], cfg["kernel_size"], cfg["n_groups"])
+        return enc, smlp, unet
     if kind in ("conv_pyramid", "conv"):
         enc = PyramidPointEncoder(cfg["encoder_hidden"], cfg["encoder_out"], cfg["encoder_stages"],
                                   pyramid=kind == "conv_pyramid")
@@ -297,12 +362,15 @@ def run(torch, cfg, args):
     enc, smlp, unet = build_models(torch, cfg)
     params = (count(enc), count(smlp), count(unet))
     acp = alphas_cumprod(torch, cfg["train_timesteps"])
-    n_obs, N, H, A = cfg["n_obs_steps"], cfg["num_points"], cfg["horizon"], cfg["action_dim"]
+    n_obs, H, A = cfg["n_obs_steps"], cfg["horizon"], cfg["action_dim"]
     S, T = cfg["state_dim"], cfg["train_timesteps"]
+    image_policy = cfg["policy"] == "dp"
+    # One observation frame: a point cloud [N, 3], or DP's RGB crop [3, crop, crop].
+    frame = (3, cfg["crop_size"], cfg["crop_size"]) if image_policy else (cfg["num_points"], 3)
 
-    def encode(points, state):  # points [B, n_obs, N, 3], state [B, n_obs, S] -> [B, n_obs*(out+state_out)]
-        B = points.shape[0]
-        pf = enc(points.reshape(B * n_obs, N, 3))
+    def encode(obs, state):  # obs [B, n_obs, *frame], state [B, n_obs, S] -> [B, global_cond]
+        B = obs.shape[0]
+        pf = enc(obs.reshape(B * n_obs, *frame))
         sf = smlp(state.reshape(B * n_obs, S))
         return torch.cat([pf, sf], dim=-1).reshape(B, -1)
 
@@ -313,7 +381,7 @@ def run(torch, cfg, args):
     enc.train(); smlp.train(); unet.train()
 
     def train_step():
-        points = torch.randn(Bt, n_obs, N, 3)
+        points = torch.randn(Bt, n_obs, *frame)
         state = torch.randn(Bt, n_obs, S)
         x0 = torch.randn(Bt, H, A)
         cond = encode(points, state)
@@ -322,7 +390,8 @@ def run(torch, cfg, args):
         a = acp[t].reshape(Bt, 1, 1)
         x_t = a.sqrt() * x0 + (1.0 - a).sqrt() * noise
         pred = unet(x_t, t, cond)
-        loss = torch.nn.functional.mse_loss(pred, x0)
+        # iDP3 and DP3 predict the clean sample, DP the noise (the same cost).
+        loss = torch.nn.functional.mse_loss(pred, noise if image_policy else x0)
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
@@ -342,7 +411,7 @@ def run(torch, cfg, args):
     ratio = T // steps
     timesteps = [i * ratio for i in reversed(range(steps))]
     textbook = cfg["ddim"] == "textbook"
-    points1 = torch.randn(1, n_obs, N, 3)
+    points1 = torch.randn(1, n_obs, *frame)
     state1 = torch.randn(1, n_obs, S)
 
     def infer():
@@ -353,6 +422,12 @@ def run(torch, cfg, args):
                 x0 = unet(x, torch.tensor([ts]), cond)
                 a_t = float(acp[ts])
                 a_prev = float(acp[timesteps[j + 1]]) if j + 1 < len(timesteps) else 1.0
+                if image_policy:
+                    # Epsilon prediction: x0 from the noise estimate, then the DDIM step.
+                    eps = x0
+                    x0c = ((x - math.sqrt(1.0 - a_t) * eps) / math.sqrt(a_t)).clamp(-1.0, 1.0)
+                    x = math.sqrt(a_prev) * x0c + math.sqrt(1.0 - a_prev) * eps
+                    continue
                 x0c = x0.clamp(-1.0, 1.0)
                 if textbook:
                     eps = (x - math.sqrt(a_t) * x0c) / math.sqrt(1.0 - a_t)
@@ -381,6 +456,8 @@ def run(torch, cfg, args):
         "torch_train_samples_per_s": Bt / s_med,
         "torch_train_s_per_batch": s_med,
         "torch_infer_ms": i_med * 1e3,
+        "policy": cfg["policy"],
+        "params_encoder": params[0],
         "params_point_encoder": params[0],
         "params_state_mlp": params[1],
         "params_unet": params[2],
@@ -392,7 +469,7 @@ def run(torch, cfg, args):
         "torch_train_samples_per_s_best": Bt / s_best,
         "torch_infer_ms_best": i_best * 1e3,
         "train_loss_last": loss,
-        "num_points": N,
+        "num_points": cfg.get("num_points"),
         "inference_steps": steps,
         "ddim": cfg["ddim"],
         "encoder": cfg["encoder"],

@@ -374,7 +374,10 @@ enum ProfileArg {
 
 #[derive(Args)]
 struct BenchPolicyArgs {
-    /// The published sizes or the CPU profile.
+    /// The policy to measure.
+    #[arg(long, value_enum, default_value_t = Method::Idp3)]
+    method: Method,
+    /// The published sizes or the CPU profile (`dp3`: DP3's published sizes).
     #[arg(long, value_enum, default_value_t = ProfileArg::Cpu)]
     profile: ProfileArg,
     /// Training batch size.
@@ -573,22 +576,29 @@ fn cmd_bench_render(a: BenchRenderArgs) -> Result<()> {
 }
 
 fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
-    use idp3::policy::diffusion::Idp3Config;
-    let (name, cfg) = match a.profile {
-        ProfileArg::Paper => ("paper", Idp3Config::paper()),
-        ProfileArg::Cpu => ("cpu", Idp3Config::cpu()),
-        ProfileArg::Dp3 => ("dp3", Idp3Config::dp3()),
+    let cfg = policy_config(None, a.method, a.profile)?;
+    let name = match a.profile {
+        ProfileArg::Paper => "paper",
+        ProfileArg::Cpu => "cpu",
+        ProfileArg::Dp3 => "dp3",
     };
     if !a.json {
         eprintln!(
-            "burn (flex): training batch {} and inference, {name} profile",
+            "burn (flex): {} training batch {} and inference, {name} profile",
+            cfg.method().name(),
             a.batch
         );
     }
-    let bench =
-        idp3::bench::policy::run(name, &cfg, a.batch, a.iters).map_err(|e| anyhow::anyhow!(e))?;
+    let bench = match &cfg {
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => {
+            idp3::bench::policy::run(name, c, a.batch, a.iters)
+        }
+        PolicyConfig::Dp(c) => idp3::bench::policy::run_dp(name, c, a.batch, a.iters),
+    }
+    .map_err(|e| anyhow::anyhow!(e))?;
     let mut out = serde_json::to_value(&bench)?;
     out["benchmark"] = serde_json::json!("policy");
+    out["method"] = serde_json::json!(cfg.method().name());
     if !a.no_peer {
         if !a.json {
             eprintln!("running the PyTorch peer");
@@ -606,7 +616,7 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
                     .unwrap_or(f64::NAN);
                 // The peer builds the same network: its parameter count must equal ours.
                 let peer_params: Option<u64> =
-                    ["params_point_encoder", "params_state_mlp", "params_unet"]
+                    ["params_encoder", "params_state_mlp", "params_unet"]
                         .iter()
                         .map(|k| peer.get(*k).and_then(|v| v.as_u64()))
                         .sum();

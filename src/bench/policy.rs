@@ -1,5 +1,6 @@
-//! `idp3 bench policy`: iDP3 training throughput and inference latency on the CPU backend, and
-//! PyTorch (`bench/torch_peer.py`) on the same network and shapes in the same run.
+//! `idp3 bench policy`: training throughput and inference latency of iDP3, DP3 or the image
+//! Diffusion Policy on the CPU backend, and PyTorch (`bench/torch_peer.py`) on the same network
+//! and shapes in the same run.
 
 use std::path::Path;
 use std::time::Instant;
@@ -10,9 +11,11 @@ use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
 
 use crate::policy::diffusion::{Idp3Config, Idp3Model};
+use crate::policy::dp::{DpConfig, DpModel, DpPolicy};
 use crate::policy::runtime::{Idp3Policy, Observation, Policy};
 use crate::policy::train::TrainConfig;
 use crate::policy::Normalizer;
+use crate::policy::PolicyConfig;
 use crate::util::rng::Rng;
 
 /// The PyTorch peer, embedded so the benchmark works from any directory.
@@ -169,7 +172,7 @@ pub fn run(
 
 /// Runs the PyTorch peer on the same config. `Ok(None)` when Python or torch is missing.
 pub fn run_torch_peer(
-    cfg: &Idp3Config,
+    cfg: &PolicyConfig,
     train_batch: usize,
     iters: usize,
     work_dir: &Path,
@@ -177,8 +180,21 @@ pub fn run_torch_peer(
     std::fs::create_dir_all(work_dir)
         .map_err(|e| format!("cannot create {}: {e}", work_dir.display()))?;
     let config = work_dir.join("policy_config.json");
-    std::fs::write(&config, serde_json::to_vec(cfg).map_err(|e| e.to_string())?)
-        .map_err(|e| format!("cannot write {}: {e}", config.display()))?;
+    // The method's own config; the peer tells the image policy apart by `"policy": "dp"`.
+    let mut json = match cfg {
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => serde_json::to_value(c),
+        PolicyConfig::Dp(c) => serde_json::to_value(c),
+    }
+    .map_err(|e| e.to_string())?;
+    json["policy"] = serde_json::json!(match cfg {
+        PolicyConfig::Dp(_) => "dp",
+        _ => "idp3",
+    });
+    std::fs::write(
+        &config,
+        serde_json::to_vec(&json).map_err(|e| e.to_string())?,
+    )
+    .map_err(|e| format!("cannot write {}: {e}", config.display()))?;
     let script = work_dir.join("torch_peer.py");
     std::fs::write(&script, TORCH_PEER)
         .map_err(|e| format!("cannot write {}: {e}", script.display()))?;
@@ -196,4 +212,114 @@ pub fn run_torch_peer(
         iters.as_ref(),
     ];
     super::run_python_peer(&script, &args, "PyTorch")
+}
+
+/// The image Diffusion Policy on the same protocol as [`run`]: a training step on a batch of
+/// random crops and states (ResNet18-GN encoder, U-Net, epsilon loss, AdamW), then batch-1
+/// inference with two frames encoded (`infer_ms`, the peer's work) and through `DpPolicy` with
+/// the previous frame's features cached (`infer_cached_ms`).
+pub fn run_dp(
+    profile: &str,
+    cfg: &DpConfig,
+    train_batch: usize,
+    iters: usize,
+) -> Result<PolicyBench, String> {
+    cfg.validate()?;
+    type B = Autodiff<Flex>;
+    let device = Default::default();
+    let mut rng = Rng::new(0);
+    let b = train_batch.max(1);
+    let (frames, crop) = (b * cfg.n_obs_steps, cfg.crop_size);
+    let images = |n: usize, rng: &mut Rng| {
+        TensorData::new(
+            random(n * 3 * crop * crop, -2.0, 2.0, rng),
+            [n, 3, crop, crop],
+        )
+    };
+    let states = |n: usize, rng: &mut Rng| {
+        TensorData::new(
+            random(n * cfg.state_dim, -1.0, 1.0, rng),
+            [n, cfg.state_dim],
+        )
+    };
+    let train_images = Tensor::<B, 4>::from_data(images(frames, &mut rng), &device);
+    let train_state = Tensor::<B, 2>::from_data(states(frames, &mut rng), &device);
+    let actions = Tensor::<B, 3>::from_data(
+        TensorData::new(
+            random(b * cfg.horizon * cfg.action_dim, -1.0, 1.0, &mut rng),
+            [b, cfg.horizon, cfg.action_dim],
+        ),
+        &device,
+    );
+    let mut model = DpModel::<B>::new_seeded(cfg, &device, 0);
+    let params = burn::module::Module::num_params(&model);
+    let sched = cfg.scheduler();
+    let mut optim = TrainConfig::default().optimizer().init();
+    let mut times = Vec::new();
+    for i in 0..=iters.max(1) {
+        let t = Instant::now();
+        let cond = model
+            .encode_frames(train_images.clone(), train_state.clone())
+            .reshape([b, cfg.global_cond_dim()]);
+        let loss = model.loss(&sched, cond, actions.clone(), &mut rng);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(1e-4, model, grads);
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let train_s = median(times);
+
+    let infer_model = DpModel::<Flex>::new_seeded(cfg, &device, 0);
+    let mut uncached = Vec::new();
+    for _ in 0..iters.max(1) + 1 {
+        let t = Instant::now();
+        let cond = infer_model
+            .encode_frames(
+                Tensor::from_data(images(cfg.n_obs_steps, &mut rng), &device),
+                Tensor::from_data(states(cfg.n_obs_steps, &mut rng), &device),
+            )
+            .reshape([1, cfg.global_cond_dim()]);
+        let x = infer_model.sample(
+            &sched,
+            cfg.inference_steps,
+            cond,
+            cfg.horizon,
+            cfg.action_dim,
+            &mut rng,
+        );
+        std::hint::black_box(x.into_data());
+        uncached.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    uncached.remove(0); // the first call includes one-time set-up
+    let mut policy = DpPolicy::new(
+        infer_model,
+        cfg.clone(),
+        Normalizer::identity(cfg.action_dim),
+        Normalizer::identity(cfg.state_dim),
+        device,
+        0,
+    )
+    .map_err(|e| e.to_string())?;
+    let mut cached = Vec::new();
+    for _ in 0..iters.max(1) {
+        let o = Observation::random_image(cfg.image_size as u32, cfg.state_dim, &mut rng);
+        policy.reset();
+        for _ in 1..cfg.n_obs_steps {
+            std::hint::black_box(policy.act(&o).map_err(|e| e.to_string())?);
+        }
+        let t = Instant::now();
+        std::hint::black_box(policy.act(&o).map_err(|e| e.to_string())?);
+        cached.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(PolicyBench {
+        profile: profile.to_string(),
+        params,
+        train_batch: b,
+        train_samples_per_s: b as f64 / train_s,
+        train_s_per_batch: train_s,
+        infer_ms: median(uncached),
+        infer_cached_ms: median(cached),
+        inference_steps: cfg.inference_steps,
+    })
 }
