@@ -115,3 +115,40 @@ fn render_writes_the_pictures_and_clouds() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn bench_policy_measures_each_method_on_the_network_describe_counts() {
+    for method in ["dp", "dp3"] {
+        let bench = run_json(&[
+            "bench",
+            "policy",
+            "--method",
+            method,
+            "--batch",
+            "2",
+            "--iters",
+            "1",
+            "--no-peer",
+            "--json",
+        ]);
+        let described = run_json(&[
+            "policy",
+            "describe",
+            "--method",
+            method,
+            "--profile",
+            "cpu",
+            "--json",
+        ]);
+        assert_eq!(bench["method"], method, "{bench}");
+        assert_eq!(bench["params"], described["total"], "{method}: {bench}");
+        for field in ["train_samples_per_s", "infer_ms", "infer_cached_ms"] {
+            let v = bench[field].as_f64().unwrap_or(f64::NAN);
+            assert!(v.is_finite() && v > 0.0, "{method} {field}: {bench}");
+        }
+        assert!(
+            bench.get("torch").is_none(),
+            "--no-peer ran the peer: {bench}"
+        );
+    }
+}
