@@ -1182,6 +1182,7 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    idp3::util::keep_freed_memory();
     match cli.command {
         Cmd::Sim(a) => cmd_sim(a),
         Cmd::Render(a) => cmd_render(a),

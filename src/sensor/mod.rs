@@ -247,28 +247,40 @@ pub fn resize_rgb(
         out.resize(out_w as usize * out_h as usize, [0, 0, 0]);
         return out;
     }
-    let sx = w as f32 / out_w as f32;
-    let sy = h as f32 / out_h as f32;
-    for v in 0..out_h {
-        let fy = ((v as f32 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f32);
-        let y0 = fy as usize;
-        let y1 = (y0 + 1).min(h - 1);
-        let ty = fy - y0 as f32;
-        for u in 0..out_w {
-            let fx = ((u as f32 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f32);
-            let x0 = fx as usize;
-            let x1 = (x0 + 1).min(w - 1);
-            let tx = fx - x0 as f32;
-            let mut px = [0u8; 3];
-            for (c, p) in px.iter_mut().enumerate() {
-                let a =
-                    color[y0 * w + x0][c] as f32 * (1.0 - tx) + color[y0 * w + x1][c] as f32 * tx;
-                let b =
-                    color[y1 * w + x0][c] as f32 * (1.0 - tx) + color[y1 * w + x1][c] as f32 * tx;
-                *p = (a * (1.0 - ty) + b * ty).round() as u8;
-            }
-            out.push(px);
+    // Source taps and weights depend on the column or the row only, so they are computed once
+    // per axis. The blend is separable and fixed point (weights in 1/256, one rounding at the end):
+    // each output row blends its two source rows into `line` (which vectorises), then each output
+    // pixel blends two entries of it. Exact on flat colours, within one level of a float blend.
+    let cols = bilinear_taps(w, out_w);
+    let rows = bilinear_taps(h, out_h);
+    let flat = color.as_flattened();
+    let mut line = vec![0u16; w * 3];
+    for &(y0, y1, wy) in &rows {
+        let (r0, r1) = (&flat[y0 * w * 3..][..w * 3], &flat[y1 * w * 3..][..w * 3]);
+        let (k0, k1) = ((256 - wy) as u16, wy as u16);
+        for ((l, &a), &b) in line.iter_mut().zip(r0).zip(r1) {
+            *l = a as u16 * k0 + b as u16 * k1;
+        }
+        for &(x0, x1, wx) in &cols {
+            let (p, q) = (&line[x0 * 3..][..3], &line[x1 * 3..][..3]);
+            out.push(std::array::from_fn(|k| {
+                ((p[k] as u32 * (256 - wx) + q[k] as u32 * wx + (1 << 15)) >> 16) as u8
+            }));
         }
     }
     out
+}
+
+/// Bilinear taps of `n_out` samples over `n_in` (pixel centres aligned): for each output index the
+/// two source indices and the second one's weight in 1/256.
+fn bilinear_taps(n_in: usize, n_out: u32) -> Vec<(usize, usize, u32)> {
+    let s = n_in as f32 / n_out as f32;
+    (0..n_out)
+        .map(|o| {
+            let f = ((o as f32 + 0.5) * s - 0.5).clamp(0.0, (n_in - 1) as f32);
+            let i0 = f as usize;
+            let i1 = (i0 + 1).min(n_in - 1);
+            (i0, i1, ((f - i0 as f32) * 256.0 + 0.5) as u32)
+        })
+        .collect()
 }

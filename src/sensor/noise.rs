@@ -142,7 +142,8 @@ impl NoiseConfig {
 /// sigma(z) / sigma_1m tabulated on [0, max_distance] (linear interpolation; 0.01 percent accurate),
 /// since a power per pixel is most of the model's cost.
 struct RangeTable {
-    step: f32,
+    /// Entries per metre.
+    inv_step: f32,
     values: Vec<f32>,
 }
 
@@ -153,12 +154,15 @@ impl RangeTable {
         let values = (0..=n + 1)
             .map(|i| (i as f32 * step).powf(cfg.sigma_exponent))
             .collect();
-        Self { step, values }
+        Self {
+            inv_step: 1.0 / step,
+            values,
+        }
     }
 
     #[inline]
     fn pow(&self, z: f32) -> f32 {
-        let x = (z / self.step).max(0.0);
+        let x = (z * self.inv_step).max(0.0);
         let i = (x as usize).min(self.values.len() - 2);
         let f = x - i as f32;
         self.values[i] + (self.values[i + 1] - self.values[i]) * f
@@ -276,16 +280,28 @@ pub fn apply_noise(
     let mut out = vec![0.0f32; w * h];
     let table = RangeTable::new(cfg);
     let normals = normal_table();
-    let sigma_scale: Vec<f32> = reflectivity
+    // Per material: reflectivity and sigma at 1 m; labels without a reflectivity read as 0.5
+    // with the unscaled sigma.
+    let materials: Vec<(f32, f32)> = reflectivity
         .iter()
         .map(|&rho| {
-            if cfg.reflectivity_scaling {
+            let scale = if cfg.reflectivity_scaling {
                 cfg.sigma_1m * (0.95 / rho.max(0.01)).sqrt()
             } else {
                 cfg.sigma_1m
-            }
+            };
+            (rho, scale)
         })
         .collect();
+    let unknown = (0.5, cfg.sigma_1m);
+    // Returns stronger than this signal drop out with probability below exp(-30) (what
+    // `dropout_probability` rounds to 0): tested by multiplication, without its division and
+    // exponential, since most returns are strong.
+    let strong = if cfg.dropout_width > 0.0 {
+        cfg.dropout_signal + 30.0 * cfg.dropout_width
+    } else {
+        cfg.dropout_signal
+    };
     let depth = &frame.depth;
     let far = cfg.max_distance;
     let (flying_base, return_base) = (
@@ -306,7 +322,7 @@ pub fn apply_noise(
             if z <= 0.0 || m == NO_HIT {
                 continue;
             }
-            let rho = reflectivity.get(m as usize).copied().unwrap_or(0.5);
+            let (rho, sigma_scale) = materials.get(m as usize).copied().unwrap_or(unknown);
             let mut zm = z;
             if cfg.flying_prob > 0.0 {
                 // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed return.
@@ -328,11 +344,14 @@ pub fn apply_noise(
                 }
             }
             let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
-            if u_drop < cfg.dropout_probability(zm, frame.cos_incidence[i], rho) {
+            let cos = frame.cos_incidence[i];
+            if cfg.dropout_signal > 0.0
+                && rho * cos <= strong * (zm * zm).max(1e-6)
+                && u_drop < cfg.dropout_probability(zm, cos, rho)
+            {
                 continue;
             }
-            let sigma =
-                sigma_scale.get(m as usize).copied().unwrap_or(cfg.sigma_1m) * table.pow(zm);
+            let sigma = sigma_scale * table.pow(zm);
             if sigma > 0.0 {
                 zm += sigma * standard_normal(normals, u_normal);
             }

@@ -28,8 +28,13 @@ pub const VOXEL: f32 = 0.005;
 #[inline]
 fn pixel_point(i: usize, z: f32, color: Option<&[[u8; 3]]>, intr: &Intrinsics) -> Point {
     let w = intr.width as usize;
-    let (u, v) = ((i % w) as f32, (i / w) as f32);
     let c = color.map(|c| c[i]).unwrap_or([0, 0, 0]);
+    camera_point((i % w) as f32, (i / w) as f32, z, c, intr)
+}
+
+/// The camera-frame point of pixel (u, v) at depth `z` with colour `c`.
+#[inline]
+fn camera_point(u: f32, v: f32, z: f32, c: [u8; 3], intr: &Intrinsics) -> Point {
     [
         (u - intr.cx) * z / intr.fx,
         (v - intr.cy) * z / intr.fy,
@@ -69,10 +74,15 @@ pub fn depth_to_camera_points(
     intr: &Intrinsics,
 ) -> Vec<Point> {
     let mut out = Vec::with_capacity(depth.len() / 2);
-    for (i, &raw) in depth.iter().enumerate() {
-        let z = raw.clamp(CLIP_MIN, CLIP_MAX);
-        if z > CROP_NEAR && z < CROP_FAR {
-            out.push(pixel_point(i, z, color, intr));
+    let w = (intr.width as usize).max(1);
+    // Row by row, so the pixel coordinates need no division per point.
+    for (v, row) in depth.chunks(w).enumerate() {
+        for (u, &raw) in row.iter().enumerate() {
+            let z = raw.clamp(CLIP_MIN, CLIP_MAX);
+            if z > CROP_NEAR && z < CROP_FAR {
+                let c = color.map(|c| c[v * w + u]).unwrap_or([0, 0, 0]);
+                out.push(camera_point(u as f32, v as f32, z, c, intr));
+            }
         }
     }
     out

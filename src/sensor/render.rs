@@ -75,6 +75,17 @@ fn srgb(table: &[u8; 1025], c: f32) -> u8 {
     table[(c.clamp(0.0, 1.0) * 1024.0) as usize]
 }
 
+/// floor(x) for finite x without a libm call (baseline x86-64 has no rounding instruction).
+#[inline]
+fn floor_i64(x: f32) -> i64 {
+    let t = x as i64;
+    if (t as f32) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
 /// Renders `geo` from a camera at `cam_pose` (optical frame: x right, y down, z forward).
 pub fn render(
     geo: &SceneGeometry,
@@ -264,8 +275,7 @@ pub fn render(
                             let mut k = 1.0;
                             if m.checker {
                                 let p = cam_origin + cam_rot * (d * best_t);
-                                let (a, b) =
-                                    ((p.x * 4.0).floor() as i64, (p.y * 4.0).floor() as i64);
+                                let (a, b) = (floor_i64(p.x * 4.0), floor_i64(p.y * 4.0));
                                 k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
                             }
                             // Make the normal face the camera, then a headlight plus a key light from above.

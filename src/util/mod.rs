@@ -27,6 +27,26 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::rename(&tmp, path)
 }
 
+/// Keeps freed heap memory for reuse instead of returning it to the kernel (glibc only; a no-op
+/// elsewhere). Every tick of the sensing and recording loops allocates and frees buffers of
+/// 0.1-1 MB; with glibc's defaults many of them are fresh `mmap`s or regrow a trimmed heap, so each
+/// frame pays page faults and kernel page zeroing for them. Measured on `idp3 demos --rounds 4`:
+/// 16.3 to 15.1 CPU seconds. The cost is holding up to `TRIM` of freed memory.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        /// Allocations below this come from the heap, not their own mapping.
+        const MMAP: libc::c_int = 64 << 20;
+        /// Free memory at the heap's top is returned to the kernel only beyond this.
+        const TRIM: libc::c_int = 256 << 20;
+        // SAFETY: mallopt only sets allocator parameters; both values are in range.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM);
+        }
+    }
+}
+
 /// CPU time (user + system, seconds) this process has used so far, from `/proc/self/stat` on
 /// Linux; `None` elsewhere. Speeds "per core" divide by this, so work spread over threads is not
 /// counted as free.
