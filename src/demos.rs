@@ -20,7 +20,7 @@ use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord, RgbImage, WorldPose
 use crate::robot::layout::ACTION_CHANNELS;
 use crate::robot::{JointLayout, RobotModel, Side};
 use crate::scene::Scene;
-use crate::sensor::pointcloud::{egocentric_cloud, world_cloud};
+use crate::sensor::pointcloud::{egocentric_cloud, world_cloud, CROP_FAR};
 use crate::sensor::snapshot::workspace_box;
 use crate::sensor::{resize_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
 use crate::sim::task::{self, Task, TaskEvent, TaskKind, TaskStats};
@@ -361,6 +361,10 @@ pub fn generate_one(
     let sim = Simulator::new(scene, &scene.sample(seed), model.clone(), sim_config)?;
     let mut task: Box<dyn Task> = task::build(task_kind, scene, seed)?;
     let mut ego = SimCamera::egocentric(&sim, config.camera_mode, config.noise.clone(), seed)?;
+    if !config.world_cloud_in_ego {
+        // Its depth feeds only the egocentric cloud, which keeps depths below 1 m.
+        ego = ego.with_depth_limit(CROP_FAR);
+    }
     let mut third = match view {
         View::Third => Some(SimCamera::third_person(
             scene,

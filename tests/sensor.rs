@@ -613,6 +613,42 @@ fn the_same_seed_gives_the_same_cloud() {
 }
 
 #[test]
+fn a_depth_limit_keeps_every_return_below_it() {
+    let (_, sim) = lab();
+    let frame = |limit: Option<f32>| {
+        let mut cam =
+            SimCamera::egocentric(&sim, L515Mode::Qvga, NoiseConfig::default(), 3).unwrap();
+        if let Some(l) = limit {
+            cam = cam.with_depth_limit(l);
+        }
+        cam.capture(&sim)
+    };
+    let (full, limited) = (frame(None), frame(Some(CROP_FAR)));
+    let mut skipped = 0;
+    for (a, b) in full.depth.iter().zip(&limited.depth) {
+        if *a < CROP_FAR {
+            assert_eq!(a.to_bits(), b.to_bits(), "a return below the limit changed");
+        } else if *b == 0.0 {
+            skipped += 1;
+        } else {
+            assert_eq!(a.to_bits(), b.to_bits());
+        }
+    }
+    assert!(
+        skipped > 1000,
+        "only {skipped} returns beyond the limit skipped"
+    );
+    let cloud = |f: &idp3::sensor::DepthFrame| {
+        let mut rng = Rng::new(3);
+        egocentric_cloud(&f.depth, Some(&f.color), &f.intrinsics, 4096, &mut rng)
+            .iter()
+            .map(|p| p.map(f32::to_bits))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(cloud(&full), cloud(&limited));
+}
+
+#[test]
 fn cameras_are_read_through_the_hal() {
     use idp3::hardware::{DepthCamera, SafetyConfig, SafetyLayer, SimBackend};
     let (scene, sim) = lab();

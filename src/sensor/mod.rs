@@ -83,6 +83,9 @@ pub struct SimCamera {
     pub intrinsics: Intrinsics,
     pub noise: NoiseConfig,
     pub seed: u64,
+    /// Returns that cannot read below this depth (m) read 0 (see [`noise::apply_noise_within`]);
+    /// infinite (the default) for a full depth image.
+    pub depth_limit: f32,
     frames: u64,
 }
 
@@ -106,8 +109,18 @@ impl SimCamera {
             intrinsics,
             noise,
             seed,
+            depth_limit: f32::INFINITY,
             frames: 0,
         })
+    }
+
+    /// Depth only where it can read below `limit` (m): for a camera whose depth feeds only the
+    /// egocentric cloud, which crops at 1 m; skips the noise draws of the returns beyond it.
+    pub fn with_depth_limit(self, limit: f32) -> Self {
+        Self {
+            depth_limit: limit,
+            ..self
+        }
     }
 
     /// The robot's head camera (`head_camera_optical_frame`).
@@ -184,7 +197,14 @@ impl SimCamera {
             },
         );
         let reflectivity: Vec<f32> = geo.materials.iter().map(|m| m.reflectivity).collect();
-        let depth = noise::apply_noise(&out, &reflectivity, &self.noise, self.seed, self.frames);
+        let depth = noise::apply_noise_within(
+            &out,
+            &reflectivity,
+            &self.noise,
+            self.seed,
+            self.frames,
+            self.depth_limit,
+        );
         self.frames += 1;
         DepthFrame {
             intrinsics: self.intrinsics,

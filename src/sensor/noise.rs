@@ -163,7 +163,8 @@ impl RangeTable {
     #[inline]
     fn pow(&self, z: f32) -> f32 {
         let x = (z * self.inv_step).max(0.0);
-        let i = (x as usize).min(self.values.len() - 2);
+        // Through i32 (saturating, like the min after it): cheaper than converting to usize.
+        let i = (x as i32 as usize).min(self.values.len() - 2);
         let f = x - i as f32;
         self.values[i] + (self.values[i + 1] - self.values[i]) * f
     }
@@ -187,8 +188,9 @@ fn hash_pixel(base: u64, pixel: u64) -> u64 {
 /// Two independent uniforms in (0, 1) from one hash (its high and low halves).
 #[inline]
 fn units(h: u64) -> (f32, f32) {
-    let a = ((h >> 40) as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
-    let b = (((h >> 8) & 0xFF_FFFF) as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
+    // 24-bit values, converted through i32 (exact, and one instruction where u64 takes several).
+    let a = ((h >> 40) as i32 as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
+    let b = (((h >> 8) & 0xFF_FFFF) as i32 as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
     (a, b)
 }
 
@@ -259,7 +261,7 @@ fn inverse_normal_cdf(p: f64) -> f64 {
 #[inline]
 fn standard_normal(table: &[f32], u: f32) -> f32 {
     let x = u * (table.len() - 1) as f32;
-    let i = (x as usize).min(table.len() - 2);
+    let i = (x as i32 as usize).min(table.len() - 2);
     let f = x - i as f32;
     table[i] + (table[i + 1] - table[i]) * f
 }
@@ -272,6 +274,23 @@ pub fn apply_noise(
     cfg: &NoiseConfig,
     seed: u64,
     frame_index: u64,
+) -> Vec<f32> {
+    apply_noise_within(frame, reflectivity, cfg, seed, frame_index, f32::INFINITY)
+}
+
+/// As [`apply_noise`], but a return that cannot read below `limit` (m) whatever its noise draw
+/// reads 0 (no return), without drawing its dropout and range noise. For consumers that discard
+/// depths at or beyond `limit` anyway (the egocentric cloud's 1 m crop): what they keep is
+/// identical, pixel for pixel, since every pixel's noise is its own counter-based draw. The bound
+/// is the pixel's depth after mixing, less the largest normal deviate of the table times its
+/// sigma, half a depth unit of rounding and 0.1 mm for float rounding.
+pub fn apply_noise_within(
+    frame: &RenderOutput,
+    reflectivity: &[f32],
+    cfg: &NoiseConfig,
+    seed: u64,
+    frame_index: u64,
+    limit: f32,
 ) -> Vec<f32> {
     let (w, h) = (
         frame.intrinsics.width as usize,
@@ -294,6 +313,8 @@ pub fn apply_noise(
         })
         .collect();
     let unknown = (0.5, cfg.sigma_1m);
+    let largest_deviate = normals.iter().fold(0.0f32, |a, x| a.max(x.abs()));
+    let skip_above = limit + 0.5 * cfg.depth_unit + 1e-4;
     // Returns stronger than this signal drop out with probability below exp(-30) (what
     // `dropout_probability` rounds to 0): tested by multiplication, without its division and
     // exponential, since most returns are strong.
@@ -343,6 +364,10 @@ pub fn apply_noise(
                     }
                 }
             }
+            let sigma = sigma_scale * table.pow(zm);
+            if zm - sigma * largest_deviate > skip_above {
+                continue;
+            }
             let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
             let cos = frame.cos_incidence[i];
             if cfg.dropout_signal > 0.0
@@ -351,7 +376,6 @@ pub fn apply_noise(
             {
                 continue;
             }
-            let sigma = sigma_scale * table.pow(zm);
             if sigma > 0.0 {
                 zm += sigma * standard_normal(normals, u_normal);
             }

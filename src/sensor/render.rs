@@ -72,7 +72,9 @@ fn srgb_table() -> &'static [u8; 1025] {
 
 #[inline]
 fn srgb(table: &[u8; 1025], c: f32) -> u8 {
-    table[(c.clamp(0.0, 1.0) * 1024.0) as usize]
+    // Through i32: the clamped index fits it, and the saturating conversion to usize costs a
+    // dozen instructions per channel.
+    table[(c.clamp(0.0, 1.0) * 1024.0) as i32 as usize]
 }
 
 /// floor(x) for finite x without a libm call (baseline x86-64 has no rounding instruction).
