@@ -587,11 +587,10 @@ fn frame_transforms(poses: &[WorldPose], ts: Timestamp) -> FrameTransforms {
 }
 
 fn point_cloud(points: &[Point], frame_id: &str, ts: Timestamp) -> PointCloud {
-    let mut data = Vec::with_capacity(points.len() * POINT_STRIDE as usize);
-    for p in points {
-        for c in p {
-            data.extend_from_slice(&c.to_le_bytes());
-        }
+    // Filled in place rather than extended four bytes at a time (a frame has 60,000 floats).
+    let mut data = vec![0u8; points.len() * POINT_STRIDE as usize];
+    for (bytes, c) in data.chunks_exact_mut(4).zip(points.as_flattened()) {
+        bytes.copy_from_slice(&c.to_le_bytes());
     }
     PointCloud {
         timestamp: ts,
@@ -612,10 +611,7 @@ fn point_cloud(points: &[Point], frame_id: &str, ts: Timestamp) -> PointCloud {
 }
 
 fn raw_image(img: &RgbImage, frame_id: &str, ts: Timestamp) -> RawImage {
-    let mut data = Vec::with_capacity(img.pixels.len() * 3);
-    for px in &img.pixels {
-        data.extend_from_slice(px);
-    }
+    let data = img.pixels.as_flattened().to_vec();
     RawImage {
         timestamp: ts,
         frame_id: frame_id.to_owned(),
