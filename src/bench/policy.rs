@@ -111,22 +111,8 @@ pub fn run(
     let frames: Vec<Observation> = (0..iters.max(1) + 2)
         .map(|_| Observation::random(cfg.num_points, cfg.state_dim, &mut rng))
         .collect();
+    let cached = cached_chunk_ms(&mut policy, &frames, cfg.n_obs_steps)?;
     let mut uncached = Vec::new();
-    let mut cached = Vec::new();
-    for (i, f) in frames.iter().enumerate() {
-        // A fresh episode: the first call fills the history, the timed one encodes only its new
-        // frame and reuses the cached features.
-        policy.reset();
-        for _ in 1..cfg.n_obs_steps {
-            std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
-        }
-        let t = Instant::now();
-        std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
-        let cached_ms = t.elapsed().as_secs_f64() * 1e3;
-        if i > 0 {
-            cached.push(cached_ms);
-        }
-    }
     // Two frames encoded and the denoising loop, as the peer does.
     for f in frames.iter().skip(1) {
         let t = Instant::now();
@@ -158,16 +144,62 @@ pub fn run(
         std::hint::black_box(x.into_data());
         uncached.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(PolicyBench {
-        profile: profile.to_string(),
+    Ok(PolicyBench::new(
+        profile,
         params,
-        train_batch: b,
-        train_samples_per_s: b as f64 / train_s,
-        train_s_per_batch: train_s,
-        infer_ms: median(uncached),
-        infer_cached_ms: median(cached),
-        inference_steps: cfg.inference_steps,
-    })
+        b,
+        train_s,
+        uncached,
+        cached,
+        cfg.inference_steps,
+    ))
+}
+
+/// Milliseconds per action chunk with the previous frame's features cached (what evaluation and
+/// deployment run), one per frame after the first (which includes one-time set-up). Each frame
+/// starts a fresh episode: the untimed calls fill the history, the timed one encodes only its new
+/// frame.
+fn cached_chunk_ms(
+    policy: &mut dyn Policy,
+    frames: &[Observation],
+    n_obs_steps: usize,
+) -> Result<Vec<f64>, String> {
+    let mut ms = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        policy.reset();
+        for _ in 1..n_obs_steps {
+            std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
+        }
+        let t = Instant::now();
+        std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
+        if i > 0 {
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(ms)
+}
+
+impl PolicyBench {
+    fn new(
+        profile: &str,
+        params: usize,
+        batch: usize,
+        train_s: f64,
+        uncached_ms: Vec<f64>,
+        cached_ms: Vec<f64>,
+        inference_steps: usize,
+    ) -> Self {
+        Self {
+            profile: profile.to_string(),
+            params,
+            train_batch: batch,
+            train_samples_per_s: batch as f64 / train_s,
+            train_s_per_batch: train_s,
+            infer_ms: median(uncached_ms),
+            infer_cached_ms: median(cached_ms),
+            inference_steps,
+        }
+    }
 }
 
 /// Runs the PyTorch peer on the same config. `Ok(None)` when Python or torch is missing.
@@ -301,25 +333,17 @@ pub fn run_dp(
         0,
     )
     .map_err(|e| e.to_string())?;
-    let mut cached = Vec::new();
-    for _ in 0..iters.max(1) {
-        let o = Observation::random_image(cfg.image_size as u32, cfg.state_dim, &mut rng);
-        policy.reset();
-        for _ in 1..cfg.n_obs_steps {
-            std::hint::black_box(policy.act(&o).map_err(|e| e.to_string())?);
-        }
-        let t = Instant::now();
-        std::hint::black_box(policy.act(&o).map_err(|e| e.to_string())?);
-        cached.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    Ok(PolicyBench {
-        profile: profile.to_string(),
+    let frames: Vec<Observation> = (0..iters.max(1) + 1)
+        .map(|_| Observation::random_image(cfg.image_size as u32, cfg.state_dim, &mut rng))
+        .collect();
+    let cached = cached_chunk_ms(&mut policy, &frames, cfg.n_obs_steps)?;
+    Ok(PolicyBench::new(
+        profile,
         params,
-        train_batch: b,
-        train_samples_per_s: b as f64 / train_s,
-        train_s_per_batch: train_s,
-        infer_ms: median(uncached),
-        infer_cached_ms: median(cached),
-        inference_steps: cfg.inference_steps,
-    })
+        b,
+        train_s,
+        uncached,
+        cached,
+        cfg.inference_steps,
+    ))
 }
