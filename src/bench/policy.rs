@@ -6,6 +6,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::backend::{Autodiff, Flex};
+use burn::module::AutodiffModule;
 use burn::optim::{GradientsParams, Optimizer};
 use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
@@ -82,22 +83,13 @@ pub fn run(
         ),
         &device,
     );
-    let mut model = Idp3Model::<B>::new(cfg, &device);
+    let model = Idp3Model::<B>::new(cfg, &device);
     let params = burn::module::Module::num_params(&model);
     let sched = cfg.scheduler();
-    let mut optim = TrainConfig::default().optimizer().init();
-    let mut times = Vec::new();
-    for i in 0..=iters.max(1) {
-        let t = Instant::now();
+    let train_s = median_training_step_s(model, iters, &mut rng, |model, rng| {
         let cond = model.global_cond(points.clone(), state.clone());
-        let loss = model.loss(&sched, cond, actions.clone(), &mut rng);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = optim.step(1e-4, model, grads);
-        if i > 0 {
-            times.push(t.elapsed().as_secs_f64());
-        }
-    }
-    let train_s = median(times);
+        model.loss(&sched, cond, actions.clone(), rng)
+    });
 
     let infer_model = Idp3Model::<Flex>::new(cfg, &device);
     let mut policy = Idp3Policy::new(
@@ -153,6 +145,27 @@ pub fn run(
         cached,
         cfg.inference_steps,
     ))
+}
+
+/// Median seconds of one training step (loss, backward, AdamW) over `iters` timed steps after an
+/// untimed warm-up step.
+fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>>>(
+    mut model: M,
+    iters: usize,
+    rng: &mut Rng,
+    loss: impl Fn(&M, &mut Rng) -> Tensor<Autodiff<Flex>, 1>,
+) -> f64 {
+    let mut optim = TrainConfig::default().optimizer().init();
+    let mut times = Vec::new();
+    for i in 0..=iters.max(1) {
+        let t = Instant::now();
+        let grads = GradientsParams::from_grads(loss(&model, rng).backward(), &model);
+        model = optim.step(1e-4, model, grads);
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    median(times)
 }
 
 /// Milliseconds per action chunk with the previous frame's features cached (what evaluation and
@@ -283,24 +296,15 @@ pub fn run_dp(
         ),
         &device,
     );
-    let mut model = DpModel::<B>::new_seeded(cfg, &device, 0);
+    let model = DpModel::<B>::new_seeded(cfg, &device, 0);
     let params = burn::module::Module::num_params(&model);
     let sched = cfg.scheduler();
-    let mut optim = TrainConfig::default().optimizer().init();
-    let mut times = Vec::new();
-    for i in 0..=iters.max(1) {
-        let t = Instant::now();
+    let train_s = median_training_step_s(model, iters, &mut rng, |model, rng| {
         let cond = model
             .encode_frames(train_images.clone(), train_state.clone())
             .reshape([b, cfg.global_cond_dim()]);
-        let loss = model.loss(&sched, cond, actions.clone(), &mut rng);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = optim.step(1e-4, model, grads);
-        if i > 0 {
-            times.push(t.elapsed().as_secs_f64());
-        }
-    }
-    let train_s = median(times);
+        model.loss(&sched, cond, actions.clone(), rng)
+    });
 
     let infer_model = DpModel::<Flex>::new_seeded(cfg, &device, 0);
     let mut uncached = Vec::new();
