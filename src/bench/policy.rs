@@ -309,11 +309,16 @@ pub fn run_dp(
     let infer_model = DpModel::<Flex>::new_seeded(cfg, &device, 0);
     let mut uncached = Vec::new();
     for _ in 0..iters.max(1) + 1 {
+        // The random frames are drawn before the clock starts: only the policy's work is timed.
+        let (frame_images, frame_states) = (
+            images(cfg.n_obs_steps, &mut rng),
+            states(cfg.n_obs_steps, &mut rng),
+        );
         let t = Instant::now();
         let cond = infer_model
             .encode_frames(
-                Tensor::from_data(images(cfg.n_obs_steps, &mut rng), &device),
-                Tensor::from_data(states(cfg.n_obs_steps, &mut rng), &device),
+                Tensor::from_data(frame_images, &device),
+                Tensor::from_data(frame_states, &device),
             )
             .reshape([1, cfg.global_cond_dim()]);
         let x = infer_model.sample(

@@ -76,8 +76,8 @@ fn gradient_barrier<B: Backend>(x: Tensor<B, 3>) -> Tensor<B, 3> {
     x.reshape(dims)
 }
 
-/// `Conv1d::forward` as one GEMM. Supports what the U-Net uses: any kernel, stride and explicit
-/// or valid padding (`Same` goes to burn's forward), dilation 1, one group.
+/// `Conv1d::forward` as one GEMM for what the U-Net uses: any kernel and stride, explicit or
+/// valid padding, dilation 1, one group. Anything else goes to burn's own forward.
 /// `x`: `[batch, c_in, length]` -> `[batch, c_out, out]`.
 pub fn conv1d<B: Backend>(conv: &Conv1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
     conv1d_concat(conv, vec![x])
@@ -86,25 +86,18 @@ pub fn conv1d<B: Backend>(conv: &Conv1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
 /// [`conv1d`] of the channel-concatenation of `parts` (all `[batch, c_i, length]`), without
 /// materialising it: the parts' unfolded rows are stacked, which is the same matrix.
 pub fn conv1d_concat<B: Backend>(conv: &Conv1d<B>, parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
-    debug_assert_eq!(conv.dilation, 1, "conv1d: dilation is not supported");
-    debug_assert_eq!(conv.groups, 1, "conv1d: groups are not supported");
+    let pad = match &conv.padding {
+        PaddingConfig1d::Explicit(left, right) if conv.dilation == 1 && conv.groups == 1 => {
+            (*left, *right)
+        }
+        PaddingConfig1d::Valid if conv.dilation == 1 && conv.groups == 1 => (0, 0),
+        // `Same` padding (it depends on the length), dilation and groups: burn's own path.
+        _ => return conv.forward(concat_channels(parts)),
+    };
     let [batch, _, length] = parts[0].dims();
     let weight = conv.weight.val();
     let [c_out, c_in, taps] = weight.dims();
     let stride = conv.stride;
-    let pad = match &conv.padding {
-        PaddingConfig1d::Explicit(left, right) => (*left, *right),
-        PaddingConfig1d::Valid => (0, 0),
-        // `Same` depends on the length in ways the U-Net never needs: burn's own path.
-        _ => {
-            let x = if parts.len() == 1 {
-                parts.into_iter().next().expect("one part")
-            } else {
-                Tensor::cat(parts, 1)
-            };
-            return conv.forward(x);
-        }
-    };
     let out_len = (length + pad.0 + pad.1 - taps) / stride + 1;
     let columns: Vec<Tensor<B, 2>> = parts
         .into_iter()
@@ -146,6 +139,15 @@ pub fn conv1d_concat<B: Backend>(conv: &Conv1d<B>, parts: Vec<Tensor<B, 3>>) -> 
         .reshape([batch, c_out, out_len])
 }
 
+/// The channel-concatenation of `parts` (no copy for a single part).
+pub fn concat_channels<B: Backend>(parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
+    if parts.len() == 1 {
+        parts.into_iter().next().expect("one part")
+    } else {
+        Tensor::cat(parts, 1)
+    }
+}
+
 /// `[c, b, l]` -> `[b, c, l]`, materialised: the next layers add and normalise it, and burn's CPU
 /// backend adds two non-contiguous tensors element by element through a generic strided iterator
 /// (several times slower than one tiled transpose copy here).
@@ -155,18 +157,15 @@ fn contiguous_batch_major<B: Backend>(x: Tensor<B, 3>) -> Tensor<B, 3> {
     x.swap_dims(0, 1).reshape([b, c, l])
 }
 
-/// `ConvTranspose1d::forward` as one GEMM and an overlap-add. Supports one group, dilation 1 and
-/// no output padding. The GEMM gives every (output channel, tap) pair for every input position;
+/// `ConvTranspose1d::forward` as one GEMM and an overlap-add, for one group, dilation 1 and no
+/// output padding (anything else goes to burn's own forward). The GEMM gives every (output channel, tap) pair for every input position;
 /// tap `k` of input `l` lands on full-output position `l * stride + k`, which is phase
 /// `k % stride` at row `l + k / stride`. Each phase is a sum of shifted tap rows; interleaving the
 /// phases and cropping the padding gives burn's (and PyTorch's) output.
 pub fn conv_transpose1d<B: Backend>(conv: &ConvTranspose1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
-    debug_assert_eq!(
-        conv.dilation, 1,
-        "conv_transpose1d: dilation is not supported"
-    );
-    debug_assert_eq!(conv.groups, 1, "conv_transpose1d: groups are not supported");
-    debug_assert_eq!(conv.padding_out, 0, "conv_transpose1d: output padding");
+    if conv.dilation != 1 || conv.groups != 1 || conv.padding_out != 0 {
+        return conv.forward(x);
+    }
     let [batch, c_in, length] = x.dims();
     let weight = conv.weight.val();
     let [_, c_out, taps] = weight.dims();
@@ -256,6 +255,34 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn convolutions_outside_the_gemm_path_fall_back_to_burns_forward() {
+        let device = Default::default();
+        let grouped = Conv1dConfig::new(8, 6, 3)
+            .with_groups(2)
+            .with_dilation(2)
+            .with_padding(PaddingConfig1d::Explicit(2, 2))
+            .init::<B>(&device);
+        let x = input([2, 8, 10]);
+        assert_eq!(
+            max_abs_diff(grouped.forward(x.clone()), conv1d(&grouped, x)),
+            0.0
+        );
+        let padded_out = ConvTranspose1dConfig::new([4, 6], 4)
+            .with_stride(2)
+            .with_padding(1)
+            .with_padding_out(1)
+            .init::<B>(&device);
+        let x = input([2, 4, 5]);
+        assert_eq!(
+            max_abs_diff(
+                padded_out.forward(x.clone()),
+                conv_transpose1d(&padded_out, x)
+            ),
+            0.0
+        );
     }
 
     #[test]

@@ -319,7 +319,6 @@ pub fn seeded_init<B: Backend, M: Module<B>>(
     model
 }
 
-/// A tensor of standard normal numbers from the harness's generator.
 /// The forward process of a training step, shared by every diffusion policy: a timestep per
 /// sample and Gaussian noise drawn from `rng` (in that order), and the noised actions. Returns
 /// (noisy actions, the noise, the timesteps as floats).
@@ -344,6 +343,7 @@ pub fn add_training_noise<B: Backend>(
     (noisy, noise, t)
 }
 
+/// A tensor of standard normal numbers from the harness's generator.
 pub fn normal_tensor<B: Backend, const D: usize>(
     shape: [usize; D],
     rng: &mut Rng,

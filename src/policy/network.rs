@@ -59,8 +59,9 @@ fn max_over_points<B: Backend>(y: Tensor<B, 2>, batch: usize, n: usize) -> Tenso
 /// iDP3's multi-stage ("pyramid") point encoder: per-point linear layers (the reference's 1x1
 /// convolutions, same parameters), four stages of local features concatenated with their
 /// max-pooled global feature, the four stage outputs concatenated, projected and max-pooled.
-/// ReLU, no normalisation. Points stay in [batch, n, channels] layout so every layer is one matrix
-/// product (a 1x1 convolution through the generic convolution path is several times slower).
+/// ReLU, no normalisation. All clouds' points form one [batch * n, channels] matrix, so every
+/// layer is one matrix product (a 1x1 convolution through the generic convolution path is several
+/// times slower).
 ///
 /// With `pyramid` false (the "Conv" ablation) only the last stage reaches the projection.
 #[derive(Module, Debug)]
@@ -68,8 +69,9 @@ pub struct PyramidPointEncoder<B: Backend> {
     conv_in: Linear<B>,
     layers: Vec<Linear<B>>,
     /// The reference's `global_layers[i]` (2h -> h on [local, global]) as its two halves: the
-    /// local half with the bias, and the global half applied once per cloud and broadcast, which
-    /// is the same map without materialising the expanded global feature (same parameters).
+    /// local half with the bias, and the global half applied once per cloud and its output
+    /// repeated per point, which is the same map without multiplying the expanded global feature
+    /// (same parameters).
     global_local: Vec<Linear<B>>,
     global_global: Vec<Linear<B>>,
     conv_out: Linear<B>,
@@ -173,8 +175,8 @@ impl<B: Backend> MlpPointEncoder<B> {
         let [b, n, _] = points.dims();
         let mut y = points_as_rows(points);
         let mut kept = Vec::new();
-        for (l, n) in self.layers.iter().zip(&self.norms) {
-            y = relu(n.forward(l.forward(y)));
+        for (layer, norm) in self.layers.iter().zip(&self.norms) {
+            y = relu(norm.forward(layer.forward(y)));
             if self.pyramid {
                 kept.push(y.clone());
             }
@@ -296,8 +298,7 @@ impl<B: Backend> ConditionalResidualBlock<B> {
         let h = self.block2.forward(h * scale + bias);
         let res = match &self.residual {
             Some(residual) => conv::conv1d_concat(residual, parts),
-            None if parts.len() == 1 => parts.into_iter().next().expect("one part"),
-            None => Tensor::cat(parts, 1),
+            None => conv::concat_channels(parts),
         };
         h + res
     }
