@@ -181,7 +181,7 @@ struct SimArgs {
     seconds: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Physics steps per 1/15 s control period (default 24: a 2.78 ms step).
+    /// Physics steps per 1/15 s control period (default 16: a 4.17 ms step).
     #[arg(long)]
     substeps: Option<u32>,
     /// Print JSON instead of text.
@@ -266,7 +266,7 @@ struct BenchSimArgs {
     /// Repetitions; the median speed is reported.
     #[arg(long, default_value_t = 3)]
     reps: usize,
-    /// Physics steps per 1/15 s control period (default 24: a 2.78 ms step).
+    /// Physics steps per 1/15 s control period (default 16: a 4.17 ms step).
     #[arg(long)]
     substeps: Option<u32>,
     /// Skip the MuJoCo peer.

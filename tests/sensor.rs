@@ -179,6 +179,119 @@ fn a_box_occludes_another() {
     assert_eq!(out.depth[corner], 0.0);
 }
 
+/// Every ray against every primitive, nearest hit kept: what the tiled caster must reproduce.
+fn brute_force_depth(
+    geo: &SceneGeometry,
+    cam_pose: &Pose,
+    intr: &Intrinsics,
+    max_depth: f32,
+) -> (Vec<f32>, Vec<u16>) {
+    let cam_rot = rapier3d::math::Matrix::from_quat(cam_pose.rotation);
+    let (w, h) = (intr.width as usize, intr.height as usize);
+    let mut depth = vec![0.0f32; w * h];
+    let mut material = vec![NO_HIT; w * h];
+    for v in 0..h {
+        for u in 0..w {
+            let d = Vector::new(
+                (u as f32 - intr.cx) / intr.fx,
+                (v as f32 - intr.cy) / intr.fy,
+                1.0,
+            );
+            let mut best = max_depth;
+            for p in &geo.prims {
+                let origin = p.inv_rot * (cam_pose.translation - p.pose.translation);
+                let dl = (p.inv_rot * cam_rot) * d;
+                if let Some((t, _)) = p.intersect_local(origin, dl, 1e-3, best) {
+                    best = t;
+                    depth[v * w + u] = t;
+                    material[v * w + u] = p.material;
+                }
+            }
+        }
+    }
+    (depth, material)
+}
+
+/// Regression test for the per-tile depth bounds and culling: a cluttered random scene (a floor,
+/// a room around the camera, boxes, spheres, capsules and cylinders at random poses, some cut by
+/// the near plane) renders exactly as the brute-force caster does, from several viewpoints.
+#[test]
+fn tiled_casting_finds_the_nearest_hit_of_every_ray() {
+    let mut rng = Rng::new(7);
+    let mut u = |lo: f32, hi: f32| lo + (hi - lo) * rng.uniform() as f32;
+    let mut prims = vec![
+        Primitive::new(
+            PrimShape::Cuboid {
+                half: Vector::new(10.0, 10.0, 0.05),
+            },
+            Pose::from_translation(Vector::new(0.0, 0.0, -0.05)),
+            0,
+        ),
+        // A room the camera stands inside: seen as the exit of its box.
+        Primitive::new(
+            PrimShape::Cuboid {
+                half: Vector::new(4.0, 4.0, 3.0),
+            },
+            Pose::from_translation(Vector::new(0.0, 0.0, 2.0)),
+            1,
+        ),
+    ];
+    for k in 0..60 {
+        let shape = match k % 4 {
+            0 => PrimShape::Cuboid {
+                half: Vector::new(u(0.01, 0.4), u(0.01, 0.4), u(0.01, 0.4)),
+            },
+            1 => PrimShape::Ball {
+                radius: u(0.02, 0.3),
+            },
+            2 => PrimShape::Capsule {
+                half_height: u(0.02, 0.3),
+                radius: u(0.01, 0.1),
+            },
+            _ => PrimShape::Cylinder {
+                half_height: u(0.02, 0.3),
+                radius: u(0.02, 0.2),
+            },
+        };
+        let axis = Vector::new(u(-1.0, 1.0), u(-1.0, 1.0), u(-1.0, 1.0) + 0.01).normalize();
+        let rotation = Rotation::from_axis_angle(axis, u(-3.1, 3.1));
+        let pose = Pose::from_parts(
+            Vector::new(u(0.0, 2.5), u(-1.2, 1.2), u(0.0, 2.0)),
+            rotation,
+        );
+        prims.push(Primitive::new(shape, pose, (k % 7 + 2) as u16));
+    }
+    let geo = SceneGeometry {
+        prims,
+        materials: (0..9).map(|k| mat(&format!("m{k}"), 0.5)).collect(),
+    };
+    let i = intr();
+    let opts = RenderOptions {
+        max_depth: 20.0,
+        shade: false,
+    };
+    for (eye, target) in [
+        (Vector::new(-0.2, 0.0, 1.4), Vector::new(1.0, 0.0, 0.6)),
+        (Vector::new(0.8, 0.3, 1.0), Vector::new(1.5, -0.5, 0.9)),
+        (Vector::new(-1.0, -1.0, 0.3), Vector::new(2.0, 1.0, 0.1)),
+    ] {
+        let pose = look_at(eye, target);
+        let out = render(&geo, &pose, &i, &opts);
+        let (depth, material) = brute_force_depth(&geo, &pose, &i, opts.max_depth);
+        let hits = material.iter().filter(|&&m| m >= 2).count();
+        assert!(hits > 5_000, "the clutter is in view ({hits} pixels)");
+        for p in 0..depth.len() {
+            assert_eq!(
+                (out.depth[p].to_bits(), out.material[p]),
+                (depth[p].to_bits(), material[p]),
+                "pixel {p} from {eye:?}: {} vs brute force {}",
+                out.depth[p],
+                depth[p]
+            );
+        }
+    }
+}
+
 fn wall(dist: f32, reflectivity: f32) -> (SceneGeometry, idp3::sensor::RenderOutput) {
     let geo = SceneGeometry {
         prims: vec![Primitive::new(

@@ -256,7 +256,9 @@ impl EpisodeWriter {
         })?;
         let options = WriteOptions::new()
             .compression(Some(Compression::Zstd))
-            .compression_level(3)
+            // Level 2, measured on a 4-round Pick&Place recording (98 MB at level 3): 4 percent
+            // larger files for a fifth less recording time; level 1 saves little more for 21 percent.
+            .compression_level(2)
             // Multithreaded zstd is not byte-deterministic and the machine is shared anyway.
             .compression_threads(0)
             .library(LIBRARY)

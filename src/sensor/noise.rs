@@ -336,28 +336,45 @@ pub fn apply_noise_within(
     };
     for v in 0..h {
         let row = v * w;
+        let cur = &depth[row..row + w];
+        // A missing neighbour (at the image border) reads as the pixel itself: never a jump.
+        let up = if v > 0 { &depth[row - w..row] } else { cur };
+        let down = if v + 1 < h {
+            &depth[row + w..row + 2 * w]
+        } else {
+            cur
+        };
+        let mats = &frame.material[row..row + w];
         for u in 0..w {
             let i = row + u;
-            let z = depth[i];
-            let m = frame.material[i];
+            let z = cur[u];
+            let m = mats[u];
             if z <= 0.0 || m == NO_HIT {
                 continue;
             }
             let (rho, sigma_scale) = materials.get(m as usize).copied().unwrap_or(unknown);
             let mut zm = z;
             if cfg.flying_prob > 0.0 {
-                // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed return.
+                // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed
+                // return. Neighbours in the order right, left, below, above; the first that
+                // jumps is the other surface.
                 let jump = cfg.edge_jump + 0.02 * z;
-                let other = |j: usize| {
-                    let zn = depth[j];
-                    let zn = if zn <= 0.0 { far } else { zn };
-                    ((zn - z).abs() > jump).then_some(zn)
-                };
-                let neighbour = (if u + 1 < w { other(i + 1) } else { None })
-                    .or_else(|| if u > 0 { other(i - 1) } else { None })
-                    .or_else(|| if v + 1 < h { other(i + w) } else { None })
-                    .or_else(|| if v > 0 { other(i - w) } else { None });
-                if let Some(zn) = neighbour {
+                let far_if_none = |zn: f32| if zn <= 0.0 { far } else { zn };
+                let right = far_if_none(if u + 1 < w { cur[u + 1] } else { z });
+                let left = far_if_none(if u > 0 { cur[u - 1] } else { z });
+                let below = far_if_none(down[u]);
+                let above = far_if_none(up[u]);
+                let jumps = |zn: f32| (zn - z).abs() > jump;
+                if jumps(right) | jumps(left) | jumps(below) | jumps(above) {
+                    let zn = if jumps(right) {
+                        right
+                    } else if jumps(left) {
+                        left
+                    } else if jumps(below) {
+                        below
+                    } else {
+                        above
+                    };
                     let (p, a) = units(hash_pixel(flying_base, i as u64));
                     if p < cfg.flying_prob {
                         zm = z + (zn - z) * a;

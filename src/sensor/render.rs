@@ -58,6 +58,79 @@ struct FramePrim {
     local_to_cam: Matrix,
 }
 
+/// Bounds on where the rays of one tile can meet a primitive's local box, by interval arithmetic on
+/// the box's three slabs. The rays of a tile have directions (x, y, 1) with x and y in the tile's
+/// ranges, so each local direction component is a linear function of (x, y) and its range over the
+/// tile is exact; each slab's entry and exit depths then have bounds too.
+///
+/// Why: a primitive's projected box gives one nearest depth for all its tiles. The floor and the
+/// table span the image from just below the camera, so every ray tested the floor first and mostly
+/// hit the table in front of it (28 percent of all intersection tests in a Pick&Place
+/// demonstration). Per tile, the floor's entry lies beyond the table's and is skipped.
+struct SlabBound {
+    /// Columns of the camera-to-local rotation: local direction = c0 x + c1 y + c2.
+    c: [Vector; 3],
+    origin: Vector,
+    half: Vector,
+}
+
+/// Relative slack on the bounds, far above the rounding of the per-ray arithmetic they stand in for.
+const BOUND_SLACK: f32 = 1e-4;
+
+impl SlabBound {
+    fn new(fp: &FramePrim, half: Vector) -> Self {
+        Self {
+            c: [
+                fp.cam_to_local.x_axis,
+                fp.cam_to_local.y_axis,
+                fp.cam_to_local.z_axis,
+            ],
+            origin: fp.origin,
+            half,
+        }
+    }
+
+    /// A lower bound on the depth at which any ray of the tile with direction ranges [x0, x1] and
+    /// [y0, y1] enters the box, or `None` when every such ray misses it.
+    #[inline]
+    fn tile_depth(&self, x0: f32, x1: f32, y0: f32, y1: f32) -> Option<f32> {
+        let mut enter = f32::MIN;
+        let mut exit = f32::MAX;
+        for k in 0..3 {
+            let (a, b, c) = (self.c[0][k], self.c[1][k], self.c[2][k]);
+            let lo = c + (a * x0).min(a * x1) + (b * y0).min(b * y1);
+            let hi = c + (a * x0).max(a * x1) + (b * y0).max(b * y1);
+            let (o, hk) = (self.origin[k], self.half[k]);
+            if lo > 0.0 {
+                // Moving up the axis: in at -h, out at +h.
+                let n_in = -hk - o;
+                let n_out = hk - o;
+                enter = enter.max(if n_in > 0.0 { n_in / hi } else { n_in / lo });
+                exit = exit.min(if n_out > 0.0 { n_out / lo } else { n_out / hi });
+            } else if hi < 0.0 {
+                let n_in = hk - o;
+                let n_out = -hk - o;
+                enter = enter.max(if n_in < 0.0 { n_in / lo } else { n_in / hi });
+                exit = exit.min(if n_out < 0.0 { n_out / hi } else { n_out / lo });
+            } else if o < -hk {
+                // Some rays run parallel to the slab and never reach it; the others enter late.
+                if hi <= 0.0 {
+                    return None;
+                }
+                enter = enter.max((-hk - o) / hi);
+            } else if o > hk {
+                if lo >= 0.0 {
+                    return None;
+                }
+                enter = enter.max((hk - o) / lo);
+            }
+        }
+        let enter = enter - BOUND_SLACK * enter.abs() - 1e-6;
+        let exit = exit + BOUND_SLACK * exit.abs() + 1e-6;
+        (enter <= exit && exit > NEAR).then_some(enter)
+    }
+}
+
 /// Gamma-2 encoding through a table (a square root per channel per pixel is measurable).
 fn srgb_table() -> &'static [u8; 1025] {
     static T: std::sync::OnceLock<[u8; 1025]> = std::sync::OnceLock::new();
@@ -172,35 +245,41 @@ pub fn render(
         let ty1 = ((vmax + 1.0).max(0.0) as usize / TILE).min(tiles_y - 1);
         covers.push((tx0, tx1, ty0, ty1, zmin));
     }
-    // Tile lists in compressed rows: counts, offsets, then entries sorted by nearest depth.
+    // Ray directions per column and row (z = 1), so no division per pixel.
+    let xs: Vec<f32> = (0..w).map(|u| (u as f32 - intr.cx) / intr.fx).collect();
+    let ys: Vec<f32> = (0..h).map(|v| (v as f32 - intr.cy) / intr.fy).collect();
+    // Every (tile, primitive) pair the projected boxes give, with the tile's own depth bound; pairs
+    // whose rays all miss the primitive's box are dropped.
     let n_tiles = tiles_x * tiles_y;
-    let mut offsets = vec![0u32; n_tiles + 1];
-    for &(tx0, tx1, ty0, ty1, _) in &covers {
-        for ty in ty0..=ty1.min(tiles_y.saturating_sub(1)) {
-            if tx0 > tx1 || ty0 > ty1 {
-                break;
-            }
+    let mut pairs: Vec<(u32, f32, u32)> = Vec::new();
+    for (pi, &(tx0, tx1, ty0, ty1, zmin)) in covers.iter().enumerate() {
+        if tx0 > tx1 || ty0 > ty1 {
+            continue;
+        }
+        let slabs = SlabBound::new(&frame_prims[pi], geo.prims[pi].local_half_extents());
+        for ty in ty0..=ty1 {
+            let (y0, y1) = (ys[ty * TILE], ys[((ty + 1) * TILE).min(h) - 1]);
             for tx in tx0..=tx1 {
-                offsets[ty * tiles_x + tx + 1] += 1;
+                let (x0, x1) = (xs[tx * TILE], xs[((tx + 1) * TILE).min(w) - 1]);
+                if let Some(z) = slabs.tile_depth(x0, x1, y0, y1) {
+                    pairs.push(((ty * tiles_x + tx) as u32, z.max(zmin), pi as u32));
+                }
             }
         }
+    }
+    // Tile lists in compressed rows: counts, offsets, then entries sorted by nearest depth.
+    let mut offsets = vec![0u32; n_tiles + 1];
+    for &(t, _, _) in &pairs {
+        offsets[t as usize + 1] += 1;
     }
     for i in 0..n_tiles {
         offsets[i + 1] += offsets[i];
     }
     let mut fill = offsets.clone();
-    let mut entries = vec![(0.0f32, 0u32); offsets[n_tiles] as usize];
-    for (pi, &(tx0, tx1, ty0, ty1, zmin)) in covers.iter().enumerate() {
-        if tx0 > tx1 || ty0 > ty1 {
-            continue;
-        }
-        for ty in ty0..=ty1 {
-            for tx in tx0..=tx1 {
-                let t = ty * tiles_x + tx;
-                entries[fill[t] as usize] = (zmin, pi as u32);
-                fill[t] += 1;
-            }
-        }
+    let mut entries = vec![(0.0f32, 0u32); pairs.len()];
+    for &(t, z, pi) in &pairs {
+        entries[fill[t as usize] as usize] = (z, pi);
+        fill[t as usize] += 1;
     }
     for t in 0..n_tiles {
         entries[offsets[t] as usize..offsets[t + 1] as usize]
@@ -221,9 +300,6 @@ pub fn render(
     let up_cam = cam_inv.rotation * Vector::Z;
     let cam_origin = cam_pose.translation;
     let gamma = srgb_table();
-    // Ray directions per column and row (z = 1), so no division per pixel.
-    let xs: Vec<f32> = (0..w).map(|u| (u as f32 - intr.cx) / intr.fx).collect();
-    let ys: Vec<f32> = (0..h).map(|v| (v as f32 - intr.cy) / intr.fy).collect();
 
     let shade_band = |ty: usize,
                       d_band: &mut [f32],

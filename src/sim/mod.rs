@@ -57,8 +57,8 @@ pub enum SimError {
 pub struct SimConfig {
     /// Control period the physics step divides evenly (s); 1/15 s as in the paper.
     pub control_period: f64,
-    /// Physics steps per control period: 24 gives a 2.78 ms step (see ARCHITECTURE.md for the
-    /// measured choice; 32 gives 2.08 ms).
+    /// Physics steps per control period: 16 gives a 4.17 ms step (see ARCHITECTURE.md for the
+    /// measured choice; 24 gives 2.78 ms, 32 gives 2.08 ms).
     pub substeps: u32,
     /// Rapier solver iterations; 1 suffices because the servos are implicit springs.
     pub solver_iterations: usize,
@@ -78,7 +78,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         Self {
             control_period: 1.0 / 15.0,
-            substeps: 24,
+            substeps: 16,
             solver_iterations: 1,
             arm_omega: 60.0,
             trunk_omega: 60.0,
