@@ -352,7 +352,6 @@ pub fn apply_noise_within(
             if z <= 0.0 || m == NO_HIT {
                 continue;
             }
-            let (rho, sigma_scale) = materials.get(m as usize).copied().unwrap_or(unknown);
             let mut zm = z;
             if cfg.flying_prob > 0.0 {
                 // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed
@@ -381,28 +380,42 @@ pub fn apply_noise_within(
                     }
                 }
             }
-            let sigma = sigma_scale * table.pow(zm);
-            if zm - sigma * largest_deviate > skip_above {
-                continue;
-            }
-            let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
-            let cos = frame.cos_incidence[i];
-            if cfg.dropout_signal > 0.0
-                && rho * cos <= strong * (zm * zm).max(1e-6)
-                && u_drop < cfg.dropout_probability(zm, cos, rho)
-            {
-                continue;
-            }
-            if sigma > 0.0 {
-                zm += sigma * standard_normal(normals, u_normal);
-            }
-            if inv_unit > 0.0 && zm > 0.0 {
-                // Round half up by truncation (depths are positive; avoids a libm call per pixel).
-                zm = ((zm * inv_unit + 0.5) as u32) as f32 * cfg.depth_unit;
-            }
-            if zm >= cfg.min_distance && zm <= cfg.max_distance {
-                out[i] = zm;
-            }
+            out[i] = zm;
+        }
+    }
+    // The range noise in a pass of its own: a shorter loop body lets the processor overlap more
+    // pixels' table lookups and hashes (measured: the two passes take a tenth less time than one).
+    for (i, o) in out.iter_mut().enumerate() {
+        let mut zm = *o;
+        if zm <= 0.0 {
+            continue;
+        }
+        *o = 0.0;
+        let (rho, sigma_scale) = materials
+            .get(frame.material[i] as usize)
+            .copied()
+            .unwrap_or(unknown);
+        let sigma = sigma_scale * table.pow(zm);
+        if zm - sigma * largest_deviate > skip_above {
+            continue;
+        }
+        let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
+        let cos = frame.cos_incidence[i];
+        if cfg.dropout_signal > 0.0
+            && rho * cos <= strong * (zm * zm).max(1e-6)
+            && u_drop < cfg.dropout_probability(zm, cos, rho)
+        {
+            continue;
+        }
+        if sigma > 0.0 {
+            zm += sigma * standard_normal(normals, u_normal);
+        }
+        if inv_unit > 0.0 && zm > 0.0 {
+            // Round half up by truncation (depths are positive; avoids a libm call per pixel).
+            zm = ((zm * inv_unit + 0.5) as u32) as f32 * cfg.depth_unit;
+        }
+        if zm >= cfg.min_distance && zm <= cfg.max_distance {
+            *o = zm;
         }
     }
     out
