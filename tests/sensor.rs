@@ -179,6 +179,32 @@ fn a_box_occludes_another() {
     assert_eq!(out.depth[corner], 0.0);
 }
 
+/// Regression test: pixels of tiles that no primitive covers were left black, while misses in
+/// covered tiles got the background; every miss now shows the background.
+#[test]
+fn every_miss_shows_the_background_colour() {
+    let geo = SceneGeometry {
+        prims: vec![Primitive::new(
+            PrimShape::Ball { radius: 0.05 },
+            Pose::from_translation(Vector::new(2.0, 0.0, 0.0)),
+            0,
+        )],
+        materials: vec![mat("ball", 0.9)],
+    };
+    let out = render(&geo, &cam(), &intr(), &RenderOptions::default());
+    let misses: Vec<usize> = (0..out.material.len())
+        .filter(|&p| out.material[p] == NO_HIT)
+        .collect();
+    assert!(misses.len() > 70_000 && misses.len() < out.material.len());
+    for p in misses {
+        assert!(
+            out.color[p].iter().all(|&c| c > 100),
+            "pixel {p}: {:?}",
+            out.color[p]
+        );
+    }
+}
+
 /// Every ray against every primitive, nearest hit kept: what the tiled caster must reproduce.
 fn brute_force_depth(
     geo: &SceneGeometry,

@@ -90,21 +90,98 @@ impl Primitive {
             PrimShape::Capsule {
                 half_height,
                 radius,
-            } => {
-                let mut best = ray_cylinder(o, d, half_height, radius, t_min, t_max, false);
-                for c in [
-                    Vector::new(0.0, half_height, 0.0),
-                    Vector::new(0.0, -half_height, 0.0),
-                ] {
-                    let limit = best.map(|b| b.0).unwrap_or(t_max);
-                    if let Some(h) = ray_sphere(o, d, c, radius, t_min, limit) {
-                        best = Some(h);
-                    }
-                }
-                best
-            }
+            } => ray_capsule(o, d, half_height, radius, t_min, t_max),
         }
     }
+
+    /// [`Self::intersect_local`] for a bundle of rays from one camera origin (`origin`, local
+    /// frame), with camera-frame directions `dirs`: each ray whose best hit so far (`best_t`) lies
+    /// beyond `zmin` is tested, and a closer hit replaces its entry in `best` with `(id, local
+    /// normal)`. Returns whether any ray was tested. The shape is matched once per bundle, not
+    /// once per ray; each ray sees exactly the tests, in the same order, as one at a time.
+    #[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
+    pub fn intersect_bundle(
+        &self,
+        origin: Vector,
+        cam_to_local: &Matrix,
+        zmin: f32,
+        t_min: f32,
+        dirs: &[Vector],
+        best_t: &mut [f32],
+        best: &mut [(u32, Vector)],
+        id: u32,
+    ) -> bool {
+        #[inline(always)]
+        fn each(
+            cam_to_local: &Matrix,
+            zmin: f32,
+            dirs: &[Vector],
+            best_t: &mut [f32],
+            best: &mut [(u32, Vector)],
+            id: u32,
+            hit: impl Fn(Vector, f32) -> Option<(f32, Vector)>,
+        ) -> bool {
+            let mut tested = false;
+            for ((d, t_best), b) in dirs.iter().zip(best_t.iter_mut()).zip(best.iter_mut()) {
+                if zmin < *t_best {
+                    tested = true;
+                    if let Some((t, n)) = hit(*cam_to_local * *d, *t_best) {
+                        *t_best = t;
+                        *b = (id, n);
+                    }
+                }
+            }
+            tested
+        }
+        let o = origin;
+        match self.shape {
+            PrimShape::Cuboid { half } => {
+                each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
+                    ray_box(o, d, half, t_min, t)
+                })
+            }
+            PrimShape::Ball { radius } => {
+                each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
+                    ray_sphere(o, d, Vector::ZERO, radius, t_min, t)
+                })
+            }
+            PrimShape::Cylinder {
+                half_height,
+                radius,
+            } => each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
+                ray_cylinder(o, d, half_height, radius, t_min, t, true)
+            }),
+            PrimShape::Capsule {
+                half_height,
+                radius,
+            } => each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
+                ray_capsule(o, d, half_height, radius, t_min, t)
+            }),
+        }
+    }
+}
+
+/// Capsule along local y: the open cylinder and the two end spheres.
+#[inline]
+fn ray_capsule(
+    o: Vector,
+    d: Vector,
+    half_height: f32,
+    radius: f32,
+    t_min: f32,
+    t_max: f32,
+) -> Option<(f32, Vector)> {
+    let mut best = ray_cylinder(o, d, half_height, radius, t_min, t_max, false);
+    for c in [
+        Vector::new(0.0, half_height, 0.0),
+        Vector::new(0.0, -half_height, 0.0),
+    ] {
+        let limit = best.map(|b| b.0).unwrap_or(t_max);
+        if let Some(h) = ray_sphere(o, d, c, radius, t_min, limit) {
+            best = Some(h);
+        }
+    }
+    best
 }
 
 #[inline]

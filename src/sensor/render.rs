@@ -301,6 +301,17 @@ pub fn render(
     let cam_origin = cam_pose.translation;
     let gamma = srgb_table();
 
+    let background = |d: Vector| {
+        // Nothing hit: a dim background that brightens towards the world's up direction.
+        let up = (d.normalize().dot(up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
+        [
+            srgb(gamma, 0.35 + 0.2 * up),
+            srgb(gamma, 0.37 + 0.2 * up),
+            srgb(gamma, 0.4 + 0.25 * up),
+        ]
+    };
+    // A tile at a time: its rays meet each listed primitive in turn (the shape matched once per
+    // tile, not per ray), then the tile is shaded.
     let shade_band = |ty: usize,
                       d_band: &mut [f32],
                       c_band: &mut [f32],
@@ -308,71 +319,73 @@ pub fn render(
                       col_band: Option<&mut [[u8; 3]]>| {
         let mut col_band = col_band;
         let rows = d_band.len() / w;
+        let mut dirs = [Vector::ZERO; TILE * TILE];
+        let mut best_t = [0.0f32; TILE * TILE];
+        let mut best = [(u32::MAX, Vector::ZERO); TILE * TILE];
         for tx in 0..tiles_x {
             let list = &entries
                 [offsets[ty * tiles_x + tx] as usize..offsets[ty * tiles_x + tx + 1] as usize];
-            if list.is_empty() {
-                continue;
+            let u0 = tx * TILE;
+            let cols = (w - u0).min(TILE);
+            let n = rows * cols;
+            for r in 0..rows {
+                for c in 0..cols {
+                    dirs[r * cols + c] = Vector::new(xs[u0 + c], ys[ty * TILE + r], 1.0);
+                }
+            }
+            best_t[..n].fill(opts.max_depth);
+            best[..n].fill((u32::MAX, Vector::ZERO));
+            for &(zmin, pi) in list {
+                let fp = &frame_prims[pi as usize];
+                let tested = geo.prims[pi as usize].intersect_bundle(
+                    fp.origin,
+                    &fp.cam_to_local,
+                    zmin,
+                    NEAR,
+                    &dirs[..n],
+                    &mut best_t[..n],
+                    &mut best[..n],
+                    pi,
+                );
+                // The list is sorted by nearest depth: no later entry can be closer either.
+                if !tested {
+                    break;
+                }
             }
             for r in 0..rows {
-                let v = ty * TILE + r;
-                let y = ys[v];
-                let u0 = tx * TILE;
-                for (u, &x) in xs
-                    .iter()
-                    .enumerate()
-                    .take(((tx + 1) * TILE).min(w))
-                    .skip(u0)
-                {
-                    let d = Vector::new(x, y, 1.0);
-                    let mut best_t = opts.max_depth;
-                    let mut best: Option<(u32, Vector)> = None;
-                    for &(zmin, pi) in list {
-                        if zmin >= best_t {
-                            break;
-                        }
-                        let fp = &frame_prims[pi as usize];
-                        let dl = fp.cam_to_local * d;
-                        if let Some((t, n)) =
-                            geo.prims[pi as usize].intersect_local(fp.origin, dl, NEAR, best_t)
-                        {
-                            best_t = t;
-                            best = Some((pi, n));
-                        }
-                    }
-                    let i = r * w + u;
-                    if let Some((pi, n_local)) = best {
-                        let n = frame_prims[pi as usize].local_to_cam * n_local;
-                        let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
-                        d_band[i] = best_t;
-                        c_band[i] = cos;
-                        let mat = geo.prims[pi as usize].material;
-                        m_band[i] = mat;
+                for c in 0..cols {
+                    let k = r * cols + c;
+                    let (d, i) = (dirs[k], r * w + u0 + c);
+                    let (pi, n_local) = best[k];
+                    if pi == u32::MAX {
                         if let Some(col) = col_band.as_deref_mut() {
-                            let m = &geo.materials[mat as usize];
-                            let mut k = 1.0;
-                            if m.checker {
-                                let p = cam_origin + cam_rot * (d * best_t);
-                                let (a, b) = (floor_i64(p.x * 4.0), floor_i64(p.y * 4.0));
-                                k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
-                            }
-                            // Make the normal face the camera, then a headlight plus a key light from above.
-                            let nf = if n.dot(d) > 0.0 { -n } else { n };
-                            let key = nf.dot(light_cam).max(0.0);
-                            let s = k * (0.25 + 0.45 * cos + 0.3 * key);
-                            col[i] = [
-                                srgb(gamma, m.color[0] * s),
-                                srgb(gamma, m.color[1] * s),
-                                srgb(gamma, m.color[2] * s),
-                            ];
+                            col[i] = background(d);
                         }
-                    } else if let Some(col) = col_band.as_deref_mut() {
-                        // Nothing hit: a dim background that brightens towards the world's up direction.
-                        let up = (d.normalize().dot(up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
+                        continue;
+                    }
+                    let best_t = best_t[k];
+                    let n = frame_prims[pi as usize].local_to_cam * n_local;
+                    let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
+                    d_band[i] = best_t;
+                    c_band[i] = cos;
+                    let mat = geo.prims[pi as usize].material;
+                    m_band[i] = mat;
+                    if let Some(col) = col_band.as_deref_mut() {
+                        let m = &geo.materials[mat as usize];
+                        let mut k = 1.0;
+                        if m.checker {
+                            let p = cam_origin + cam_rot * (d * best_t);
+                            let (a, b) = (floor_i64(p.x * 4.0), floor_i64(p.y * 4.0));
+                            k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
+                        }
+                        // Make the normal face the camera, then a headlight plus a key light from above.
+                        let nf = if n.dot(d) > 0.0 { -n } else { n };
+                        let key = nf.dot(light_cam).max(0.0);
+                        let s = k * (0.25 + 0.45 * cos + 0.3 * key);
                         col[i] = [
-                            srgb(gamma, 0.35 + 0.2 * up),
-                            srgb(gamma, 0.37 + 0.2 * up),
-                            srgb(gamma, 0.4 + 0.25 * up),
+                            srgb(gamma, m.color[0] * s),
+                            srgb(gamma, m.color[1] * s),
+                            srgb(gamma, m.color[2] * s),
                         ];
                     }
                 }
