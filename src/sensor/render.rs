@@ -363,10 +363,10 @@ pub fn render(
                         }
                         continue;
                     }
-                    let best_t = best_t[k];
+                    let t = best_t[k];
                     let n = frame_prims[pi as usize].local_to_cam * n_local;
                     let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
-                    d_band[i] = best_t;
+                    d_band[i] = t;
                     c_band[i] = cos;
                     let mat = geo.prims[pi as usize].material;
                     m_band[i] = mat;
@@ -374,7 +374,7 @@ pub fn render(
                         let m = &geo.materials[mat as usize];
                         let mut k = 1.0;
                         if m.checker {
-                            let p = cam_origin + cam_rot * (d * best_t);
+                            let p = cam_origin + cam_rot * (d * t);
                             let (a, b) = (floor_i64(p.x * 4.0), floor_i64(p.y * 4.0));
                             k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
                         }

@@ -163,11 +163,18 @@ pub fn joint_targets_from_channels(
         if let Some(m) = js.mimic {
             q[j] = m.multiplier * q[m.master] + m.offset;
         }
+    }
+    clamp_to_joint_limits(model, &mut q);
+    q
+}
+
+/// Clamps joint-id-indexed positions to their joints' limits.
+fn clamp_to_joint_limits(model: &RobotModel, q: &mut [f32]) {
+    for (v, js) in q.iter_mut().zip(&model.joints) {
         if let Some(l) = js.limits {
-            q[j] = q[j].clamp(l.lower, l.upper);
+            *v = v.clamp(l.lower, l.upper);
         }
     }
-    q
 }
 
 /// Running sums of squared tracking errors per joint.
@@ -319,8 +326,12 @@ impl Simulator {
         Ok(())
     }
 
-    /// Sets joint-id-indexed targets directly (already limited), ramped over `duration`.
-    pub fn command_joints(&mut self, next: Vec<f32>, duration: f64) {
+    /// Sets joint-id-indexed targets directly, ramped over `duration`. Each target is clamped to
+    /// its joint's range, as a servo's soft limit does: a reference beyond it would press the
+    /// joint into its limit with up to the full effort, which the single-iteration limit
+    /// constraint lets through by a hundredth of a radian or more at the 4.17 ms step.
+    pub fn command_joints(&mut self, mut next: Vec<f32>, duration: f64) {
+        clamp_to_joint_limits(&self.robot.model, &mut next);
         let r = &self.robot.reference;
         let prev: Vec<f32> = (0..next.len()).map(|j| r.at(j, self.time).0).collect();
         self.robot.reference = robot::ServoReference {

@@ -61,8 +61,6 @@ struct ArmDof {
     kp: f32,
     kd: f32,
     effort: f32,
-    /// The joint's range: the drive clamps its position reference to it.
-    range: (f32, f32),
     axis_local: Vector,
 }
 
@@ -381,7 +379,6 @@ impl SimRobot {
                     kp,
                     kd,
                     effort: limits.effort,
-                    range: (limits.lower, limits.upper),
                     axis_local: js.axis,
                 });
             }
@@ -526,15 +523,6 @@ impl SimRobot {
                 .expect("arm multibody");
             for (k, d) in arm.dofs.iter().enumerate() {
                 let (qt, vt) = self.reference.at(d.joint, t_end);
-                // A reference beyond the range would press the joint into its limit with up to the
-                // full effort, which the single-iteration limit constraint lets through by a few
-                // hundredths of a radian; the drive holds the limit instead, as a servo's soft limit does.
-                let (lo, hi) = d.range;
-                let (qt, vt) = if qt < lo || qt > hi {
-                    (qt.clamp(lo, hi), 0.0)
-                } else {
-                    (qt, vt)
-                };
                 let (q, qd) = (self.q[d.joint], self.qd[d.joint]);
                 let tau_g = if self.gravity_compensation {
                     let pose = world.bodies[d.body].position();
