@@ -12,21 +12,22 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use rapier3d::math::{Pose, Vector};
 use serde::{Deserialize, Serialize};
 
-use crate::hardware::{ControlLoop, Controller, JointState, SafetyConfig, SafetyLayer, SimBackend};
-use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord, RgbImage, WorldPose};
+use crate::control::OperatorController;
+use crate::hardware::{SafetyConfig, SafetyLayer, SimBackend};
+use crate::record::{EpisodeMeta, FrameRecord};
 use crate::robot::layout::ACTION_CHANNELS;
-use crate::robot::{JointLayout, RobotModel, Side};
+use crate::robot::JointLayout;
+use crate::rollout::{EpisodeRecorder, RecordSensing, Rollout, Until};
 use crate::scene::Scene;
-use crate::sensor::pointcloud::{egocentric_cloud, world_cloud, CROP_FAR};
+use crate::sensor::pointcloud::CROP_FAR;
 use crate::sensor::snapshot::workspace_box;
-use crate::sensor::{resize_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
-use crate::sim::task::{self, Task, TaskEvent, TaskKind, TaskStats};
+use crate::sensor::{L515Mode, NoiseConfig, SimCamera, View};
+use crate::sim::task::{self, TaskEvent, TaskKind, TaskStats};
 use crate::sim::{SimConfig, Simulator};
-use crate::teleop::operator::{OperatorConfig, Perception, ScriptedOperator};
-use crate::teleop::retarget::{RetargetConfig, Retargeter};
+use crate::teleop::operator::OperatorConfig;
+use crate::teleop::retarget::RetargetConfig;
 use crate::util::rng::Rng;
 
 /// Everything that defines a demonstration set (stored in each file's metadata).
@@ -84,30 +85,7 @@ pub fn demo_retarget() -> RetargetConfig {
     r
 }
 
-/// Wall seconds per stage of a tick.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct StageTimes {
-    /// Scene geometry, depth render, noise and point-cloud pipelines of every camera.
-    pub sensing: f64,
-    /// The RGB image.
-    pub rgb: f64,
-    /// Operator, retargeting (IK, filter), safety layer and the physics steps of the tick.
-    pub control_and_physics: f64,
-    /// Task monitors.
-    pub monitors: f64,
-    /// Encoding and writing the MCAP frame.
-    pub recording: f64,
-}
-
-impl StageTimes {
-    fn add(&mut self, o: &StageTimes) {
-        self.sensing += o.sensing;
-        self.rgb += o.rgb;
-        self.control_and_physics += o.control_and_physics;
-        self.monitors += o.monitors;
-        self.recording += o.recording;
-    }
-}
+pub use crate::rollout::StageTimes;
 
 /// What a run produced.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -147,6 +125,8 @@ pub enum DemoError {
     Record(#[from] crate::record::RecordError),
     #[error(transparent)]
     Robot(#[from] crate::robot::RobotError),
+    #[error(transparent)]
+    Rollout(#[from] crate::rollout::RolloutError),
     #[error("cannot create output directory {dir}: {message}")]
     Io { dir: String, message: String },
     #[error("demonstration {index} reached {rounds}/{wanted} successful rounds in the {seconds} s limit")]
@@ -182,86 +162,6 @@ pub fn stats_from_frames(frames: &[FrameRecord]) -> TaskStats {
         }
     }
     s
-}
-
-/// Sign of the wrist-yaw command that tips a right-hand side grasp toward its palm.
-const TWIST_SIGN: f32 = 1.0;
-
-/// The operator plus retargeting as a HAL [`Controller`]. The operator's perception is set by the
-/// generator before each tick (it reads the simulator's ground truth, with its own delay).
-struct TeleopController {
-    operator: ScriptedOperator,
-    retarget: Retargeter,
-    state_layout: JointLayout,
-    action_layout: JointLayout,
-    perception: Option<Perception>,
-    q_full: Vec<f32>,
-    root: Pose,
-}
-
-impl Controller for TeleopController {
-    fn reset(&mut self, _state: &JointState) {
-        self.retarget.reset();
-    }
-
-    fn act(&mut self, _tick: u64, time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
-        let p = self
-            .perception
-            .take()
-            .ok_or("no perception for this tick")?;
-        let human = self.operator.act(p);
-        let out = self
-            .retarget
-            .step(time, &human, &self.q_full, self.root)
-            .map_err(|e| e.to_string())?;
-        let mut action = out.action;
-        let (side, twist) = self.operator.twist();
-        if twist != 0.0 {
-            let name = format!("{}_wrist_yaw", side.name());
-            if let Some(i) = self.action_layout.index_of(&name) {
-                let c = &self.action_layout.channels()[i];
-                action[i] = (action[i] + TWIST_SIGN * twist).clamp(c.lower, c.upper);
-            }
-        }
-        tracing::trace!(
-            time,
-            position_error = out.right_ik.position_error,
-            rotation_error = out.right_ik.rotation_error,
-            "right arm IK"
-        );
-        // Channels the action does not command (waist yaw and roll, head roll, wrist roll and
-        // pitch) are held at zero, as iDP3's deployment does.
-        let mut targets = vec![0.0f32; self.state_layout.len()];
-        self.action_layout
-            .scatter_into(&action, &self.state_layout, &mut targets);
-        Ok(targets)
-    }
-}
-
-/// Ground-truth poses recorded each tick: cameras, the hands' base links and the objects.
-pub(crate) fn world_poses(sim: &Simulator, cameras: &[(&str, Pose)]) -> Vec<WorldPose> {
-    let wp = |name: &str, p: Pose| WorldPose {
-        name: name.to_string(),
-        parent: "world".into(),
-        translation: [p.translation.x, p.translation.y, p.translation.z],
-        rotation: [p.rotation.x, p.rotation.y, p.rotation.z, p.rotation.w],
-    };
-    let mut out: Vec<WorldPose> = cameras.iter().map(|(n, p)| wp(n, *p)).collect();
-    let m = sim.model();
-    for name in [
-        "base_link",
-        "torso_link",
-        "L_hand_base_link",
-        "R_hand_base_link",
-    ] {
-        if let Some(l) = m.link_id(name) {
-            out.push(wp(name, sim.link_pose(l)));
-        }
-    }
-    for (i, o) in sim.objects().iter().enumerate() {
-        out.push(wp(&o.name, sim.object_pose(i)));
-    }
-    out
 }
 
 /// Generates demonstrations `0..demos` into `out`, skipping complete ones already there.
@@ -355,214 +255,100 @@ pub fn generate_one(
     path: &Path,
     progress: &mut impl FnMut(usize, &TaskStats),
 ) -> Result<(TaskStats, f64, StageTimes), DemoError> {
-    let model = RobotModel::default_gr1()?;
-    let mut sim_config = config.sim.clone();
-    sim_config.grasp.follow_rotation |= task_kind == TaskKind::Pour;
+    let model = scene.robot_model()?;
+    let sim_config = task::sim_config_for(task_kind, &config.sim);
     let sim = Simulator::new(scene, &scene.sample(seed), model.clone(), sim_config)?;
-    let mut task: Box<dyn Task> = task::build(task_kind, scene, seed)?;
+    let task = task::build(task_kind, scene, seed)?;
     let mut ego = SimCamera::egocentric(&sim, config.camera_mode, config.noise.clone(), seed)?;
     if !config.world_cloud_in_ego {
         // Its depth feeds only the egocentric cloud, which keeps depths below 1 m.
         ego = ego.with_depth_limit(CROP_FAR);
     }
-    let mut third = match view {
-        View::Third => Some(SimCamera::third_person(
-            scene,
-            config.camera_mode,
-            config.noise.clone(),
-            seed ^ 0x0074_6869_7264,
-        )?),
-        View::Ego => None,
+    let sensing = RecordSensing {
+        ego_camera: ego.name.clone(),
+        third_camera: None,
+        points: config.points,
+        world_points: config.world_points,
+        world_cloud_in_ego: config.world_cloud_in_ego,
+        rgb_size: config.rgb_size,
+    };
+    let mut controller = OperatorController::new(
+        &sim,
+        &model,
+        task_kind,
+        seed,
+        config.operator.clone(),
+        config.retarget.clone(),
+    )?;
+    let mut backend = SimBackend::new(sim).with_camera(ego);
+    let sensing = match view {
+        View::Third => {
+            let third = SimCamera::third_person(
+                scene,
+                config.camera_mode,
+                config.noise.clone(),
+                seed ^ 0x0074_6869_7264,
+            )?;
+            let name = third.name.clone();
+            backend = backend.with_camera(third);
+            RecordSensing {
+                third_camera: Some(name),
+                ..sensing
+            }
+        }
+        View::Ego => sensing,
     };
     let state_layout = JointLayout::state32(&model)?;
     let action_layout = JointLayout::action25(&model)?;
-    let retarget = Retargeter::new(&model, config.retarget.clone())?;
-
-    // The operator's home: tool poses at the start pose; its head straight above the waist pivot.
-    let q0 = sim.joint_positions().to_vec();
-    let root0 = sim.link_pose(model.root);
-    let home = [
-        retarget.arm(Side::Left).tool_pose(&q0, root0)?,
-        retarget.arm(Side::Right).tool_pose(&q0, root0)?,
-    ];
-    let head_home =
-        Pose::from_translation(retarget.upper_body().pivot() + Vector::new(0.0, 0.0, 0.5));
-    let operator =
-        ScriptedOperator::new(config.operator.clone(), task_kind, seed, home, head_home)?;
-    let mut controller = TeleopController {
-        operator,
-        retarget,
-        state_layout: state_layout.clone(),
-        action_layout: action_layout.clone(),
-        perception: None,
-        q_full: q0,
-        root: root0,
-    };
-    let mut backend = SafetyLayer::new(
-        SimBackend::new(sim),
+    let backend = SafetyLayer::new(
+        backend,
         &SafetyConfig {
             period: config.sim.control_period,
             ..SafetyConfig::default()
         },
     )?;
-    let control = ControlLoop::new(config.sim.control_period);
     let meta = EpisodeMeta {
         task: task_kind.name().into(),
         scene: scene.name.clone(),
         scene_file: scene_file.into(),
         seed,
-        view: match view {
-            View::Ego => "ego".into(),
-            View::Third => "third".into(),
-        },
+        view: view_name(view).into(),
         control_period: config.sim.control_period,
         config: serde_json::json!({ "demo_index": index, "demo": config }),
         crate_version: env!("CARGO_PKG_VERSION").into(),
         state_names: state_layout.names().iter().map(|s| s.to_string()).collect(),
         action_names: ACTION_CHANNELS.iter().map(|s| s.to_string()).collect(),
     };
-    let mut writer = EpisodeWriter::create(path, &meta)?;
-    let workspace = workspace_box(scene);
-    let mut cloud_rng = Rng::derive(seed, "cloud-sampling");
-    let start = control.begin(&mut backend, &mut controller)?;
+    let mut rollout = Rollout::new(backend, config.sim.control_period, &action_layout)
+        .with_workspace(workspace_box(scene))
+        .with_record_sensing(sensing, Rng::derive(seed, "cloud-sampling"))
+        .with_monitor(task)
+        .with_recorder(EpisodeRecorder::create(path, &meta)?);
     let max_ticks = (config.max_seconds / config.sim.control_period).ceil() as u64;
-    let mut tick = 0u64;
-    let mut stages = StageTimes::default();
-    let to_action = state_layout.mapping_into(&action_layout);
-    while task.stats().successes < config.rounds {
-        if tick >= max_ticks {
-            return Err(DemoError::TooSlow {
-                index,
-                rounds: task.stats().successes,
-                wanted: config.rounds,
-                seconds: config.max_seconds,
-            });
-        }
-        // Observe: cameras and ground truth at the tick's time.
-        let t_sense = Instant::now();
-        let sim = &backend.inner().sim;
-        let geo = SceneGeometry::from_sim(sim);
-        let ego_pose = ego.pose(sim);
-        let ego_frame = ego.capture_geometry(&geo, ego_pose);
-        let ego_cloud = egocentric_cloud(
-            &ego_frame.depth,
-            Some(&ego_frame.color),
-            &ego_frame.intrinsics,
-            config.points,
-            &mut cloud_rng,
-        );
-        let mut cams = vec![("head_camera_optical_frame", ego_pose)];
-        let (third_cloud, world, rgb_frame) = match third.as_mut() {
-            Some(cam) => {
-                let pose = cam.pose(sim);
-                let f = cam.capture_geometry(&geo, pose);
-                cams.push(("third_person_optical_frame", pose));
-                let c = egocentric_cloud(
-                    &f.depth,
-                    Some(&f.color),
-                    &f.intrinsics,
-                    config.points,
-                    &mut cloud_rng,
-                );
-                let w = world_cloud(
-                    &f.depth,
-                    Some(&f.color),
-                    &f.intrinsics,
-                    &pose,
-                    workspace,
-                    config.world_points,
-                );
-                (Some(c), Some(w), f)
-            }
-            None => {
-                let w = config.world_cloud_in_ego.then(|| {
-                    world_cloud(
-                        &ego_frame.depth,
-                        Some(&ego_frame.color),
-                        &ego_frame.intrinsics,
-                        &ego_pose,
-                        workspace,
-                        config.world_points,
-                    )
-                });
-                (None, w, ego_frame)
-            }
-        };
-        let t_rgb = Instant::now();
-        stages.sensing += (t_rgb - t_sense).as_secs_f64();
-        let rgb = resize_rgb(
-            &rgb_frame.color,
-            rgb_frame.intrinsics.width,
-            rgb_frame.intrinsics.height,
-            config.rgb_size,
-            config.rgb_size,
-        );
-        let t_control = Instant::now();
-        stages.rgb += (t_control - t_rgb).as_secs_f64();
-        let poses = world_poses(sim, &cams);
-        let scene_now = task.scene(sim);
-        let object = scene_now.object;
-        controller.perception = Some(Perception {
-            time: sim.time(),
-            object: sim.object_pose(object),
-            object_height: sim.objects()[object].shape.height() as f32,
-            tool: [sim.grasp_point(Side::Left), sim.grasp_point(Side::Right)],
-            holding: [
-                task::holder(sim, object) == Some(Side::Left),
-                task::holder(sim, object) == Some(Side::Right),
-            ],
-            scene: scene_now,
-            eyes: ego_pose.translation,
+    let summary = rollout.run(
+        &mut controller,
+        Until::Successes {
+            rounds: config.rounds,
+            max_ticks,
+        },
+        |_, stats| progress(index, stats),
+    )?;
+    if !summary.completed {
+        return Err(DemoError::TooSlow {
+            index,
+            rounds: summary.stats.successes,
+            wanted: config.rounds,
+            seconds: config.max_seconds,
         });
-        controller.q_full = sim.joint_positions().to_vec();
-        controller.root = sim.link_pose(model.root);
-        let time = sim.time();
-        let mut record: Option<(Vec<f32>, Vec<f32>)> = None;
-        control.tick(&mut backend, &mut controller, start, tick, &mut |r| {
-            let mut action = vec![0.0f32; ACTION_CHANNELS.len()];
-            for (i, m) in to_action.iter().enumerate() {
-                if let Some(a) = m {
-                    action[*a] = r.sent[i];
-                }
-            }
-            record = Some((r.state.positions.clone(), action));
-        })?;
-        let t_monitor = Instant::now();
-        stages.control_and_physics += (t_monitor - t_control).as_secs_f64();
-        let events = task.update(&mut backend.inner_mut().sim);
-        let t_record = Instant::now();
-        stages.monitors += (t_record - t_monitor).as_secs_f64();
-        for e in &events {
-            tracing::debug!(time, event = ?e, "task");
-        }
-        let (state, action) = record.unwrap_or_default();
-        writer.write_frame(&FrameRecord {
-            tick,
-            time,
-            state,
-            action,
-            ego_cloud,
-            third_cloud,
-            world_cloud: world,
-            rgb: Some(RgbImage {
-                width: config.rgb_size,
-                height: config.rgb_size,
-                pixels: rgb,
-            }),
-            events: events
-                .iter()
-                .filter_map(|e| serde_json::to_value(e).ok())
-                .collect(),
-            poses,
-        })?;
-        stages.recording += t_record.elapsed().as_secs_f64();
-        tick += 1;
-        progress(index, task.stats());
     }
-    writer.finish()?;
-    Ok((
-        task.stats().clone(),
-        tick as f64 * config.sim.control_period,
-        stages,
-    ))
+    rollout.finish_recording()?;
+    Ok((summary.stats, summary.seconds, summary.stages))
+}
+
+/// The view's name in recordings and reports.
+pub fn view_name(view: View) -> &'static str {
+    match view {
+        View::Ego => "ego",
+        View::Third => "third",
+    }
 }

@@ -24,15 +24,15 @@ use crate::hardware::gr1::{self, Gr1Config, HandsConfig};
 use crate::hardware::realsense::{self, RealSenseConfig, WithCamera};
 use crate::hardware::watchdog::{TripReason, WatchdogEvent};
 use crate::hardware::{
-    ControlLoop, Controller, DepthCamera, HalError, JointState, MotorPower, RobotBackend,
-    SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog, WatchdogConfig,
+    ControlLoop, Controller, DepthCamera, GroundTruth, HalError, JointState, MotorPower,
+    RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog, WatchdogConfig,
 };
 use crate::policy::runtime::Policy;
-use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord};
+use crate::record::EpisodeMeta;
 use crate::robot::{JointLayout, RobotModel};
+use crate::rollout::{EpisodeRecorder, EventHook, Rollout, RolloutError, Until};
 use crate::scene::Scene;
-use crate::sensor::pointcloud::{egocentric_cloud, Point};
-use crate::sensor::{L515Mode, NoiseConfig, SimCamera};
+use crate::sensor::{L515Mode, NoiseConfig, SimCamera, View};
 use crate::sim::{SimConfig, Simulator};
 use crate::util::rng::Rng;
 
@@ -416,7 +416,7 @@ pub fn sim_backend(cfg: &DeployConfig) -> Result<SimBackend, DeployError> {
         Some(p) => Scene::load(p).map_err(|e| setup("scene", e))?,
         None => Scene::lab(),
     };
-    let model = RobotModel::default_gr1().map_err(|e| setup("robot model", e))?;
+    let model = scene.robot_model().map_err(|e| setup("robot model", e))?;
     let sim_cfg = SimConfig {
         control_period: cfg.control_period,
         ..SimConfig::default()
@@ -434,8 +434,10 @@ pub fn sim_backend(cfg: &DeployConfig) -> Result<SimBackend, DeployError> {
     Ok(SimBackend::new(sim).with_camera(camera))
 }
 
-/// The deployment loop on any backend with a camera and motor power.
-pub fn drive<B: RobotBackend + DepthCamera + MotorPower>(
+/// The deployment loop on any backend with a camera and motor power: the start-up ramp through
+/// the control loop, then the policy through the rollout engine (the same sensing, safety layer
+/// and recorder as evaluation).
+pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
     backend: B,
     policy: &mut dyn Policy,
     opts: &DeployOptions,
@@ -450,7 +452,7 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower>(
     let mut wd = Watchdog::new(backend, cfg.watchdog.clone())?;
     wd.set_stop_flag(stop);
     let mut safe = SafetyLayer::new(wd, &cfg.safety())?;
-    let model = RobotModel::default_gr1().map_err(|e| setup("robot model", e))?;
+    let model = robot_model(opts)?;
     let state_layout = JointLayout::state32(&model).map_err(|e| setup("layout", e))?;
     let action_layout = JointLayout::action25(&model).map_err(|e| setup("layout", e))?;
     if !safe.camera_names().contains(&cfg.camera) {
@@ -463,141 +465,135 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower>(
             ),
         ));
     }
-    let mut writer = match &opts.record {
-        Some(path) => Some(Recorder {
-            writer: open_recording(path, opts, &state_layout, &action_layout)?,
-            safety_seen: 0,
-            watchdog_seen: 0,
-            last: None,
-        }),
+    let recorder = match &opts.record {
+        Some(path) => Some(open_recording(path, opts, &state_layout, &action_layout)?),
         None => None,
     };
 
     safe.enable()?;
     let control = ControlLoop::new(cfg.control_period);
-    let outcome = run_ticks(
-        &mut safe,
-        &control,
-        policy,
-        opts,
-        &model,
-        state_layout,
-        action_layout,
-        &mut report,
-        &mut writer,
-    );
-    if let Err(e) = outcome {
-        let reason = match &e {
-            HalError::SafetyStop { reason } => TripReason::Error {
-                message: reason.clone(),
-            },
-            HalError::Disconnected { message, .. } => TripReason::ConnectionLost {
-                message: message.clone(),
-            },
-            other => TripReason::Error {
-                message: other.to_string(),
-            },
-        };
-        // Idempotent: a watchdog trip already held and disabled.
-        let stop_result = safe.inner_mut().stop(reason);
-        let why = safe
-            .inner()
-            .tripped()
-            .map(|r| r.to_string())
-            .unwrap_or_else(|| e.to_string());
-        tracing::warn!(reason = %why, "deployment stopped");
-        report.stopped = Some(match stop_result {
-            Ok(()) => why,
-            Err(s) => format!("{why}; the stop itself failed: {s}"),
-        });
-    } else {
-        // A normal end keeps the motors on, holding the last target.
-        safe.hold()?;
+    // Start-up: the measured pose to the initial pose, slowly, through the same loop and limits.
+    let startup_ticks = (cfg.startup_seconds / cfg.control_period).ceil() as u64;
+    let mut ramp = StartupRamp {
+        from: Vec::new(),
+        goal: initial_pose(&model, &state_layout),
+        ticks: startup_ticks,
+    };
+    if let Err(e) = control.run(&mut safe, &mut ramp, startup_ticks, |_| {}) {
+        report.stopped = Some(stop_on_fault(&mut safe, &RolloutError::Hal(e)));
+        return finish_report(report, safe, None, opts);
     }
+    report.startup_ticks = startup_ticks;
+
+    // The policy phase; its recording starts here, with the events that come after the ramp.
+    let mut seen = (safe.events().len(), safe.inner().events().len());
+    let events: EventHook<Watchdog<B>> = Box::new(move |s: &SafetyLayer<Watchdog<B>>| {
+        let mut out: Vec<serde_json::Value> = s.events()[seen.0.min(s.events().len())..]
+            .iter()
+            .map(encode_event)
+            .collect();
+        out.extend(s.inner().events_since(seen.1).iter().map(encode_event));
+        seen = (s.events().len(), s.inner().events().len());
+        out
+    });
+    let mut rollout = Rollout::new(safe, cfg.control_period, &action_layout)
+        .with_agent_camera(
+            &cfg.camera,
+            View::Ego,
+            Rng::derive(opts.seed, "deploy-cloud"),
+        )
+        .with_event_hook(events);
+    if let Some(r) = recorder {
+        rollout = rollout.with_recorder(r);
+    }
+    let mut controller =
+        PolicyController::new(policy, state_layout, action_layout, Uncommanded::HoldStart);
+    let mut ticks = 0u64;
+    let outcome = rollout.run(&mut controller, Until::Ticks(opts.steps), |t, _| ticks = t);
+    report.policy_calls = controller.calls();
+    match outcome {
+        Ok(_) => {
+            report.policy_ticks = ticks;
+            // A normal end keeps the motors on, holding the last target.
+            rollout.backend_mut().hold()?;
+        }
+        Err(e) => {
+            // The failed tick counts: it was started.
+            report.policy_ticks = (ticks + 1).min(opts.steps);
+            report.stopped = Some(stop_on_fault(rollout.backend_mut(), &e));
+        }
+    }
+    let record = rollout
+        .finish_recording()
+        .map_err(|e| DeployError::Record {
+            file: opts
+                .record
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+            message: e.to_string(),
+        })?;
+    let (safe, _) = rollout.into_parts();
+    finish_report(report, safe, record, opts)
+}
+
+/// The robot the deployment drives: the sim scene's robot, or the GR1.
+fn robot_model(opts: &DeployOptions) -> Result<RobotModel, DeployError> {
+    match (opts.backend, &opts.config.sim.scene) {
+        (BackendKind::Sim, Some(p)) => Scene::load(p)
+            .map_err(|e| setup("scene", e))?
+            .robot_model()
+            .map_err(|e| setup("robot model", e)),
+        _ => RobotModel::default_gr1().map_err(|e| setup("robot model", e)),
+    }
+}
+
+fn encode_event<T: Serialize>(e: &T) -> serde_json::Value {
+    serde_json::to_value(e).unwrap_or_else(
+        |err| serde_json::json!({ "event": "unencodable", "error": err.to_string() }),
+    )
+}
+
+/// Every fault ends the same way: hold, then disable (idempotent: a watchdog trip already did).
+/// Returns why the run stopped.
+fn stop_on_fault<B: RobotBackend + MotorPower>(
+    safe: &mut SafetyLayer<Watchdog<B>>,
+    e: &RolloutError,
+) -> String {
+    let reason = match e {
+        RolloutError::Hal(HalError::SafetyStop { reason }) => TripReason::Error {
+            message: reason.clone(),
+        },
+        RolloutError::Hal(HalError::Disconnected { message, .. }) => TripReason::ConnectionLost {
+            message: message.clone(),
+        },
+        other => TripReason::Error {
+            message: other.to_string(),
+        },
+    };
+    let stop_result = safe.inner_mut().stop(reason);
+    let why = safe
+        .inner()
+        .tripped()
+        .map(|r| r.to_string())
+        .unwrap_or_else(|| e.to_string());
+    tracing::warn!(reason = %why, "deployment stopped");
+    match stop_result {
+        Ok(()) => why,
+        Err(s) => format!("{why}; the stop itself failed: {s}"),
+    }
+}
+
+fn finish_report<B: RobotBackend + MotorPower>(
+    mut report: DeployReport,
+    safe: SafetyLayer<Watchdog<B>>,
+    record: Option<PathBuf>,
+    _opts: &DeployOptions,
+) -> Result<DeployReport, DeployError> {
     report.safety_events = safe.events().len();
     report.watchdog_events = safe.inner().events().to_vec();
-    if let Some(mut w) = writer {
-        let file = opts
-            .record
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_default();
-        let record = |e: crate::record::RecordError| DeployError::Record {
-            file: file.clone(),
-            message: e.to_string(),
-        };
-        // The stop's events (hold, disable) after the last complete tick.
-        w.close_events(&safe, cfg.control_period).map_err(record)?;
-        report.record = Some(w.writer.finish().map_err(record)?);
-    }
+    report.record = record;
     Ok(report)
-}
-
-/// The episode being recorded, and which safety and watchdog events it already holds.
-struct Recorder {
-    writer: EpisodeWriter,
-    safety_seen: usize,
-    watchdog_seen: usize,
-    last: Option<FrameRecord>,
-}
-
-impl Recorder {
-    fn new_events<B: RobotBackend + MotorPower>(
-        &mut self,
-        safe: &SafetyLayer<Watchdog<B>>,
-    ) -> Vec<serde_json::Value> {
-        let mut events: Vec<serde_json::Value> = safe.events()
-            [self.safety_seen.min(safe.events().len())..]
-            .iter()
-            .filter_map(|e| serde_json::to_value(e).ok())
-            .collect();
-        events.extend(
-            safe.inner()
-                .events_since(self.watchdog_seen)
-                .iter()
-                .filter_map(|e| serde_json::to_value(e).ok()),
-        );
-        self.safety_seen = safe.events().len();
-        self.watchdog_seen = safe.inner().events().len();
-        events
-    }
-
-    /// Writes one tick with the events that happened since the previous one.
-    fn write<B: RobotBackend + MotorPower>(
-        &mut self,
-        safe: &SafetyLayer<Watchdog<B>>,
-        mut frame: FrameRecord,
-    ) -> Result<(), crate::record::RecordError> {
-        frame.events = self.new_events(safe);
-        self.writer.write_frame(&frame)?;
-        self.last = Some(frame);
-        Ok(())
-    }
-
-    /// One closing frame (the last state again, one tick later) carrying events that came after
-    /// the last complete tick, so a recording of a stopped run shows why it stopped.
-    fn close_events<B: RobotBackend + MotorPower>(
-        &mut self,
-        safe: &SafetyLayer<Watchdog<B>>,
-        period: f64,
-    ) -> Result<(), crate::record::RecordError> {
-        let events = self.new_events(safe);
-        if events.is_empty() {
-            return Ok(());
-        }
-        let Some(last) = self.last.clone() else {
-            return Ok(());
-        };
-        let frame = FrameRecord {
-            tick: last.tick + 1,
-            time: last.time + period,
-            events,
-            ..last
-        };
-        self.writer.write_frame(&frame)?;
-        self.last = Some(frame);
-        Ok(())
-    }
 }
 
 fn open_recording(
@@ -605,7 +601,7 @@ fn open_recording(
     opts: &DeployOptions,
     state: &JointLayout,
     action: &JointLayout,
-) -> Result<EpisodeWriter, DeployError> {
+) -> Result<EpisodeRecorder, DeployError> {
     let meta = EpisodeMeta {
         task: "deploy".into(),
         scene: match opts.backend {
@@ -621,78 +617,10 @@ fn open_recording(
         state_names: state.names().iter().map(|s| s.to_string()).collect(),
         action_names: action.names().iter().map(|s| s.to_string()).collect(),
     };
-    EpisodeWriter::create(path, &meta).map_err(|e| DeployError::Record {
+    EpisodeRecorder::create(path, &meta).map_err(|e| DeployError::Record {
         file: path.display().to_string(),
         message: e.to_string(),
     })
-}
-
-#[allow(clippy::too_many_arguments)]
-fn run_ticks<B: RobotBackend + DepthCamera + MotorPower>(
-    safe: &mut SafetyLayer<Watchdog<B>>,
-    control: &ControlLoop,
-    policy: &mut dyn Policy,
-    opts: &DeployOptions,
-    model: &RobotModel,
-    state_layout: JointLayout,
-    action_layout: JointLayout,
-    report: &mut DeployReport,
-    writer: &mut Option<Recorder>,
-) -> Result<(), HalError> {
-    let cfg = &opts.config;
-    // Start-up: the measured pose to the initial pose, slowly, through the same loop and limits.
-    let startup_ticks = (cfg.startup_seconds / cfg.control_period).ceil() as u64;
-    let mut ramp = StartupRamp {
-        from: Vec::new(),
-        goal: initial_pose(model, &state_layout),
-        ticks: startup_ticks,
-    };
-    control.run(safe, &mut ramp, startup_ticks, |_| {})?;
-    report.startup_ticks = startup_ticks;
-
-    let mut controller =
-        PolicyController::new(policy, state_layout, action_layout, Uncommanded::HoldStart);
-    let start = control.begin(safe, &mut controller)?;
-    let mut rng = Rng::derive(opts.seed, "deploy-cloud");
-    let n = controller.policy.num_points();
-    let mut cloud: Vec<Point> = Vec::new();
-    if let Some(w) = writer.as_mut() {
-        w.safety_seen = safe.events().len();
-        w.watchdog_seen = safe.inner().events().len();
-    }
-    for tick in 0..opts.steps {
-        if controller.needs_frame() {
-            let f = safe.capture(&cfg.camera)?;
-            cloud = egocentric_cloud(&f.depth, None, &f.intrinsics, n, &mut rng);
-            controller.set_frame(cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(), None);
-        }
-        let mut seen: Option<(f64, Vec<f32>)> = None;
-        let result = control.tick(safe, &mut controller, start, tick, &mut |r| {
-            seen = Some((r.time, r.state.positions.clone()));
-        });
-        report.policy_ticks = tick + 1;
-        report.policy_calls = controller.calls();
-        if let (Some(w), Some((time, state))) = (writer.as_mut(), seen) {
-            let frame = FrameRecord {
-                tick,
-                time,
-                state,
-                action: controller.last_action().to_vec(),
-                ego_cloud: cloud.clone(),
-                third_cloud: None,
-                world_cloud: None,
-                rgb: None,
-                events: Vec::new(),
-                poses: Vec::new(),
-            };
-            w.write(safe, frame).map_err(|e| HalError::Backend {
-                backend: "recording".into(),
-                message: e.to_string(),
-            })?;
-        }
-        result?;
-    }
-    Ok(())
 }
 
 /// A flag set by the first Ctrl-C (the run then holds and disables); a second Ctrl-C exits at

@@ -12,24 +12,20 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::control::{PolicyController, Uncommanded};
-use crate::hardware::{ControlLoop, SafetyConfig, SafetyLayer, SimBackend};
-use crate::policy::registry::CloudFrame;
+use crate::control::{Agent, OperatorController, PolicyController, Uncommanded};
+use crate::hardware::{GroundTruth, SafetyConfig, SafetyLayer, SimBackend};
 use crate::policy::runtime::Policy;
-use crate::record::{EpisodeMeta, EpisodeWriter, FrameRecord, RgbImage};
-use crate::robot::{JointLayout, RobotModel};
+use crate::record::EpisodeMeta;
+use crate::robot::JointLayout;
+use crate::rollout::{EpisodeRecorder, Rollout, Until};
 use crate::scene::Scene;
-use crate::sensor::pointcloud::Point;
-use crate::sensor::pointcloud::{egocentric_cloud, world_cloud};
 use crate::sensor::snapshot::workspace_box;
-use crate::sensor::{resize_rgb, L515Mode, NoiseConfig, SceneGeometry, SimCamera, View};
+use crate::sensor::{L515Mode, NoiseConfig, SimCamera, View};
 use crate::sim::task::{self, TaskKind, TaskStats};
 use crate::sim::{SimConfig, Simulator};
+use crate::teleop::operator::OperatorConfig;
+use crate::teleop::retarget::RetargetConfig;
 use crate::util::rng::Rng;
-use rapier3d::math::Pose;
-
-/// Side of the RGB image image policies see, as the demonstrations record it.
-const RGB_SIZE: u32 = 224;
 
 /// How an evaluation runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -109,6 +105,59 @@ pub enum EvalError {
     Io { file: String, message: String },
     #[error(transparent)]
     Record(#[from] crate::record::RecordError),
+    #[error(transparent)]
+    Rollout(#[from] crate::rollout::RolloutError),
+    #[error(transparent)]
+    Teleop(#[from] crate::teleop::TeleopError),
+    #[error("cannot encode the evaluation summary: {0}")]
+    Encode(#[source] serde_json::Error),
+}
+
+/// What drives the robot in an evaluation: a learned policy, or the scripted operator as the
+/// positive control (the same scene sampling, safety layer, monitors and episode length).
+// One value per evaluation: the variants' size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
+pub enum EvalController<'a> {
+    Policy(&'a mut dyn Policy),
+    Operator {
+        operator: OperatorConfig,
+        retarget: RetargetConfig,
+    },
+}
+
+impl EvalController<'_> {
+    /// The scripted operator with the demonstrations' settings.
+    pub fn operator() -> Self {
+        let demo = crate::demos::DemoConfig::default();
+        EvalController::Operator {
+            operator: demo.operator,
+            retarget: demo.retarget,
+        }
+    }
+}
+
+/// One episode's agent, kept typed so its latency counters can be read afterwards.
+#[allow(clippy::large_enum_variant)]
+enum EpisodeAgent<'p> {
+    Policy(PolicyController<'p>),
+    Operator(OperatorController),
+}
+
+impl EpisodeAgent<'_> {
+    fn agent(&mut self) -> &mut dyn Agent {
+        match self {
+            EpisodeAgent::Policy(p) => p,
+            EpisodeAgent::Operator(o) => o,
+        }
+    }
+
+    /// Policy calls, their mean and longest wall time (ms).
+    fn latency(&self) -> (u64, f64, f64) {
+        match self {
+            EpisodeAgent::Policy(p) => (p.calls(), p.ms_mean(), p.ms_max()),
+            EpisodeAgent::Operator(_) => (0, 0.0, 0.0),
+        }
+    }
 }
 
 /// Evaluates `policy` on `task` in `scene` for `config.episodes` episodes. Per-episode records go
@@ -116,6 +165,30 @@ pub enum EvalError {
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     policy: &mut dyn Policy,
+    scene: &Scene,
+    task_kind: TaskKind,
+    view: View,
+    seed: u64,
+    config: &EvalConfig,
+    out: &Path,
+    progress: impl FnMut(usize, u64, &TaskStats),
+) -> Result<EvalSummary, EvalError> {
+    evaluate_controller(
+        EvalController::Policy(policy),
+        scene,
+        task_kind,
+        view,
+        seed,
+        config,
+        out,
+        progress,
+    )
+}
+
+/// As [`evaluate`], for any [`EvalController`].
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_controller(
+    mut controller: EvalController<'_>,
     scene: &Scene,
     task_kind: TaskKind,
     view: View,
@@ -134,22 +207,22 @@ pub fn evaluate(
     let mut summary = EvalSummary {
         task: task_kind.name().into(),
         scene: scene.name.clone(),
-        view: match view {
-            View::Ego => "ego".into(),
-            View::Third => "third".into(),
-        },
+        view: crate::demos::view_name(view).into(),
         ..Default::default()
     };
-    let model = RobotModel::default_gr1()?;
+    let model = scene.robot_model()?;
+    let state_layout = JointLayout::state32(&model)?;
+    let action_layout = JointLayout::action25(&model)?;
+    let sim_config = task::sim_config_for(task_kind, &config.sim);
     for episode in 0..config.episodes {
         let ep_seed = Rng::derive(seed, &format!("eval-{episode}")).next_u64();
         let sim = Simulator::new(
             scene,
             &scene.sample(ep_seed),
             model.clone(),
-            config.sim.clone(),
+            sim_config.clone(),
         )?;
-        let mut camera = match view {
+        let camera = match view {
             View::Ego => {
                 SimCamera::egocentric(&sim, config.camera_mode, config.noise.clone(), ep_seed)?
             }
@@ -157,30 +230,39 @@ pub fn evaluate(
                 SimCamera::third_person(scene, config.camera_mode, config.noise.clone(), ep_seed)?
             }
         };
-        let mut task = task::build(task_kind, scene, ep_seed)?;
-        let mut controller = PolicyController::new(
-            &mut *policy,
-            JointLayout::state32(&model)?,
-            JointLayout::action25(&model)?,
-            Uncommanded::Zero,
-        );
-        let mut backend = SafetyLayer::new(
-            SimBackend::new(sim),
+        let camera_name = camera.name.clone();
+        let task = task::build(task_kind, scene, ep_seed)?;
+        let mut agent = match &mut controller {
+            EvalController::Policy(policy) => EpisodeAgent::Policy(PolicyController::new(
+                &mut **policy,
+                state_layout.clone(),
+                action_layout.clone(),
+                Uncommanded::Zero,
+            )),
+            EvalController::Operator { operator, retarget } => {
+                EpisodeAgent::Operator(OperatorController::new(
+                    &sim,
+                    &model,
+                    task_kind,
+                    ep_seed,
+                    operator.clone(),
+                    retarget.clone(),
+                )?)
+            }
+        };
+        let backend = SafetyLayer::new(
+            SimBackend::new(sim).with_camera(camera),
             &SafetyConfig {
                 period: config.sim.control_period,
                 ..SafetyConfig::default()
             },
         )?;
-        let control = ControlLoop::new(config.sim.control_period);
-        let start = control.begin(&mut backend, &mut controller)?;
-        let mut rng = Rng::derive(ep_seed, "eval-cloud");
-        let inputs = controller.policy.inputs();
-        let workspace = workspace_box(scene);
-        let state_layout = controller.state_layout.clone();
-        let to_action = state_layout.mapping_into(&controller.action_layout);
-        let action_len = controller.action_layout.len();
-        let mut writer = match config.record {
-            true => Some(EpisodeWriter::create(
+        let mut rollout = Rollout::new(backend, config.sim.control_period, &action_layout)
+            .with_agent_camera(&camera_name, view, Rng::derive(ep_seed, "eval-cloud"))
+            .with_workspace(workspace_box(scene))
+            .with_monitor(task);
+        if config.record {
+            rollout = rollout.with_recorder(EpisodeRecorder::create(
                 &out.join(format!("episode_{episode:03}.mcap")),
                 &EpisodeMeta {
                     task: task_kind.name().into(),
@@ -192,111 +274,20 @@ pub fn evaluate(
                     config: serde_json::json!({ "eval_episode": episode, "steps": config.steps }),
                     crate_version: env!("CARGO_PKG_VERSION").into(),
                     state_names: state_layout.names().iter().map(|s| s.to_string()).collect(),
-                    action_names: controller
-                        .action_layout
+                    action_names: action_layout
                         .names()
                         .iter()
                         .map(|s| s.to_string())
                         .collect(),
                 },
-            )?),
-            false => None,
-        };
-        for tick in 0..config.steps {
-            // What this tick's record shows: the cloud and image the policy saw, if it saw one.
-            let mut seen: Option<(Vec<Point>, Option<RgbImage>, Pose)> = None;
-            if controller.needs_frame() {
-                let sim = &backend.inner().sim;
-                let geo = SceneGeometry::from_sim(sim);
-                let pose = camera.pose(sim);
-                let f = camera.capture_geometry(&geo, pose);
-                // Each method's observation as the demonstrations recorded it.
-                let n = inputs.num_points;
-                let cloud = match inputs.cloud {
-                    Some(CloudFrame::Camera) => {
-                        egocentric_cloud(&f.depth, None, &f.intrinsics, n, &mut rng)
-                    }
-                    Some(CloudFrame::World) => {
-                        world_cloud(&f.depth, None, &f.intrinsics, &pose, workspace, n)
-                    }
-                    None => Vec::new(),
-                };
-                let image = inputs.image.then(|| RgbImage {
-                    width: RGB_SIZE,
-                    height: RGB_SIZE,
-                    pixels: resize_rgb(
-                        &f.color,
-                        f.intrinsics.width,
-                        f.intrinsics.height,
-                        RGB_SIZE,
-                        RGB_SIZE,
-                    ),
-                });
-                controller.set_frame(
-                    cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(),
-                    image.clone(),
-                );
-                if writer.is_some() {
-                    seen = Some((cloud, image, pose));
-                }
-            }
-            let time = backend.inner().sim.time();
-            let poses = match (&writer, &seen) {
-                (Some(_), Some((_, _, pose))) => crate::demos::world_poses(
-                    &backend.inner().sim,
-                    &[("camera_optical_frame", *pose)],
-                ),
-                (Some(_), None) => crate::demos::world_poses(&backend.inner().sim, &[]),
-                (None, _) => Vec::new(),
-            };
-            let mut sent: Option<(Vec<f32>, Vec<f32>)> = None;
-            control.tick(&mut backend, &mut controller, start, tick, &mut |r| {
-                if config.record {
-                    let mut action = vec![0.0f32; action_len];
-                    for (i, m) in to_action.iter().enumerate() {
-                        if let (Some(a), Some(v)) = (m, r.sent.get(i)) {
-                            action[*a] = *v;
-                        }
-                    }
-                    sent = Some((r.state.positions.clone(), action));
-                }
-            })?;
-            let events = task.update(&mut backend.inner_mut().sim);
-            if let Some(w) = writer.as_mut() {
-                let (state, action) = sent.unwrap_or_default();
-                let (cloud, rgb, world) = match seen {
-                    Some((c, i, _)) if inputs.cloud == Some(CloudFrame::World) => {
-                        (Vec::new(), i, Some(c))
-                    }
-                    Some((c, i, _)) => (c, i, None),
-                    None => (Vec::new(), None, None),
-                };
-                let (ego_cloud, third_cloud) = match view {
-                    View::Ego => (cloud, None),
-                    View::Third => (Vec::new(), Some(cloud)),
-                };
-                w.write_frame(&FrameRecord {
-                    tick,
-                    time,
-                    state,
-                    action,
-                    ego_cloud,
-                    third_cloud,
-                    world_cloud: world,
-                    rgb,
-                    events: events
-                        .iter()
-                        .filter_map(|e| serde_json::to_value(e).ok())
-                        .collect(),
-                    poses,
-                })?;
-            }
-            progress(episode, tick, task.stats());
+            )?);
         }
-        if let Some(w) = writer {
-            w.finish()?;
-        }
-        let st = task.stats().clone();
+        let run = rollout.run(agent.agent(), Until::Ticks(config.steps), |t, stats| {
+            progress(episode, t - 1, stats)
+        })?;
+        rollout.finish_recording()?;
+        let st = run.stats;
+        let (calls, ms_mean, ms_max) = agent.latency();
         let r = EpisodeResult {
             episode,
             seed: ep_seed,
@@ -304,13 +295,16 @@ pub fn evaluate(
             successes: st.successes,
             attempts: st.attempts,
             score_sum: st.score_sum,
-            sim_seconds: backend.inner().sim.time(),
-            policy_calls: controller.calls(),
-            policy_ms_mean: controller.ms_mean(),
-            policy_ms_max: controller.ms_max(),
-            safety_events: backend.events().len(),
+            sim_seconds: rollout
+                .backend()
+                .ground_truth()
+                .map_or(run.seconds, |s| s.time()),
+            policy_calls: calls,
+            policy_ms_mean: ms_mean,
+            policy_ms_max: ms_max,
+            safety_events: rollout.backend().events().len(),
         };
-        lines.push_str(&serde_json::to_string(&r).unwrap_or_default());
+        lines.push_str(&serde_json::to_string(&r).map_err(EvalError::Encode)?);
         lines.push('\n');
         crate::util::write_atomic(&records, lines.as_bytes()).map_err(|e| io(&records, e))?;
         summary.episodes.push(r);
@@ -340,7 +334,7 @@ pub fn evaluate(
         .sum::<f64>()
         / calls.max(1) as f64;
     let path: PathBuf = out.join("eval.json");
-    let bytes = serde_json::to_vec_pretty(&summary).unwrap_or_default();
+    let bytes = serde_json::to_vec_pretty(&summary).map_err(EvalError::Encode)?;
     crate::util::write_atomic(&path, &bytes).map_err(|e| io(&path, e))?;
     Ok(summary)
 }

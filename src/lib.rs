@@ -15,6 +15,7 @@ pub mod hardware;
 pub mod policy;
 pub mod record;
 pub mod robot;
+pub mod rollout;
 pub mod scene;
 pub mod sensor;
 pub mod sim;

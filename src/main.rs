@@ -83,9 +83,14 @@ struct DeployArgs {
 
 #[derive(Args)]
 struct EvalArgs {
-    /// A run directory from `idp3 train` (its `checkpoint/`) or a checkpoint directory.
+    /// A run directory from `idp3 train` (its `checkpoint/`) or a checkpoint directory; needed by
+    /// `--controller policy`.
     #[arg(long)]
-    checkpoint: PathBuf,
+    checkpoint: Option<PathBuf>,
+    /// What drives the robot: the trained policy, or the scripted operator (the positive
+    /// control: same scene sampling, safety layer, monitors and episode length).
+    #[arg(long, value_enum, default_value_t = EvalControllerArg::Policy)]
+    controller: EvalControllerArg,
     #[arg(long, value_enum, default_value_t = TaskKind::PickPlace)]
     task: TaskKind,
     /// Scene file (TOML); default: the embedded lab scene.
@@ -112,6 +117,12 @@ struct EvalArgs {
     backend: BackendArg,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum EvalControllerArg {
+    Policy,
+    Operator,
 }
 
 #[derive(Subcommand)]
@@ -406,15 +417,39 @@ struct BenchRenderArgs {
     json: bool,
 }
 
+/// The policy of a run directory on the chosen inference backend.
+fn load_eval_policy(
+    run_dir: &Path,
+    backend: BackendArg,
+    seed: u64,
+) -> Result<Box<dyn idp3::policy::runtime::Policy>> {
+    let ckpt = idp3::policy::registry::checkpoint_dir(run_dir);
+    match backend {
+        BackendArg::Cpu => idp3::policy::load_policy(&ckpt, seed),
+        #[cfg(feature = "cuda")]
+        BackendArg::Cuda => idp3::policy::registry::load_policy_on::<burn::backend::Cuda>(
+            &ckpt,
+            Default::default(),
+            seed,
+        ),
+        #[cfg(feature = "wgpu")]
+        BackendArg::Wgpu => idp3::policy::registry::load_policy_on::<burn::backend::Wgpu>(
+            &ckpt,
+            Default::default(),
+            seed,
+        ),
+        #[allow(unreachable_patterns)]
+        other => return Err(other.missing()),
+    }
+    .with_context(|| format!("cannot load the policy from {}", ckpt.display()))
+}
+
 fn load_scene(path: Option<&Path>) -> Result<(Scene, RobotModel)> {
     let scene = match path {
         Some(p) => Scene::load(p)?,
         None => Scene::lab(),
     };
-    let model = match &scene.robot {
-        Some(urdf) => RobotModel::from_file(urdf)?,
-        None => RobotModel::default_gr1()?,
-    };
+    let model = scene.robot_model()?;
     Ok((scene, model))
 }
 
@@ -988,28 +1023,28 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         Some(p) => Scene::load(p)?,
         None => Scene::lab(),
     };
-    let ckpt = idp3::policy::registry::checkpoint_dir(&a.checkpoint);
-    let mut policy = match a.backend {
-        BackendArg::Cpu => idp3::policy::load_policy(&ckpt, a.seed),
-        #[cfg(feature = "cuda")]
-        BackendArg::Cuda => idp3::policy::registry::load_policy_on::<burn::backend::Cuda>(
-            &ckpt,
-            Default::default(),
-            a.seed,
-        ),
-        #[cfg(feature = "wgpu")]
-        BackendArg::Wgpu => idp3::policy::registry::load_policy_on::<burn::backend::Wgpu>(
-            &ckpt,
-            Default::default(),
-            a.seed,
-        ),
-        #[allow(unreachable_patterns)]
-        other => return Err(other.missing()),
-    }
-    .with_context(|| format!("cannot load the policy from {}", ckpt.display()))?;
+    let mut policy = match (a.controller, &a.checkpoint) {
+        (EvalControllerArg::Policy, Some(dir)) => Some(load_eval_policy(dir, a.backend, a.seed)?),
+        (EvalControllerArg::Policy, None) => {
+            anyhow::bail!("`--controller policy` needs `--checkpoint RUN_DIR`")
+        }
+        (EvalControllerArg::Operator, _) => None,
+    };
+    let base = match (&a.checkpoint, a.controller) {
+        (Some(dir), _) => dir.clone(),
+        (None, _) => PathBuf::from("runs"),
+    };
+    let who = match a.controller {
+        EvalControllerArg::Policy => "",
+        EvalControllerArg::Operator => "operator-",
+    };
     let out = a.out.clone().unwrap_or_else(|| {
-        a.checkpoint
-            .join(format!("eval-{}-{}-s{}", a.task.name(), scene.name, a.seed))
+        base.join(format!(
+            "eval-{who}{}-{}-s{}",
+            a.task.name(),
+            scene.name,
+            a.seed
+        ))
     });
     let config = idp3::eval::EvalConfig {
         episodes: a.episodes,
@@ -1028,8 +1063,12 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let steps = a.steps;
-    let s = idp3::eval::evaluate(
-        policy.as_mut(),
+    let controller = match policy.as_mut() {
+        Some(p) => idp3::eval::EvalController::Policy(p.as_mut()),
+        None => idp3::eval::EvalController::operator(),
+    };
+    let s = idp3::eval::evaluate_controller(
+        controller,
         &scene,
         a.task,
         a.view,

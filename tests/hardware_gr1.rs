@@ -440,6 +440,8 @@ impl idp3::hardware::Clock for DropAfter {
     }
 }
 
+impl idp3::hardware::GroundTruth for DropAfter {}
+
 impl idp3::hardware::RobotBackend for DropAfter {
     fn name(&self) -> &str {
         "gr1"

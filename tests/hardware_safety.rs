@@ -92,6 +92,9 @@ impl Clock for FaultySim {
     }
 }
 
+/// A faulty backend of the deployment tests: it offers no ground truth, as a real robot.
+impl idp3::hardware::GroundTruth for FaultySim {}
+
 impl RobotBackend for FaultySim {
     fn name(&self) -> &str {
         "faulty-sim"

@@ -139,3 +139,13 @@ impl Controller for PolicyController<'_> {
         Ok(targets)
     }
 }
+
+impl super::Agent for PolicyController<'_> {
+    fn wants(&self) -> Option<crate::policy::registry::PolicyInputs> {
+        self.needs_frame().then(|| self.policy.inputs())
+    }
+
+    fn see(&mut self, points: Vec<[f32; 3]>, image: Option<RgbImage>) {
+        self.set_frame(points, image);
+    }
+}

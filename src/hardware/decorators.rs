@@ -98,6 +98,9 @@ impl<B: RobotBackend + DepthCamera> DepthCamera for Recording<B> {
     fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
         self.inner.capture(camera)
     }
+    fn capture_set(&mut self, cameras: &[&str]) -> Result<Vec<DepthFrame>, HalError> {
+        self.inner.capture_set(cameras)
+    }
 }
 
 impl<B: RobotBackend + MotorPower> MotorPower for Recording<B> {
@@ -212,6 +215,9 @@ impl<B: RobotBackend + DepthCamera> DepthCamera for DryRun<B> {
     fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
         self.inner.capture(camera)
     }
+    fn capture_set(&mut self, cameras: &[&str]) -> Result<Vec<DepthFrame>, HalError> {
+        self.inner.capture_set(cameras)
+    }
 }
 
 impl<B: RobotBackend> MotorPower for DryRun<B> {
@@ -229,5 +235,23 @@ impl<B: RobotBackend> MotorPower for DryRun<B> {
     }
     fn power(&self) -> PowerState {
         self.power
+    }
+}
+
+impl<B: super::GroundTruth> super::GroundTruth for Recording<B> {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        self.inner.ground_truth()
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        self.inner.ground_truth_mut()
+    }
+}
+
+impl<B: super::GroundTruth> super::GroundTruth for DryRun<B> {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        self.inner.ground_truth()
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        self.inner.ground_truth_mut()
     }
 }

@@ -420,3 +420,6 @@ impl Gr1Transport for Box<dyn Gr1Transport> {
         (**self).query(key, value)
     }
 }
+
+/// The real robot has no ground truth.
+impl<T: Gr1Transport, C: Clock> super::GroundTruth for Gr1Backend<T, C> {}

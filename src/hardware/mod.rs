@@ -10,6 +10,9 @@
 //! - [`DepthCamera`]: named depth cameras (the L515 on the head, a third-person one), each frame
 //!   in the same form whether rendered or read from a device.
 //!
+//! - [`GroundTruth`]: the simulator's ground truth (sim only), for task monitors and the scripted
+//!   operator: the one way past the HAL.
+//!
 //! - [`MotorPower`]: enable, hold position, disable; every backend has it, so every stop path
 //!   (watchdog, Ctrl-C, a lost link) ends the same way: hold, then disable.
 //!
@@ -106,6 +109,27 @@ pub trait DepthCamera {
     fn camera_names(&self) -> Vec<String>;
     /// The next frame of `camera`.
     fn capture(&mut self, camera: &str) -> Result<crate::sensor::DepthFrame, HalError>;
+    /// The next frame of each of `cameras`, taken at the same instant (a simulator renders them
+    /// from one snapshot of the scene).
+    fn capture_set(
+        &mut self,
+        cameras: &[&str],
+    ) -> Result<Vec<crate::sensor::DepthFrame>, HalError> {
+        cameras.iter().map(|c| self.capture(c)).collect()
+    }
+}
+
+/// The simulator's ground truth (object poses, contacts, the task scene), the one way past the
+/// HAL: task monitors and the scripted operator read it; policies never do. Real backends have
+/// none (the default), so a rollout that needs it refuses to run on them.
+pub trait GroundTruth {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        None
+    }
+    /// Mutable for the monitors' between-round resets (respawning the cup).
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        None
+    }
 }
 
 /// A complete robot backend.

@@ -494,3 +494,12 @@ impl<B: RobotBackend> DepthCamera for WithCamera<B> {
         Ok(f.to_depth_frame(self.inner.now() - age))
     }
 }
+
+impl<B: super::GroundTruth> super::GroundTruth for WithCamera<B> {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        self.inner.ground_truth()
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        self.inner.ground_truth_mut()
+    }
+}

@@ -352,6 +352,13 @@ impl<B: super::DepthCamera> super::DepthCamera for SafetyLayer<B> {
     fn capture(&mut self, camera: &str) -> Result<crate::sensor::DepthFrame, HalError> {
         self.inner.capture(camera)
     }
+
+    fn capture_set(
+        &mut self,
+        cameras: &[&str],
+    ) -> Result<Vec<crate::sensor::DepthFrame>, HalError> {
+        self.inner.capture_set(cameras)
+    }
 }
 
 impl<B: RobotBackend + super::MotorPower> super::MotorPower for SafetyLayer<B> {
@@ -386,5 +393,14 @@ impl<B> SafetyLayer<B> {
     /// The last target the layer let through, if any.
     pub fn last_target(&self) -> Option<&[f32]> {
         self.last_target.as_deref()
+    }
+}
+
+impl<B: super::GroundTruth> super::GroundTruth for SafetyLayer<B> {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        self.inner.ground_truth()
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        self.inner.ground_truth_mut()
     }
 }

@@ -6,11 +6,11 @@
 //! ([`HalError::MotorsDisabled`]), the observable part of a disabled robot that tests rely on.
 
 use super::{
-    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
-    PowerState, RobotBackend,
+    Clock, DepthCamera, GroundTruth, HalError, JointCommander, JointState, JointStateReader,
+    MotorPower, PowerState, RobotBackend,
 };
 use crate::robot::JointLayout;
-use crate::sensor::{DepthFrame, SimCamera};
+use crate::sensor::{DepthFrame, SceneGeometry, SimCamera};
 use crate::sim::Simulator;
 
 pub struct SimBackend {
@@ -102,6 +102,45 @@ impl DepthCamera for SimBackend {
                 available,
             })?;
         Ok(cam.capture(sim))
+    }
+
+    /// One snapshot of the scene geometry for all the cameras.
+    fn capture_set(&mut self, cameras: &[&str]) -> Result<Vec<DepthFrame>, HalError> {
+        let sim = &self.sim;
+        let geo = SceneGeometry::from_sim(sim);
+        let mut frames = Vec::with_capacity(cameras.len());
+        for name in cameras {
+            let available = self
+                .cameras
+                .iter()
+                .map(|c| c.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ");
+            let cam = self
+                .cameras
+                .iter_mut()
+                .find(|c| c.name == *name)
+                .ok_or_else(|| HalError::NoSuchCamera {
+                    backend: "sim".into(),
+                    camera: name.to_string(),
+                    available,
+                })?;
+            let pose = cam.pose(sim);
+            frames.push(DepthFrame {
+                stamp: sim.time(),
+                ..cam.capture_geometry(&geo, pose)
+            });
+        }
+        Ok(frames)
+    }
+}
+
+impl GroundTruth for SimBackend {
+    fn ground_truth(&self) -> Option<&Simulator> {
+        Some(&self.sim)
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut Simulator> {
+        Some(&mut self.sim)
     }
 }
 

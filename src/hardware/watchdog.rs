@@ -398,3 +398,12 @@ impl<B: RobotBackend + MotorPower> MotorPower for Watchdog<B> {
         }
     }
 }
+
+impl<B: super::GroundTruth> super::GroundTruth for Watchdog<B> {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        self.inner.ground_truth()
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        self.inner.ground_truth_mut()
+    }
+}

@@ -308,6 +308,15 @@ pub struct SceneInstance {
 }
 
 impl Scene {
+    /// The robot this scene puts on the cart: its `robot` URDF, or the embedded GR1T2 cart robot.
+    /// Every command that builds a simulator from a scene takes the model from here.
+    pub fn robot_model(&self) -> Result<crate::robot::RobotModel, crate::robot::RobotError> {
+        match &self.robot {
+            Some(urdf) => crate::robot::RobotModel::from_file(urdf),
+            None => crate::robot::RobotModel::default_gr1(),
+        }
+    }
+
     /// The embedded lab scene.
     pub fn lab() -> Self {
         Self::parse(LAB_SCENE, LAB_SCENE_NAME).expect("the embedded lab scene is valid")

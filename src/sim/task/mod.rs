@@ -170,6 +170,15 @@ pub enum TaskError {
     },
 }
 
+/// The simulator configuration a task runs under, the one place demonstrations and evaluation
+/// take it from: a held cup turns with the wrist in Pour (tipping it is the task), and is carried
+/// level otherwise (see `sim::grasp`).
+pub fn sim_config_for(kind: TaskKind, base: &crate::sim::SimConfig) -> crate::sim::SimConfig {
+    let mut c = base.clone();
+    c.grasp.follow_rotation |= kind == TaskKind::Pour;
+    c
+}
+
 /// Builds a task on a scene. `seed` drives respawn poses (derived per round).
 pub fn build(kind: TaskKind, scene: &Scene, seed: u64) -> Result<Box<dyn Task>, TaskError> {
     Ok(match kind {

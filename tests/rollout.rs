@@ -1,0 +1,210 @@
+//! The rollout engine as demonstrations, evaluation and deployment share it: the scripted operator
+//! runs through the evaluation path as the positive control, a policy that ignores the task scores
+//! nothing, Pour can be scored in evaluation, and a scene's robot URDF reaches every command.
+
+use std::path::{Path, PathBuf};
+
+use idp3::demos::{generate, DemoConfig};
+use idp3::eval::{evaluate, evaluate_controller, EvalConfig, EvalController};
+use idp3::policy::runtime::{Observation, Policy, PolicyError};
+use idp3::scene::Scene;
+use idp3::sensor::View;
+use idp3::sim::task::TaskKind;
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("idp3-rollout-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn scene_file(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenes")
+        .join(name)
+}
+
+#[test]
+fn the_operator_through_evaluation_places_the_cup_in_nine_of_ten_rounds() {
+    let out = temp("operator");
+    let s = evaluate_controller(
+        EvalController::operator(),
+        &Scene::lab(),
+        TaskKind::PickPlace,
+        View::Ego,
+        3,
+        &EvalConfig {
+            episodes: 2,
+            steps: 1000,
+            ..EvalConfig::default()
+        },
+        &out,
+        |_, _, _| {},
+    )
+    .unwrap();
+    assert!(s.rounds >= 6, "{s:?}");
+    assert!(s.successes as f64 >= 0.9 * s.rounds as f64, "{s:?}");
+    assert!(s.successes <= s.attempts, "{s:?}");
+    // The operator reads ground truth, never the camera: no policy calls, no latency.
+    assert!(s.episodes.iter().all(|e| e.policy_calls == 0));
+    assert!(out.join("eval.json").exists() && out.join("episodes.jsonl").exists());
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn pour_can_be_scored_in_evaluation() {
+    // Regression: evaluation built its simulator without Pour's wrist-following grasp, so a held
+    // cup stayed level and no particle could ever leave it.
+    let scene = Scene::load(&scene_file("lab_pour.toml")).unwrap();
+    let out = temp("pour");
+    let s = evaluate_controller(
+        EvalController::operator(),
+        &scene,
+        TaskKind::Pour,
+        View::Ego,
+        0,
+        &EvalConfig {
+            episodes: 1,
+            steps: 700,
+            ..EvalConfig::default()
+        },
+        &out,
+        |_, _, _| {},
+    )
+    .unwrap();
+    assert!(s.rounds >= 1, "{s:?}");
+    assert!(s.mean_score >= 0.5, "{s:?}");
+    std::fs::remove_dir_all(&out).ok();
+}
+
+/// Commands the 25 action channels to zero, whatever it sees: the robot never reaches the cup.
+struct Still;
+
+impl Policy for Still {
+    fn reset(&mut self) {}
+    fn observe(&mut self, _obs: &Observation) -> Result<(), PolicyError> {
+        Ok(())
+    }
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn num_points(&self) -> usize {
+        64
+    }
+    fn act(&mut self, _obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
+        Ok(vec![vec![0.0; 25]; 8])
+    }
+}
+
+#[test]
+fn a_policy_that_ignores_the_task_scores_nothing() {
+    let out = temp("still");
+    let s = evaluate(
+        &mut Still,
+        &Scene::lab(),
+        TaskKind::PickPlace,
+        View::Ego,
+        3,
+        &EvalConfig {
+            episodes: 1,
+            steps: 300,
+            ..EvalConfig::default()
+        },
+        &out,
+        |_, _, _| {},
+    )
+    .unwrap();
+    assert_eq!(s.successes, 0, "{s:?}");
+    assert!(s.episodes[0].policy_calls >= 300 / 8);
+    std::fs::remove_dir_all(&out).ok();
+}
+
+/// The lab scene on a robot whose head camera sits 5 cm higher on the head.
+fn raised_camera_scene(dir: &Path) -> Scene {
+    let urdf = std::fs::read_to_string(scene_file("robots/gr1t2_cart.urdf")).unwrap();
+    let original = r#"<joint name="head_camera_joint" type="fixed">
+    <origin xyz="0.118 0 0.085" rpy="0 0.55 0"/>"#;
+    assert!(
+        urdf.contains(original),
+        "the URDF changed: update this test"
+    );
+    let raised = urdf.replace(
+        original,
+        r#"<joint name="head_camera_joint" type="fixed">
+    <origin xyz="0.118 0 0.135" rpy="0 0.55 0"/>"#,
+    );
+    std::fs::write(dir.join("raised.urdf"), raised).unwrap();
+    let lab = std::fs::read_to_string(scene_file("lab.toml")).unwrap();
+    let scene = lab.replacen(
+        "name = \"lab\"",
+        "name = \"lab\"\nrobot = \"raised.urdf\"",
+        1,
+    );
+    std::fs::write(dir.join("scene.toml"), scene).unwrap();
+    Scene::load(&dir.join("scene.toml")).unwrap()
+}
+
+/// The head camera's recorded height in the first frame of an episode file.
+fn first_camera_height(file: &Path) -> f32 {
+    let (_, frames) = idp3::record::read_episode(file).unwrap();
+    frames[0]
+        .poses
+        .iter()
+        .find(|p| p.name == "head_camera_optical_frame")
+        .expect("the camera pose is recorded")
+        .translation[2]
+}
+
+#[test]
+fn a_scenes_robot_urdf_reaches_demonstrations_and_evaluation() {
+    let dir = temp("urdf");
+    let raised = raised_camera_scene(&dir);
+    let config = DemoConfig {
+        rounds: 1,
+        max_seconds: 60.0,
+        points: 500,
+        ..DemoConfig::default()
+    };
+    let mut heights = Vec::new();
+    for (k, scene) in [Scene::lab(), raised].iter().enumerate() {
+        let demos = dir.join(format!("demos{k}"));
+        let s = generate(
+            scene,
+            "lab",
+            TaskKind::PickPlace,
+            View::Ego,
+            1,
+            5,
+            &config,
+            &demos,
+            |_, _| {},
+        )
+        .unwrap();
+        let eval = dir.join(format!("eval{k}"));
+        // A policy's episode records the camera pose of every frame it saw (the first tick's).
+        evaluate(
+            &mut Still,
+            scene,
+            TaskKind::PickPlace,
+            View::Ego,
+            5,
+            &EvalConfig {
+                episodes: 1,
+                steps: 5,
+                record: true,
+                ..EvalConfig::default()
+            },
+            &eval,
+            |_, _, _| {},
+        )
+        .unwrap();
+        heights.push((
+            first_camera_height(&s.files[0]),
+            first_camera_height(&eval.join("episode_000.mcap")),
+        ));
+    }
+    let (default, raised) = (heights[0], heights[1]);
+    assert!(raised.0 - default.0 > 0.03, "demos: {heights:?}");
+    assert!(raised.1 - default.1 > 0.03, "eval: {heights:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
