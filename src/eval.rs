@@ -12,7 +12,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::control::{Agent, OperatorController, PolicyController, Uncommanded};
+use crate::control::{
+    Agent, Blind, OperatorController, PolicyController, ReplayController, Uncommanded,
+};
 use crate::hardware::{GroundTruth, SafetyConfig, SafetyLayer, SimBackend};
 use crate::policy::runtime::Policy;
 use crate::record::EpisodeMeta;
@@ -119,10 +121,14 @@ pub enum EvalError {
 #[allow(clippy::large_enum_variant)]
 pub enum EvalController<'a> {
     Policy(&'a mut dyn Policy),
+    /// The negative control: the policy with its camera frozen at each episode's first frame.
+    Blind(&'a mut dyn Policy),
     Operator {
         operator: OperatorConfig,
         retarget: RetargetConfig,
     },
+    /// Open-loop replay of recorded actions (25-d, the action layout), the same every episode.
+    Replay(Vec<Vec<f32>>),
 }
 
 impl EvalController<'_> {
@@ -140,14 +146,18 @@ impl EvalController<'_> {
 #[allow(clippy::large_enum_variant)]
 enum EpisodeAgent<'p> {
     Policy(PolicyController<'p>),
+    Blind(Blind<PolicyController<'p>>),
     Operator(OperatorController),
+    Replay(ReplayController),
 }
 
 impl EpisodeAgent<'_> {
     fn agent(&mut self) -> &mut dyn Agent {
         match self {
             EpisodeAgent::Policy(p) => p,
+            EpisodeAgent::Blind(b) => b,
             EpisodeAgent::Operator(o) => o,
+            EpisodeAgent::Replay(r) => r,
         }
     }
 
@@ -155,7 +165,8 @@ impl EpisodeAgent<'_> {
     fn latency(&self) -> (u64, f64, f64) {
         match self {
             EpisodeAgent::Policy(p) => (p.calls(), p.ms_mean(), p.ms_max()),
-            EpisodeAgent::Operator(_) => (0, 0.0, 0.0),
+            EpisodeAgent::Blind(b) => (b.inner().calls(), b.inner().ms_mean(), b.inner().ms_max()),
+            EpisodeAgent::Operator(_) | EpisodeAgent::Replay(_) => (0, 0.0, 0.0),
         }
     }
 }
@@ -238,6 +249,19 @@ pub fn evaluate_controller(
                 state_layout.clone(),
                 action_layout.clone(),
                 Uncommanded::Zero,
+            )),
+            EvalController::Blind(policy) => {
+                EpisodeAgent::Blind(Blind::new(PolicyController::new(
+                    &mut **policy,
+                    state_layout.clone(),
+                    action_layout.clone(),
+                    Uncommanded::Zero,
+                )))
+            }
+            EvalController::Replay(actions) => EpisodeAgent::Replay(ReplayController::new(
+                actions.clone(),
+                state_layout.clone(),
+                action_layout.clone(),
             )),
             EvalController::Operator { operator, retarget } => {
                 EpisodeAgent::Operator(OperatorController::new(

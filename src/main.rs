@@ -87,9 +87,11 @@ struct EvalArgs {
     /// `--controller policy`.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// What drives the robot: the trained policy, or the scripted operator (the positive
-    /// control: same scene sampling, safety layer, monitors and episode length).
-    #[arg(long, value_enum, default_value_t = EvalControllerArg::Policy)]
+    /// What drives the robot: `policy` (the trained one), `operator` (the scripted operator: the
+    /// positive control, with the same scene sampling, safety layer, monitors and episode
+    /// length), `blind` (the policy with its camera frozen at each episode's first frame: the
+    /// negative control), or `replay=FILE.mcap` (open-loop replay of a recording's actions).
+    #[arg(long, default_value = "policy", value_parser = parse_eval_controller)]
     controller: EvalControllerArg,
     #[arg(long, value_enum, default_value_t = TaskKind::PickPlace)]
     task: TaskKind,
@@ -119,10 +121,26 @@ struct EvalArgs {
     json: bool,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 enum EvalControllerArg {
     Policy,
     Operator,
+    Blind,
+    Replay(PathBuf),
+}
+
+fn parse_eval_controller(s: &str) -> Result<EvalControllerArg, String> {
+    match s {
+        "policy" => Ok(EvalControllerArg::Policy),
+        "operator" => Ok(EvalControllerArg::Operator),
+        "blind" => Ok(EvalControllerArg::Blind),
+        _ => match s.strip_prefix("replay=") {
+            Some(f) if !f.is_empty() => Ok(EvalControllerArg::Replay(PathBuf::from(f))),
+            _ => Err(format!(
+                "`{s}`: expected policy, operator, blind or replay=FILE.mcap"
+            )),
+        },
+    }
 }
 
 #[derive(Subcommand)]
@@ -1023,20 +1041,24 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         Some(p) => Scene::load(p)?,
         None => Scene::lab(),
     };
-    let mut policy = match (a.controller, &a.checkpoint) {
-        (EvalControllerArg::Policy, Some(dir)) => Some(load_eval_policy(dir, a.backend, a.seed)?),
-        (EvalControllerArg::Policy, None) => {
-            anyhow::bail!("`--controller policy` needs `--checkpoint RUN_DIR`")
-        }
-        (EvalControllerArg::Operator, _) => None,
+    let needs_policy = matches!(
+        a.controller,
+        EvalControllerArg::Policy | EvalControllerArg::Blind
+    );
+    let mut policy = match (needs_policy, &a.checkpoint) {
+        (true, Some(dir)) => Some(load_eval_policy(dir, a.backend, a.seed)?),
+        (true, None) => anyhow::bail!("`--controller policy|blind` needs `--checkpoint RUN_DIR`"),
+        (false, _) => None,
     };
-    let base = match (&a.checkpoint, a.controller) {
-        (Some(dir), _) => dir.clone(),
-        (None, _) => PathBuf::from("runs"),
-    };
-    let who = match a.controller {
+    let base = a
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs"));
+    let who = match &a.controller {
         EvalControllerArg::Policy => "",
         EvalControllerArg::Operator => "operator-",
+        EvalControllerArg::Blind => "blind-",
+        EvalControllerArg::Replay(_) => "replay-",
     };
     let out = a.out.clone().unwrap_or_else(|| {
         base.join(format!(
@@ -1063,9 +1085,18 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let steps = a.steps;
-    let controller = match policy.as_mut() {
-        Some(p) => idp3::eval::EvalController::Policy(p.as_mut()),
-        None => idp3::eval::EvalController::operator(),
+    let controller = match (&a.controller, policy.as_mut()) {
+        (EvalControllerArg::Blind, Some(p)) => idp3::eval::EvalController::Blind(p.as_mut()),
+        (_, Some(p)) => idp3::eval::EvalController::Policy(p.as_mut()),
+        (EvalControllerArg::Replay(file), None) => {
+            let model = scene.robot_model()?;
+            let layout = idp3::robot::JointLayout::action25(&model)?;
+            idp3::eval::EvalController::Replay(
+                idp3::control::ReplayController::load_actions(file, &layout)
+                    .with_context(|| format!("--controller replay={}", file.display()))?,
+            )
+        }
+        (_, None) => idp3::eval::EvalController::operator(),
     };
     let s = idp3::eval::evaluate_controller(
         controller,

@@ -208,3 +208,121 @@ fn a_scenes_robot_urdf_reaches_demonstrations_and_evaluation() {
     assert!(raised.1 - default.1 > 0.03, "eval: {heights:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn replaying_a_demonstration_through_evaluation_reproduces_its_rounds() {
+    let scene = Scene::lab();
+    let seed = 8;
+    // The evaluator's first episode runs the scene instance of this seed.
+    let episode_seed = idp3::util::rng::Rng::derive(seed, "eval-0").next_u64();
+    let dir = temp("replay");
+    let demo = dir.join("demo.mcap");
+    let (stats, _, _) = idp3::demos::generate_one(
+        &scene,
+        "lab",
+        TaskKind::PickPlace,
+        View::Ego,
+        episode_seed,
+        0,
+        &DemoConfig {
+            rounds: 2,
+            max_seconds: 80.0,
+            points: 500,
+            ..DemoConfig::default()
+        },
+        &demo,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let layout =
+        idp3::robot::JointLayout::action25(&idp3::robot::RobotModel::default_gr1().unwrap())
+            .unwrap();
+    let actions = idp3::control::ReplayController::load_actions(&demo, &layout).unwrap();
+    let ticks = actions.len() as u64;
+    let s = evaluate_controller(
+        EvalController::Replay(actions),
+        &scene,
+        TaskKind::PickPlace,
+        View::Ego,
+        seed,
+        &EvalConfig {
+            episodes: 1,
+            steps: ticks,
+            ..EvalConfig::default()
+        },
+        &dir.join("eval"),
+        |_, _, _| {},
+    )
+    .unwrap();
+    assert_eq!(
+        (s.rounds, s.successes, s.attempts),
+        (stats.rounds, stats.successes, stats.attempts)
+    );
+    assert_eq!(stats.successes, 2);
+    // A recording of another layout is refused with the file named.
+    let other = idp3::robot::JointLayout::state32(&idp3::robot::RobotModel::default_gr1().unwrap())
+        .unwrap();
+    let e = idp3::control::ReplayController::load_actions(&demo, &other).unwrap_err();
+    assert!(e.to_string().contains("demo.mcap"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Remembers every cloud it was given.
+#[derive(Default)]
+struct Watcher {
+    seen: Vec<Vec<[f32; 3]>>,
+}
+
+impl Policy for Watcher {
+    fn reset(&mut self) {}
+    fn observe(&mut self, obs: &Observation) -> Result<(), PolicyError> {
+        self.seen.push(obs.points.clone());
+        Ok(())
+    }
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn num_points(&self) -> usize {
+        256
+    }
+    fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
+        self.observe(obs)?;
+        Ok(vec![vec![0.0; 25]; 4])
+    }
+}
+
+#[test]
+fn the_blind_control_sees_only_the_first_frame() {
+    let dir = temp("blind");
+    let run = |blind: bool| {
+        let mut w = Watcher::default();
+        let controller = match blind {
+            true => EvalController::Blind(&mut w),
+            false => EvalController::Policy(&mut w),
+        };
+        evaluate_controller(
+            controller,
+            &Scene::lab(),
+            TaskKind::PickPlace,
+            View::Ego,
+            1,
+            &EvalConfig {
+                episodes: 1,
+                steps: 20,
+                ..EvalConfig::default()
+            },
+            &dir.join(format!("b{blind}")),
+            |_, _, _| {},
+        )
+        .unwrap();
+        w.seen
+    };
+    let (seeing, blind) = (run(false), run(true));
+    assert_eq!(seeing.len(), blind.len());
+    assert!(blind.len() >= 10);
+    // With sight, the noisy camera gives a new cloud each frame; blind, always the first one.
+    assert!(seeing.windows(2).any(|w| w[0] != w[1]));
+    assert!(blind.iter().all(|c| *c == blind[0] && c.len() == 256));
+    assert_eq!(blind[0], seeing[0]);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,15 +1,20 @@
 //! Controllers that run through the HAL control loop: scripted ones (`reaching`), the scripted
-//! teleoperator with retargeting (`operator`), and a learned policy (`policy`, shared by
-//! evaluation and deployment). [`Agent`] is what the rollout engine asks of a controller besides
+//! teleoperator with retargeting (`operator`), a learned policy (`policy`, shared by evaluation
+//! and deployment), and the controls of every table: open-loop `replay` of a recording and the
+//! `blind` decorator (camera frozen at the first frame). [`Agent`] is what the rollout engine asks of a controller besides
 //! joint targets: what it needs to see before each tick.
 
+pub mod blind;
 pub mod operator;
 pub mod policy;
 pub mod reaching;
+pub mod replay;
 
+pub use blind::Blind;
 pub use operator::OperatorController;
 pub use policy::{PolicyController, Uncommanded};
 pub use reaching::ReachingTrajectory;
+pub use replay::{ReplayController, ReplayError};
 
 use crate::hardware::Controller;
 use crate::policy::registry::PolicyInputs;

@@ -1,0 +1,63 @@
+//! The blind control: an agent whose camera observations are frozen at the episode's first frame.
+//! It still reads the live joint state, so what it achieves is what the task gives away without
+//! vision (the negative control of every table: a policy that ignores where the cup is).
+
+use super::Agent;
+use crate::hardware::{Controller, JointState};
+use crate::policy::registry::PolicyInputs;
+use crate::record::RgbImage;
+use crate::sim::task::Task;
+use crate::sim::Simulator;
+
+pub struct Blind<A> {
+    inner: A,
+    first: Option<(Vec<[f32; 3]>, Option<RgbImage>)>,
+}
+
+impl<A: Agent> Blind<A> {
+    pub fn new(inner: A) -> Self {
+        Self { inner, first: None }
+    }
+
+    pub fn inner(&self) -> &A {
+        &self.inner
+    }
+}
+
+impl<A: Agent> Controller for Blind<A> {
+    fn reset(&mut self, state: &JointState) {
+        self.first = None;
+        self.inner.reset(state);
+    }
+
+    fn act(&mut self, tick: u64, time: f64, state: &JointState) -> Result<Vec<f32>, String> {
+        // The frozen frame stands in for every later one the inner agent asks for.
+        if let (Some(_), Some((points, image))) = (self.inner.wants(), &self.first) {
+            self.inner.see(points.clone(), image.clone());
+        }
+        self.inner.act(tick, time, state)
+    }
+}
+
+impl<A: Agent> Agent for Blind<A> {
+    fn wants(&self) -> Option<PolicyInputs> {
+        // Only the first frame is ever looked at; later ones are replaced by it.
+        match &self.first {
+            None => self.inner.wants(),
+            Some(_) => None,
+        }
+    }
+
+    fn see(&mut self, points: Vec<[f32; 3]>, image: Option<RgbImage>) {
+        self.first = Some((points.clone(), image.clone()));
+        self.inner.see(points, image);
+    }
+
+    fn wants_ground_truth(&self) -> bool {
+        self.inner.wants_ground_truth()
+    }
+
+    fn perceive(&mut self, sim: &Simulator, task: Option<&dyn Task>) -> Result<(), String> {
+        self.inner.perceive(sim, task)
+    }
+}
