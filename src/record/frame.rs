@@ -48,6 +48,24 @@ pub struct FrameRecord {
     pub poses: Vec<WorldPose>,
 }
 
+impl FrameRecord {
+    /// A tick with nothing recorded yet, filled in field by field.
+    pub fn empty(tick: u64, time: f64) -> Self {
+        Self {
+            tick,
+            time,
+            state: Vec::new(),
+            action: Vec::new(),
+            ego_cloud: Vec::new(),
+            third_cloud: None,
+            world_cloud: None,
+            rgb: None,
+            events: Vec::new(),
+            poses: Vec::new(),
+        }
+    }
+}
+
 /// The header of one episode file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMeta {

@@ -368,18 +368,7 @@ impl ReadState {
             .map_err(|e| Problem::Corrupt(format!("tick {}: time_bits: {e}", msg.tick)))?;
         self.current = Some(PendingFrame {
             sequence: sequence_of(msg.tick),
-            frame: FrameRecord {
-                tick: msg.tick,
-                time,
-                state: Vec::new(),
-                action: Vec::new(),
-                ego_cloud: Vec::new(),
-                third_cloud: None,
-                world_cloud: None,
-                rgb: None,
-                events: Vec::new(),
-                poses: Vec::new(),
-            },
+            frame: FrameRecord::empty(msg.tick, time),
             event_f64_bits: msg.event_f64_bits,
             seen: 0,
         });

@@ -316,18 +316,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             self.backend.capture_set(&names)?
         };
 
-        let mut frame = FrameRecord {
-            tick,
-            time: self.backend.now(),
-            state: Vec::new(),
-            action: Vec::new(),
-            ego_cloud: Vec::new(),
-            third_cloud: None,
-            world_cloud: None,
-            rgb: None,
-            events: Vec::new(),
-            poses: Vec::new(),
-        };
+        let mut frame = FrameRecord::empty(tick, self.backend.now());
         let mut cameras: Vec<(&str, rapier3d::math::Pose)> = Vec::new();
         if let Some((rs, rng)) = self.record_sensing.as_mut() {
             let ego = &frames[0];

@@ -50,16 +50,10 @@ impl EpisodeRecorder {
         if !events.is_empty() {
             if let Some(last) = self.last.take() {
                 self.writer.write_frame(&FrameRecord {
-                    tick: last.tick + 1,
-                    time: last.time + period,
                     state: last.state,
                     action: last.action,
-                    ego_cloud: Vec::new(),
-                    third_cloud: None,
-                    world_cloud: None,
-                    rgb: None,
                     events,
-                    poses: Vec::new(),
+                    ..FrameRecord::empty(last.tick + 1, last.time + period)
                 })?;
             }
         }
