@@ -481,7 +481,7 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
     };
     if let Err(e) = control.run(&mut safe, &mut ramp, startup_ticks, |_| {}) {
         report.stopped = Some(stop_on_fault(&mut safe, &RolloutError::Hal(e)));
-        return finish_report(report, safe, None, opts);
+        return Ok(finish_report(report, &safe, None));
     }
     report.startup_ticks = startup_ticks;
 
@@ -533,8 +533,7 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
                 .unwrap_or_default(),
             message: e.to_string(),
         })?;
-    let (safe, _) = rollout.into_parts();
-    finish_report(report, safe, record, opts)
+    Ok(finish_report(report, rollout.backend(), record))
 }
 
 /// The robot the deployment drives: the sim scene's robot, or the GR1.
@@ -584,16 +583,16 @@ fn stop_on_fault<B: RobotBackend + MotorPower>(
     }
 }
 
+/// The report's counts from the backend stack once the run is over.
 fn finish_report<B: RobotBackend + MotorPower>(
     mut report: DeployReport,
-    safe: SafetyLayer<Watchdog<B>>,
+    safe: &SafetyLayer<Watchdog<B>>,
     record: Option<PathBuf>,
-    _opts: &DeployOptions,
-) -> Result<DeployReport, DeployError> {
+) -> DeployReport {
     report.safety_events = safe.events().len();
     report.watchdog_events = safe.inner().events().to_vec();
     report.record = record;
-    Ok(report)
+    report
 }
 
 fn open_recording(

@@ -134,10 +134,9 @@ pub enum EvalController<'a> {
 impl EvalController<'_> {
     /// The scripted operator with the demonstrations' settings.
     pub fn operator() -> Self {
-        let demo = crate::demos::DemoConfig::default();
         EvalController::Operator {
-            operator: demo.operator,
-            retarget: demo.retarget,
+            operator: OperatorConfig::default(),
+            retarget: crate::demos::demo_retarget(),
         }
     }
 }

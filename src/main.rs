@@ -84,7 +84,7 @@ struct DeployArgs {
 #[derive(Args)]
 struct EvalArgs {
     /// A run directory from `idp3 train` (its `checkpoint/`) or a checkpoint directory; needed by
-    /// `--controller policy`.
+    /// `--controller policy` and `blind`.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// What drives the robot: `policy` (the trained one), `operator` (the scripted operator: the

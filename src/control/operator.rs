@@ -27,7 +27,8 @@ pub struct OperatorController {
     q_full: Vec<f32>,
     root: Pose,
     root_link: LinkId,
-    eyes_link: Option<LinkId>,
+    /// The head camera: where the operator's eyes are.
+    eyes_link: LinkId,
 }
 
 impl OperatorController {
@@ -61,7 +62,7 @@ impl OperatorController {
             q_full: q0,
             root: root0,
             root_link: model.root,
-            eyes_link: model.link_id("head_camera_optical_frame"),
+            eyes_link: model.require_link("head_camera_optical_frame")?,
         })
     }
 }
@@ -115,10 +116,6 @@ impl Agent for OperatorController {
         let scene = task.scene(sim);
         let object = scene.object;
         let holder = task::holder(sim, object);
-        let eyes = match self.eyes_link {
-            Some(l) => sim.link_pose(l).translation,
-            None => return Err("the robot has no head_camera_optical_frame link".into()),
-        };
         self.perception = Some(Perception {
             time: sim.time(),
             object: sim.object_pose(object),
@@ -126,7 +123,7 @@ impl Agent for OperatorController {
             tool: [sim.grasp_point(Side::Left), sim.grasp_point(Side::Right)],
             holding: [holder == Some(Side::Left), holder == Some(Side::Right)],
             scene,
-            eyes,
+            eyes: sim.link_pose(self.eyes_link).translation,
         });
         self.q_full = sim.joint_positions().to_vec();
         self.root = sim.link_pose(self.root_link);

@@ -90,18 +90,8 @@ impl DepthCamera for SimBackend {
     }
 
     fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
-        let available = self.camera_names().join(", ");
-        let sim = &self.sim;
-        let cam = self
-            .cameras
-            .iter_mut()
-            .find(|c| c.name == camera)
-            .ok_or_else(|| HalError::NoSuchCamera {
-                backend: "sim".into(),
-                camera: camera.into(),
-                available,
-            })?;
-        Ok(cam.capture(sim))
+        let mut frames = self.capture_set(&[camera])?;
+        Ok(frames.remove(0))
     }
 
     /// One snapshot of the scene geometry for all the cameras.
@@ -110,21 +100,16 @@ impl DepthCamera for SimBackend {
         let geo = SceneGeometry::from_sim(sim);
         let mut frames = Vec::with_capacity(cameras.len());
         for name in cameras {
-            let available = self
+            let i = self
                 .cameras
                 .iter()
-                .map(|c| c.name.as_str())
-                .collect::<Vec<_>>()
-                .join(", ");
-            let cam = self
-                .cameras
-                .iter_mut()
-                .find(|c| c.name == *name)
+                .position(|c| c.name == *name)
                 .ok_or_else(|| HalError::NoSuchCamera {
                     backend: "sim".into(),
                     camera: name.to_string(),
-                    available,
+                    available: self.camera_names().join(", "),
                 })?;
+            let cam = &mut self.cameras[i];
             let pose = cam.pose(sim);
             frames.push(DepthFrame {
                 stamp: sim.time(),

@@ -210,15 +210,6 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
         &mut self.backend
     }
 
-    /// The backend (behind its safety layer) and the monitor, once the rollout is over.
-    pub fn into_parts(self) -> (SafetyLayer<B>, Option<Box<dyn Task>>) {
-        (self.backend, self.monitor)
-    }
-
-    pub fn monitor(&self) -> Option<&dyn Task> {
-        self.monitor.as_deref()
-    }
-
     /// Completes the recording (if any) with the hook's remaining events in a closing frame.
     pub fn finish_recording(&mut self) -> Result<Option<std::path::PathBuf>, RolloutError> {
         let Some(recorder) = self.recorder.take() else {
@@ -328,6 +319,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
                 rng,
             );
             cameras.push((EGO_FRAME, ego.pose));
+            // The recorded view: its RGB image and, where recorded, DP3's world cloud.
             let view = match rs.third_camera {
                 Some(_) => {
                     let f = &frames[1];
@@ -339,32 +331,21 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
                         rs.points,
                         rng,
                     ));
-                    let ws = self.workspace.ok_or(RolloutError::NoWorkspace)?;
-                    frame.world_cloud = Some(world_cloud(
-                        &f.depth,
-                        Some(&f.color),
-                        &f.intrinsics,
-                        &f.pose,
-                        ws,
-                        rs.world_points,
-                    ));
                     f
                 }
-                None => {
-                    if rs.world_cloud_in_ego {
-                        let ws = self.workspace.ok_or(RolloutError::NoWorkspace)?;
-                        frame.world_cloud = Some(world_cloud(
-                            &ego.depth,
-                            Some(&ego.color),
-                            &ego.intrinsics,
-                            &ego.pose,
-                            ws,
-                            rs.world_points,
-                        ));
-                    }
-                    ego
-                }
+                None => ego,
             };
+            if rs.third_camera.is_some() || rs.world_cloud_in_ego {
+                let ws = self.workspace.ok_or(RolloutError::NoWorkspace)?;
+                frame.world_cloud = Some(world_cloud(
+                    &view.depth,
+                    Some(&view.color),
+                    &view.intrinsics,
+                    &view.pose,
+                    ws,
+                    rs.world_points,
+                ));
+            }
             let t_rgb = Instant::now();
             self.stages.sensing += (t_rgb - t_sense).as_secs_f64();
             frame.rgb = Some(RgbImage {
