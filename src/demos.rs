@@ -155,6 +155,7 @@ pub fn stats_from_frames(frames: &[FrameRecord]) -> TaskStats {
                         s.rounds += 1;
                         s.successes += success as u32;
                         s.score_sum += score;
+                        s.score_sq_sum += score * score;
                     }
                     _ => {}
                 }

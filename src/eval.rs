@@ -28,6 +28,7 @@ use crate::sim::{SimConfig, Simulator};
 use crate::teleop::operator::OperatorConfig;
 use crate::teleop::retarget::RetargetConfig;
 use crate::util::rng::Rng;
+use crate::util::stats::{wilson95, RoundScores};
 
 /// How an evaluation runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -66,6 +67,8 @@ pub struct EpisodeResult {
     pub successes: u32,
     pub attempts: u32,
     pub score_sum: f64,
+    #[serde(default)]
+    pub score_sq_sum: f64,
     pub sim_seconds: f64,
     pub policy_calls: u64,
     pub policy_ms_mean: f64,
@@ -87,7 +90,12 @@ pub struct EvalSummary {
     pub grasps: String,
     /// Successes over attempts (Pick&Place) or the mean round score (Pour, Wipe).
     pub success_rate: f64,
+    /// 95% interval of `success_rate`: Wilson's for Pick&Place's successes over attempts, Student's
+    /// t over rounds for a mean score. None without attempts (or with fewer than two rounds).
+    pub interval95: Option<(f64, f64)>,
     pub mean_score: f64,
+    /// Rounds per episode, the mean (a protocol check: an episode should hold several).
+    pub rounds_per_episode: f64,
     pub policy_ms_mean: f64,
 }
 
@@ -318,6 +326,7 @@ pub fn evaluate_controller(
             successes: st.successes,
             attempts: st.attempts,
             score_sum: st.score_sum,
+            score_sq_sum: st.score_sq_sum,
             sim_seconds: rollout
                 .backend()
                 .ground_truth()
@@ -337,18 +346,20 @@ pub fn evaluate_controller(
     summary.successes = e.iter().map(|r| r.successes).sum();
     summary.attempts = e.iter().map(|r| r.attempts).sum();
     summary.grasps = format!("{}/{}", summary.successes, summary.attempts);
-    let score: f64 = e.iter().map(|r| r.score_sum).sum();
-    summary.mean_score = if summary.rounds > 0 {
-        score / summary.rounds as f64
-    } else {
-        0.0
+    let scores = RoundScores {
+        rounds: summary.rounds,
+        sum: e.iter().map(|r| r.score_sum).sum(),
+        sum_sq: e.iter().map(|r| r.score_sq_sum).sum(),
     };
-    summary.success_rate = match task_kind {
-        TaskKind::PickPlace if summary.attempts > 0 => {
-            summary.successes as f64 / summary.attempts as f64
-        }
-        TaskKind::PickPlace => 0.0,
-        _ => summary.mean_score,
+    summary.mean_score = scores.mean();
+    summary.rounds_per_episode = summary.rounds as f64 / e.len().max(1) as f64;
+    (summary.success_rate, summary.interval95) = match task_kind {
+        TaskKind::PickPlace if summary.attempts > 0 => (
+            summary.successes as f64 / summary.attempts as f64,
+            wilson95(summary.successes, summary.attempts),
+        ),
+        TaskKind::PickPlace => (0.0, None),
+        _ => (summary.mean_score, scores.ci95()),
     };
     let calls: u64 = e.iter().map(|r| r.policy_calls).sum();
     summary.policy_ms_mean = e

@@ -23,6 +23,9 @@ use idp3::sim::SimConfig;
     about = "Simulation-first harness for generalizable humanoid manipulation with 3D diffusion policies"
 )]
 struct Cli {
+    /// Worker threads for training, inference and sweeps (default: one per available core).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Cmd,
 }
@@ -108,6 +111,11 @@ struct EvalArgs {
     steps: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Evaluation settings as TOML (an `EvalConfig`: camera mode, noise, `[sim]` physics and
+    /// `[sim.grasp]`, e.g. `enabled = false` for friction-only grasps); the flags above override
+    /// episodes and steps.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Output directory (default: RUN_DIR/eval-TASK-SCENE-sSEED).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -692,7 +700,7 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("burn    {:>8.2} train samples/s   {:>8.1} ms inference ({:.1} ms with the frame cache)", bench.train_samples_per_s, bench.infer_ms, bench.infer_cached_ms);
+        println!("burn    {:>8.2} train samples/s   {:>8.1} ms inference ({:.1} ms with the frame cache) on {} threads; {:.2} train samples/s on 1 ({:.2}x)", bench.train_samples_per_s, bench.infer_ms, bench.infer_cached_ms, bench.threads, bench.train_samples_per_s_1_thread, bench.train_thread_scaling);
         match (out.get("torch_train_samples_per_s").and_then(|v| v.as_f64()), out.get("torch_infer_ms").and_then(|v| v.as_f64())) {
             (Some(tt), Some(ti)) => println!("torch   {tt:>8.2} train samples/s   {ti:>8.1} ms inference   (burn/torch: training {:.2}, inference speed {:.2})", bench.train_samples_per_s / tt, ti / bench.infer_ms),
             _ => println!("torch   not run: {}", out["torch"]["reason"].as_str().unwrap_or("--no-peer")),
@@ -1068,11 +1076,20 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
             a.seed
         ))
     });
+    let base_config: idp3::eval::EvalConfig = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read evaluation config {}", p.display()))?;
+            toml::from_str(&text)
+                .with_context(|| format!("invalid evaluation config {}", p.display()))?
+        }
+        None => Default::default(),
+    };
     let config = idp3::eval::EvalConfig {
         episodes: a.episodes,
         steps: a.steps,
-        record: a.record,
-        ..Default::default()
+        record: a.record || base_config.record,
+        ..base_config
     };
     let pb = ProgressBar::new(a.episodes as u64 * a.steps);
     pb.set_style(
@@ -1269,6 +1286,7 @@ fn main() -> Result<()> {
         .init();
     let cli = Cli::parse();
     idp3::util::keep_freed_memory();
+    idp3::util::init_threads(cli.threads).map_err(|e| anyhow::anyhow!(e))?;
     match cli.command {
         Cmd::Sim(a) => cmd_sim(a),
         Cmd::Render(a) => cmd_render(a),

@@ -93,7 +93,7 @@ fn outcomes(dir: &Path) -> Vec<String> {
     text.lines()
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            [&f[..13], &f[14..]].concat().join(",")
+            [&f[..17], &f[18..]].concat().join(",")
         })
         .collect()
 }
@@ -127,13 +127,26 @@ fn a_tiny_sweep_runs_end_to_end_and_a_killed_one_resumes_to_the_same_results() {
         "{report}"
     );
     assert!(whole.join("charts/tiny.png").is_file());
+    // The control rows stand above the methods, and they ran.
+    let operator = report
+        .find("| Operator (control) |")
+        .expect("the operator row");
+    let blind = report
+        .find("| Blind Linear (control) |")
+        .expect("the blind row");
+    assert!(
+        operator < blind && blind < report.find("| Linear |").unwrap(),
+        "{report}"
+    );
     let rows = outcomes(&whole);
-    assert_eq!(rows.len(), 5, "{rows:?}");
+    assert_eq!(rows.len(), 7, "{rows:?}");
     assert_eq!(
         rows.iter().filter(|r| r.contains(",done,")).count(),
-        3,
+        5,
         "{rows:?}"
     );
+    assert!(rows.iter().any(|r| r.contains(",operator,")), "{rows:?}");
+    assert!(rows.iter().any(|r| r.contains(",blind,")), "{rows:?}");
     assert_eq!(rows.iter().filter(|r| r.contains(",skipped,")).count(), 1);
     // The three methods share one demonstration stage and train once each.
     assert_eq!(
@@ -228,7 +241,19 @@ fn plans_are_deterministic_and_seeds_follow_the_cell_identity() {
         serde_json::to_string(&a).unwrap(),
         serde_json::to_string(&b).unwrap()
     );
-    assert_eq!(a.cells.len(), 4);
+    // Four methods and the two default controls (operator, blind) in one setting.
+    assert_eq!(a.cells.len(), 6);
+    assert_eq!(
+        a.rows,
+        [
+            "Operator (control)",
+            "Blind Linear (control)",
+            "Linear",
+            "iDP3",
+            "DP (R3M frozen)",
+            "DP3"
+        ]
+    );
     assert_eq!(a.demos.len(), 1);
     assert!(
         a.demos[0].config.world_cloud_in_ego,
@@ -242,7 +267,8 @@ fn plans_are_deterministic_and_seeds_follow_the_cell_identity() {
     extra.points = Some(2048);
     e.methods.insert(0, extra);
     let c = plan(&e, Profile::Cpu, Path::new("."), "x").unwrap();
-    for old in &a.cells {
+    // (The blind row follows the first method, so it is a new row there.)
+    for old in a.cells.iter().filter(|o| !o.method.starts_with("Blind")) {
         let new = c.cells.iter().find(|n| n.method == old.method).unwrap();
         assert_ne!(new.index, old.index);
         assert_eq!(new.id, old.id);
@@ -280,7 +306,7 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("4 cells"));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("6 cells"));
     let first = std::fs::read(out.join("plan.json")).unwrap();
     // Planning again into the same directory is a no-op; a different grid is refused.
     let o = Command::new(exe())
@@ -314,7 +340,7 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
             .unwrap()
             .lines()
             .count(),
-        4
+        6
     );
 
     // Cell 2 (the skipped image baseline) from the Slurm variable: done at once.
@@ -339,8 +365,8 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         ),
         (
             Some("SLURM_ARRAY_TASK_ID"),
-            "4",
-            "out of range: the plan has 4 cells",
+            "6",
+            "out of range: the plan has 6 cells",
         ),
     ] {
         let mut cmd = Command::new(exe());
@@ -364,8 +390,8 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert!(report.contains("Not finished (3 cells)"), "{report}");
-    assert!(report.contains("1 of 4 cells finished"), "{report}");
+    assert!(report.contains("Not finished (5 cells)"), "{report}");
+    assert!(report.contains("1 of 6 cells finished"), "{report}");
     // The sbatch file covers the array.
     let o = Command::new(exe())
         .args([
@@ -381,7 +407,7 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
         .unwrap();
     assert!(o.status.success());
     let s = std::fs::read_to_string(out.join("sweep.sbatch")).unwrap();
-    assert!(s.contains("#SBATCH --array=0-3%2"), "{s}");
+    assert!(s.contains("#SBATCH --array=0-5%2"), "{s}");
     assert!(s.contains("#SBATCH --partition=gpu"));
     assert!(s.contains("sweep run-cell"));
     assert!(out.join("logs").is_dir());
@@ -411,6 +437,21 @@ fn malformed_experiment_files_name_the_field_and_value() {
             "name = \"iDP3\"",
             "name = \"Linear\"",
             vec!["method[1].name", "'Linear'", "unique"],
+        ),
+        (
+            "name = \"iDP3\"",
+            "name = \"Operator (control)\"",
+            vec!["method[1].name", "control row"],
+        ),
+        (
+            "title = \"Tiny\"",
+            "title = \"Tiny\"\ncontrols = [\"operator\", \"operator\"]",
+            vec!["controls[1]", "once"],
+        ),
+        (
+            "title = \"Tiny\"",
+            "title = \"Tiny\"\ncontrols = [\"teacher\"]",
+            vec!["bad.toml", "teacher"],
         ),
         (
             "demos = 1",

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use burn::backend::{Autodiff, Flex};
 use burn::module::AutodiffModule;
-use burn::optim::{GradientsParams, Optimizer};
+use burn::optim::Optimizer;
 use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
 
@@ -27,8 +27,15 @@ pub struct PolicyBench {
     pub profile: String,
     pub params: usize,
     pub train_batch: usize,
-    /// Training samples per second (median step), AdamW step included.
+    /// Worker threads the training and inference figures ran on (`--threads`, default every core).
+    pub threads: usize,
+    /// Shards each training batch is split into (`TrainConfig::shards`, what `idp3 train` runs).
+    pub train_shards: usize,
+    /// Training samples per second (median step), AdamW step included, on `threads` threads.
     pub train_samples_per_s: f64,
+    /// The same on one thread: `train_samples_per_s` over this is what the extra cores give.
+    pub train_samples_per_s_1_thread: f64,
+    pub train_thread_scaling: f64,
     pub train_s_per_batch: f64,
     /// One action chunk at batch 1: two frames encoded plus the denoising steps (the peer's work).
     pub infer_ms: f64,
@@ -83,13 +90,24 @@ pub fn run(
         ),
         &device,
     );
-    let model = Idp3Model::<B>::new(cfg, &device);
-    let params = burn::module::Module::num_params(&model);
+    let params = burn::module::Module::num_params(&Idp3Model::<B>::new(cfg, &device));
     let sched = cfg.scheduler();
-    let train_s = median_training_step_s(model, iters, &mut rng, |model, rng| {
-        let cond = model.global_cond(points.clone(), state.clone());
-        model.loss(&sched, cond, actions.clone(), rng)
-    });
+    let train_s = train_step_s_by_threads(&mut rng, |rng| {
+        median_training_step_s(
+            Idp3Model::<B>::new(cfg, &device),
+            b,
+            iters,
+            rng,
+            |model, s, rng| {
+                let n = s.len();
+                let cond = model.global_cond(
+                    points.clone().narrow(0, s.start, n),
+                    state.clone().narrow(0, s.start, n),
+                );
+                model.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+            },
+        )
+    })?;
 
     let infer_model = Idp3Model::<Flex>::new(cfg, &device);
     let mut policy = Idp3Policy::new(
@@ -147,19 +165,50 @@ pub fn run(
     ))
 }
 
-/// Median seconds of one training step (loss, backward, AdamW) over `iters` timed steps after an
-/// untimed warm-up step.
-fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>>>(
+/// Median training-step seconds on one thread and on the whole pool: `measure` runs once inside a
+/// one-worker pool, then on the caller's pool, each from the same random stream.
+fn train_step_s_by_threads(
+    rng: &mut Rng,
+    measure: impl Fn(&mut Rng) -> f64 + Sync,
+) -> Result<TrainSeconds, String> {
+    let threads = rayon::current_num_threads();
+    let mut one_rng = rng.clone();
+    let one = if threads == 1 {
+        None
+    } else {
+        Some(crate::util::with_threads(1, || measure(&mut one_rng))?)
+    };
+    let all = measure(rng);
+    Ok(TrainSeconds {
+        threads,
+        all,
+        one: one.unwrap_or(all),
+    })
+}
+
+/// Median seconds per training step on `threads` workers and on one.
+struct TrainSeconds {
+    threads: usize,
+    all: f64,
+    one: f64,
+}
+
+/// Median seconds of one training step (loss and backward in the training's shards, then AdamW)
+/// over `iters` timed steps after an untimed warm-up step: the step `idp3 train` runs
+/// ([`crate::policy::train::sharded_step`] with the default shard count).
+fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>> + Clone + Send + Sync>(
     mut model: M,
+    batch: usize,
     iters: usize,
     rng: &mut Rng,
-    loss: impl Fn(&M, &mut Rng) -> Tensor<Autodiff<Flex>, 1>,
+    loss: impl Fn(&M, std::ops::Range<usize>, &mut Rng) -> Tensor<Autodiff<Flex>, 1> + Sync,
 ) -> f64 {
-    let mut optim = TrainConfig::default().optimizer().init();
+    let tc = TrainConfig::default();
+    let mut optim = tc.optimizer().init();
     let mut times = Vec::new();
     for i in 0..=iters.max(1) {
         let t = Instant::now();
-        let grads = GradientsParams::from_grads(loss(&model, rng).backward(), &model);
+        let (_, grads) = crate::policy::train::sharded_step(&model, batch, tc.shards, rng, &loss);
         model = optim.step(1e-4, model, grads);
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());
@@ -197,7 +246,7 @@ impl PolicyBench {
         profile: &str,
         params: usize,
         batch: usize,
-        train_s: f64,
+        train_s: TrainSeconds,
         uncached_ms: Vec<f64>,
         cached_ms: Vec<f64>,
         inference_steps: usize,
@@ -206,8 +255,12 @@ impl PolicyBench {
             profile: profile.to_string(),
             params,
             train_batch: batch,
-            train_samples_per_s: batch as f64 / train_s,
-            train_s_per_batch: train_s,
+            threads: train_s.threads,
+            train_shards: TrainConfig::default().shards,
+            train_samples_per_s: batch as f64 / train_s.all,
+            train_samples_per_s_1_thread: batch as f64 / train_s.one,
+            train_thread_scaling: train_s.one / train_s.all,
+            train_s_per_batch: train_s.all,
             infer_ms: median(uncached_ms),
             infer_cached_ms: median(cached_ms),
             inference_steps,
@@ -244,11 +297,13 @@ pub fn run_torch_peer(
     std::fs::write(&script, TORCH_PEER)
         .map_err(|e| format!("cannot write {}: {e}", script.display()))?;
     let (batch, iters) = (train_batch.to_string(), iters.max(1).to_string());
+    // The peer gets as many threads as burn's pool has.
+    let threads = rayon::current_num_threads().to_string();
     let args: [&std::ffi::OsStr; 10] = [
         "--config".as_ref(),
         config.as_os_str(),
         "--threads".as_ref(),
-        "2".as_ref(),
+        threads.as_ref(),
         "--train-batch".as_ref(),
         batch.as_ref(),
         "--train-iters".as_ref(),
@@ -296,15 +351,21 @@ pub fn run_dp(
         ),
         &device,
     );
-    let model = DpModel::<B>::new_seeded(cfg, &device, 0);
-    let params = burn::module::Module::num_params(&model);
+    let params = burn::module::Module::num_params(&DpModel::<B>::new_seeded(cfg, &device, 0));
     let sched = cfg.scheduler();
-    let train_s = median_training_step_s(model, iters, &mut rng, |model, rng| {
-        let cond = model
-            .encode_frames(train_images.clone(), train_state.clone())
-            .reshape([b, cfg.global_cond_dim()]);
-        model.loss(&sched, cond, actions.clone(), rng)
-    });
+    let train_s = train_step_s_by_threads(&mut rng, |rng| {
+        let model = DpModel::<B>::new_seeded(cfg, &device, 0);
+        median_training_step_s(model, b, iters, rng, |model, s, rng| {
+            let (n, obs) = (s.len(), cfg.n_obs_steps);
+            let cond = model
+                .encode_frames(
+                    train_images.clone().narrow(0, s.start * obs, n * obs),
+                    train_state.clone().narrow(0, s.start * obs, n * obs),
+                )
+                .reshape([n, cfg.global_cond_dim()]);
+            model.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+        })
+    })?;
 
     let infer_model = DpModel::<Flex>::new_seeded(cfg, &device, 0);
     let mut uncached = Vec::new();

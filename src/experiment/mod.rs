@@ -178,6 +178,36 @@ fn default_scene() -> String {
     "lab".into()
 }
 
+/// A control row: what calibrates a table. Its rows stand above the methods in the report.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Control {
+    /// The scripted operator through the evaluation path: what a competent controller gets (the
+    /// positive control; a table whose operator row is low measures the task, not the policies).
+    Operator,
+    /// The table's first method with its camera frozen at each episode's first frame: what the
+    /// task gives away without vision (the negative control).
+    Blind,
+    /// Open-loop replay of the setting's first demonstration on the evaluation's scene draws: how
+    /// much closed-loop feedback matters.
+    Replay,
+}
+
+impl Control {
+    /// The row's name in the report. `method`: the blind row's policy.
+    pub fn row_name(self, method: &str) -> String {
+        match self {
+            Control::Operator => "Operator (control)".into(),
+            Control::Blind => format!("Blind {method} (control)"),
+            Control::Replay => "Replay (control)".into(),
+        }
+    }
+}
+
+fn default_controls() -> Vec<Control> {
+    vec![Control::Operator, Control::Blind]
+}
+
 /// An experiment file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -189,6 +219,9 @@ pub struct Experiment {
     #[serde(default)]
     pub title: String,
     pub profile: Profiles,
+    /// The control rows of every table (default: operator and blind; `[]` for none).
+    #[serde(default = "default_controls")]
+    pub controls: Vec<Control>,
     #[serde(rename = "method")]
     pub methods: Vec<MethodSpec>,
     #[serde(rename = "setting")]
@@ -289,13 +322,30 @@ impl Experiment {
             ));
         }
         let mut names = BTreeSet::new();
+        for (i, c) in self.controls.iter().enumerate() {
+            if self.controls[..i].contains(c) {
+                return Err(bad(
+                    format!("controls[{i}]"),
+                    format!("{c:?}").to_lowercase(),
+                    "each control is listed once",
+                ));
+            }
+            names.insert(
+                c.row_name(
+                    &self
+                        .methods
+                        .first()
+                        .map_or(String::new(), |m| m.name.clone()),
+                ),
+            );
+        }
         for (i, m) in self.methods.iter().enumerate() {
             let f = |k: &str| format!("method[{i}].{k}");
             if m.name.trim().is_empty() || !names.insert(m.name.clone()) {
                 return Err(bad(
                     f("name"),
                     format!("'{}'", m.name),
-                    "method names must be non-empty and unique",
+                    "method names must be non-empty, unique and not a control row's",
                 ));
             }
             if let Some(h) = m.horizon {

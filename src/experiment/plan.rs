@@ -59,6 +59,21 @@ pub struct EvalStage {
     pub seed: u64,
 }
 
+/// What drives the robot in a cell's evaluation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CellController {
+    /// The row's trained policy.
+    #[default]
+    Policy,
+    /// The scripted operator (no training).
+    Operator,
+    /// The trained policy of `train_key`, camera frozen at each episode's first frame.
+    Blind,
+    /// The actions of the setting's first demonstration, open loop (no training).
+    Replay,
+}
+
 /// One evaluation: a row (method), a column (setting) and a replicate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
@@ -76,6 +91,8 @@ pub struct Cell {
     pub eval: Option<EvalStage>,
     /// Why the cell does not run (e.g. no pretrained weights were given).
     pub skip: Option<String>,
+    #[serde(default)]
+    pub controller: CellController,
 }
 
 /// A resolved experiment: everything `run-cell` needs, so workers never re-expand the file.
@@ -89,6 +106,9 @@ pub struct Plan {
     pub demos: Vec<DemoStage>,
     pub trains: Vec<TrainStage>,
     pub cells: Vec<Cell>,
+    /// The tables' rows in report order: the control rows, then the methods.
+    #[serde(default)]
+    pub rows: Vec<String>,
 }
 
 impl Plan {
@@ -233,6 +253,7 @@ pub fn plan(
         demos: Vec::new(),
         trains: Vec::new(),
         cells: Vec::new(),
+        rows: Vec::new(),
     };
     let policies: Vec<Result<PolicyConfig, String>> = experiment
         .methods
@@ -273,6 +294,7 @@ pub fn plan(
                     train_key: None,
                     eval: None,
                     skip: None,
+                    controller: CellController::Policy,
                 };
                 match policy {
                     Err(why) => {
@@ -320,5 +342,106 @@ pub fn plan(
             }
         }
     }
+    add_controls(&mut plan, experiment, p, base, source)?;
     Ok(plan)
+}
+
+/// Adds the control rows' cells (see [`super::Control`]); the report prints their rows first. The blind row
+/// evaluates the first runnable method's trained policy, so it costs no training of its own.
+fn add_controls(
+    plan: &mut Plan,
+    experiment: &Experiment,
+    p: &super::ProfileSpec,
+    base: &std::path::Path,
+    source: &str,
+) -> Result<(), ExperimentError> {
+    let first = experiment.methods.first().map_or("", |m| m.name.as_str());
+    let mut cells = Vec::new();
+    for &control in &experiment.controls {
+        let row = control.row_name(first);
+        for s in &experiment.settings {
+            let policy_cells: Vec<&Cell> = plan
+                .cells
+                .iter()
+                .filter(|c| c.method == first && c.setting == s.name)
+                .collect();
+            for replicate in 0..p.replicates {
+                // The methods' cells of this setting hold its demonstrations and evaluation stage.
+                let Some(twin) = policy_cells
+                    .iter()
+                    .find(|c| c.replicate == replicate)
+                    .copied()
+                else {
+                    continue;
+                };
+                let eval_ref = s.eval_scene.clone().unwrap_or_else(|| s.scene.clone());
+                let eval_scene =
+                    Scene::resolve(&eval_ref, base).map_err(|e| ExperimentError::Invalid {
+                        file: source.to_string(),
+                        field: format!("setting '{}'.eval_scene", s.name),
+                        value: format!("'{eval_ref}'"),
+                        reason: e.to_string(),
+                    })?;
+                let (controller, train_key, skip) = match control {
+                    super::Control::Operator => (CellController::Operator, None, None),
+                    super::Control::Replay => (CellController::Replay, None, None),
+                    super::Control::Blind => match &twin.train_key {
+                        Some(k) => (CellController::Blind, Some(k.clone()), None),
+                        None => (
+                            CellController::Blind,
+                            None,
+                            Some(format!(
+                                "the blind control evaluates '{first}', which is skipped"
+                            )),
+                        ),
+                    },
+                };
+                let id = content_key(
+                    "eval-control",
+                    &(
+                        control,
+                        &twin.demo_key,
+                        &train_key,
+                        &s.task,
+                        &eval_scene,
+                        &s.view,
+                        p.eval_episodes,
+                        p.eval_steps,
+                        replicate,
+                    ),
+                );
+                cells.push(Cell {
+                    index: 0,
+                    id: id.clone(),
+                    method: row.clone(),
+                    setting: s.name.clone(),
+                    group: s.group.clone(),
+                    task: s.task,
+                    replicate,
+                    demo_key: twin.demo_key.clone(),
+                    train_key,
+                    eval: skip.is_none().then(|| EvalStage {
+                        scene_ref: eval_ref.clone(),
+                        scene: eval_scene.clone(),
+                        view: s.view,
+                        episodes: p.eval_episodes,
+                        steps: p.eval_steps,
+                        seed: seed_of(&id),
+                    }),
+                    skip,
+                    controller,
+                });
+            }
+        }
+        plan.rows.push(row);
+    }
+    plan.rows
+        .extend(experiment.methods.iter().map(|m| m.name.clone()));
+    // After the methods' cells: adding or removing a control never renumbers a method's cell.
+    let first_index = plan.cells.len();
+    for (i, c) in cells.iter_mut().enumerate() {
+        c.index = first_index + i;
+    }
+    plan.cells.append(&mut cells);
+    Ok(())
 }

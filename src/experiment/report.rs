@@ -34,6 +34,15 @@ pub struct Entry {
     pub rate_mean: f64,
     /// 95% confidence interval of `rate_mean`, with two or more replicates.
     pub rate_ci95: Option<(f64, f64)>,
+    /// The pooled result: successes / attempts (Pick&Place) or the mean round score, over every
+    /// episode and replicate.
+    pub pooled_rate: f64,
+    /// Its 95% interval: Wilson's for Pick&Place, Student's t over rounds for a mean score.
+    pub interval95: Option<(f64, f64)>,
+    /// Evaluation episodes behind the entry (rounds / episodes: how many rounds each held).
+    pub episodes: usize,
+    /// Whether the row is a control (operator, blind, replay) rather than a method.
+    pub control: bool,
     pub policy_ms_mean: f64,
     /// The paper's number for this entry, as printed there.
     pub paper: Option<String>,
@@ -52,9 +61,9 @@ impl Entry {
         }
         let main = match self.task {
             TaskKind::PickPlace => format!("{}/{}", self.successes, self.attempts),
-            _ => format!("{:.2}", self.rate_mean),
+            _ => format!("{:.2}", self.pooled_rate),
         };
-        match self.rate_ci95 {
+        match self.interval95 {
             Some((lo, hi)) => format!("{main} [{lo:.2}, {hi:.2}]"),
             None => main,
         }
@@ -75,34 +84,8 @@ pub struct Collected {
     pub missing: Vec<(usize, String, String, u32)>,
 }
 
-/// The two-sided 95% Student's t quantile for `dof` degrees of freedom.
-pub fn t95(dof: usize) -> f64 {
-    const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
-        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
-        2.052, 2.048, 2.045, 2.042,
-    ];
-    match dof {
-        0 => f64::NAN,
-        d if d <= 30 => T[d - 1],
-        _ => 1.96,
-    }
-}
-
-/// Mean and 95% confidence interval of `xs` (the interval needs two values).
-pub fn mean_ci95(xs: &[f64]) -> (f64, Option<(f64, f64)>) {
-    let n = xs.len();
-    if n == 0 {
-        return (0.0, None);
-    }
-    let mean = xs.iter().sum::<f64>() / n as f64;
-    if n < 2 {
-        return (mean, None);
-    }
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    let half = t95(n - 1) * (var / n as f64).sqrt();
-    (mean, Some((mean - half, mean + half)))
-}
+use crate::util::stats::RoundScores;
+pub use crate::util::stats::{mean_ci95, t95, wilson95};
 
 /// A paper number ("21/38", "9/10", "0/0", "0.85") as a rate.
 pub fn paper_rate(s: &str) -> Option<f64> {
@@ -112,6 +95,20 @@ pub fn paper_rate(s: &str) -> Option<f64> {
             Some(if b > 0.0 { a / b } else { 0.0 })
         }
         None => s.trim().parse().ok(),
+    }
+}
+
+/// The tables' rows in report order: the controls, then the methods (plans written before the
+/// control rows existed list no rows: their methods).
+fn rows(plan: &Plan) -> Vec<String> {
+    if plan.rows.is_empty() {
+        plan.experiment
+            .methods
+            .iter()
+            .map(|m| m.name.clone())
+            .collect()
+    } else {
+        plan.rows.clone()
     }
 }
 
@@ -130,35 +127,59 @@ pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentErr
         }
     }
     let mut entries = Vec::new();
-    for m in &plan.experiment.methods {
+    for row in rows(plan) {
+        let paper = plan.experiment.methods.iter().find(|m| m.name == row);
         for s in &plan.experiment.settings {
             let planned = plan
                 .cells
                 .iter()
-                .filter(|c| c.method == m.name && c.setting == s.name)
+                .filter(|c| c.method == row && c.setting == s.name)
                 .count();
             let done: Vec<&CellResult> = cells
                 .iter()
-                .filter(|c| c.method == m.name && c.setting == s.name)
+                .filter(|c| c.method == row && c.setting == s.name)
                 .collect();
             let ran: Vec<&&CellResult> = done.iter().filter(|c| c.skipped.is_none()).collect();
             let rates: Vec<f64> = ran.iter().map(|c| c.success_rate).collect();
             let (rate_mean, rate_ci95) = mean_ci95(&rates);
             let calls: f64 = ran.len().max(1) as f64;
+            let (successes, attempts) = (
+                ran.iter().map(|c| c.successes).sum::<u32>(),
+                ran.iter().map(|c| c.attempts).sum::<u32>(),
+            );
+            let mut scores = RoundScores::default();
+            for c in &ran {
+                scores.merge(&RoundScores {
+                    rounds: c.rounds,
+                    sum: c.mean_score * c.rounds as f64,
+                    sum_sq: c.score_sq_sum,
+                });
+            }
+            let (pooled_rate, interval95) = match s.task {
+                TaskKind::PickPlace => (
+                    successes as f64 / attempts.max(1) as f64,
+                    wilson95(successes, attempts),
+                ),
+                _ => (scores.mean(), scores.ci95()),
+            };
             entries.push(Entry {
-                method: m.name.clone(),
+                method: row.clone(),
                 setting: s.name.clone(),
                 group: s.group.clone(),
                 task: s.task,
                 finished: ran.len(),
                 planned,
-                successes: ran.iter().map(|c| c.successes).sum(),
-                attempts: ran.iter().map(|c| c.attempts).sum(),
+                successes,
+                attempts,
                 rounds: ran.iter().map(|c| c.rounds).sum(),
                 rate_mean,
                 rate_ci95,
+                pooled_rate,
+                interval95,
+                episodes: ran.iter().map(|c| c.episodes).sum(),
+                control: paper.is_none(),
                 policy_ms_mean: ran.iter().map(|c| c.policy_ms_mean).sum::<f64>() / calls,
-                paper: m.paper.get(&s.name).cloned(),
+                paper: paper.and_then(|m| m.paper.get(&s.name).cloned()),
                 skipped: done.iter().find_map(|c| c.skipped.clone()),
             });
         }
@@ -225,8 +246,11 @@ pub fn write_report(
         "# {title}\n\n{}\n\nExperiment `{}` ({}), profile `{}`, idp3 {}: {} of {} cells finished. \
          Each entry is ours, then the paper's number in parentheses. Pick&Place: successful grasps / \
          grasp attempts, summed over episodes and replicates; Pour and Wipe: the mean round score \
-         (the fraction of particles poured, of dirt wiped). Square brackets: the 95% confidence \
-         interval of the per-replicate success rate.\n",
+         (the fraction of particles poured, of dirt wiped). Square brackets: the 95% interval \
+         (Wilson's for successes / attempts, Student's t over rounds for a score). The rows marked \
+         (control) calibrate the table: the scripted operator through the same evaluation (what a \
+         competent controller gets) and the first method with its camera frozen at each episode's \
+         first frame (what the task gives away without vision).\n",
         plan.experiment.description.trim(),
         c.experiment,
         plan.source,
@@ -261,14 +285,15 @@ pub fn write_report(
             .iter()
             .map(|s| (s.name.clone(), Vec::new()))
             .collect();
-        for m in &plan.experiment.methods {
-            md.push_str(&format!("| {} |", m.name));
+        let row_names = rows(plan);
+        for m in &row_names {
+            md.push_str(&format!("| {m} |"));
             let (mut ts, mut ta, mut ps, mut pa, mut paper_total) = (0u32, 0u32, 0.0, 0.0, true);
             for (k, s) in settings.iter().enumerate() {
                 let e = c
                     .entries
                     .iter()
-                    .find(|e| e.method == m.name && e.setting == s.name)
+                    .find(|e| &e.method == m && e.setting == s.name)
                     .expect("an entry per method and setting");
                 let paper = e
                     .paper
@@ -289,8 +314,8 @@ pub fn write_report(
                     None => paper_total = false,
                 }
                 chart_groups[k].1.push((e.finished > 0).then(|| Bar {
-                    value: e.rate_mean,
-                    interval: e.rate_ci95,
+                    value: e.pooled_rate,
+                    interval: e.interval95,
                     reference: e.paper.as_deref().and_then(paper_rate),
                 }));
             }
@@ -300,7 +325,10 @@ pub fn write_report(
                 } else {
                     String::new()
                 };
-                md.push_str(&format!(" {ts}/{ta}{paper} |"));
+                let wilson = wilson95(ts, ta)
+                    .map(|(lo, hi)| format!(" [{lo:.2}, {hi:.2}]"))
+                    .unwrap_or_default();
+                md.push_str(&format!(" {ts}/{ta}{wilson}{paper} |"));
             }
             md.push('\n');
         }
@@ -312,12 +340,7 @@ pub fn write_report(
                 bars: bars.clone(),
             })
             .collect();
-        let legend: Vec<&str> = plan
-            .experiment
-            .methods
-            .iter()
-            .map(|m| m.name.as_str())
-            .collect();
+        let legend: Vec<&str> = row_names.iter().map(String::as_str).collect();
         let (w, h) = (900u32, 460u32);
         let img = bar_chart(
             w,
@@ -343,12 +366,16 @@ pub fn write_report(
     let timing: Vec<&Entry> = c.entries.iter().filter(|e| e.finished > 0).collect();
     if !timing.is_empty() {
         md.push_str(
-            "\n## Policy latency\n\n| Method | Setting | ms per action chunk |\n|---|---|---|\n",
+            "\n## Protocol and policy latency\n\n| Row | Setting | episodes | rounds per episode | ms per action chunk |\n|---|---|---|---|---|\n",
         );
         for e in timing {
             md.push_str(&format!(
-                "| {} | {} | {:.1} |\n",
-                e.method, e.setting, e.policy_ms_mean
+                "| {} | {} | {} | {:.1} | {:.1} |\n",
+                e.method,
+                e.setting,
+                e.episodes,
+                e.rounds as f64 / e.episodes.max(1) as f64,
+                e.policy_ms_mean
             ));
         }
     }
@@ -369,7 +396,7 @@ pub fn write_report(
     written.push(report);
 
     let mut csv = String::from(
-        "index,id,method,setting,group,task,replicate,status,successes,attempts,rounds,success_rate,mean_score,policy_ms_mean,train_seed,eval_seed\n",
+        "index,id,method,controller,setting,group,task,replicate,status,successes,attempts,rounds,episodes,success_rate,ci95_low,ci95_high,mean_score,policy_ms_mean,train_seed,eval_seed\n",
     );
     let by_index: BTreeMap<usize, &CellResult> = c.cells.iter().map(|r| (r.index, r)).collect();
     for cell in &plan.cells {
@@ -381,10 +408,11 @@ pub fn write_report(
         };
         let num = |f: &dyn Fn(&CellResult) -> String| r.map(|r| f(r)).unwrap_or_default();
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{},{},{},{}\n",
             cell.index,
             cell.id,
             csv_field(&cell.method),
+            format!("{:?}", cell.controller).to_lowercase(),
             csv_field(&cell.setting),
             csv_field(&cell.group),
             cell.task.name(),
@@ -392,7 +420,14 @@ pub fn write_report(
             num(&|r| r.successes.to_string()),
             num(&|r| r.attempts.to_string()),
             num(&|r| r.rounds.to_string()),
+            num(&|r| r.episodes.to_string()),
             num(&|r| format!("{:.6}", r.success_rate)),
+            num(&|r| r
+                .interval95
+                .map_or(String::new(), |(lo, _)| format!("{lo:.6}"))),
+            num(&|r| r
+                .interval95
+                .map_or(String::new(), |(_, hi)| format!("{hi:.6}"))),
             num(&|r| format!("{:.6}", r.mean_score)),
             num(&|r| format!("{:.3}", r.policy_ms_mean)),
             num(&|r| r.train_seed.to_string()),

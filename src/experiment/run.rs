@@ -16,10 +16,9 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::plan::{Cell, DemoStage, Plan, TrainStage};
+use super::plan::{Cell, CellController, DemoStage, Plan, TrainStage};
 use super::ExperimentError;
 
 /// A lock not refreshed for this long belongs to a dead worker.
@@ -78,8 +77,17 @@ pub struct CellResult {
     pub successes: u32,
     pub attempts: u32,
     pub mean_score: f64,
+    /// Sum of the squared round scores (with `rounds` and `mean_score`, a mean score's interval).
+    #[serde(default)]
+    pub score_sq_sum: f64,
     /// Pick&Place: successes / attempts; Pour and Wipe: the mean round score.
     pub success_rate: f64,
+    /// Its 95% interval (Wilson for Pick&Place, Student's t over rounds for a score).
+    #[serde(default)]
+    pub interval95: Option<(f64, f64)>,
+    /// Evaluation episodes (rounds / episodes: how many rounds an episode held).
+    #[serde(default)]
+    pub episodes: usize,
     pub policy_ms_mean: f64,
     pub train_seed: u64,
     pub eval_seed: u64,
@@ -372,42 +380,89 @@ pub fn run_cell(
         successes: 0,
         attempts: 0,
         mean_score: 0.0,
+        score_sq_sum: 0.0,
         success_rate: 0.0,
+        interval95: None,
+        episodes: 0,
         policy_ms_mean: 0.0,
         train_seed: 0,
         eval_seed: 0,
         final_loss: None,
     };
-    if let (Some(train_key), Some(eval)) = (&cell.train_key, &cell.eval) {
+    if let Some(eval) = &cell.eval {
         let missing = |what: &str, key: &str| ExperimentError::Sweep {
             dir: dirs.root.display().to_string(),
             message: format!("plan.json: cell {index} names {what} {key}, which the plan lacks"),
         };
-        let demo = plan
-            .demo(&cell.demo_key)
-            .ok_or_else(|| missing("demonstrations", &cell.demo_key))?;
-        let train = plan
-            .train(train_key)
-            .ok_or_else(|| missing("training", train_key))?;
+        let cell_err = |what: &str, e: &dyn std::fmt::Display| ExperimentError::Cell {
+            cell: cell.id[..12].to_string(),
+            what: what.into(),
+            message: e.to_string(),
+        };
         let label = format!("cell {index} {} / {}", cell.method, cell.setting);
         let tagged = |m: &str| status(&format!("{label}: {m}"));
-        let demos_dir = demos_stage(demo, dirs, &tagged)?;
-        let (run_dir, loss) = train_stage(train, &demos_dir, dirs, &tagged)?;
+        let demos_dir = match cell.controller {
+            CellController::Operator => None,
+            _ => {
+                let demo = plan
+                    .demo(&cell.demo_key)
+                    .ok_or_else(|| missing("demonstrations", &cell.demo_key))?;
+                Some(demos_stage(demo, dirs, &tagged)?)
+            }
+        };
+        let trained = match (&cell.train_key, &demos_dir) {
+            (Some(train_key), Some(demos_dir)) => {
+                let train = plan
+                    .train(train_key)
+                    .ok_or_else(|| missing("training", train_key))?;
+                let (run_dir, loss) = train_stage(train, demos_dir, dirs, &tagged)?;
+                result.train_seed = train.train.seed;
+                result.final_loss = Some(loss);
+                Some(run_dir)
+            }
+            _ => None,
+        };
         tagged("evaluating");
-        let mut policy =
-            crate::policy::load_policy(&run_dir, eval.seed).map_err(|e| ExperimentError::Cell {
-                cell: cell.id[..12].to_string(),
-                what: "loading the trained policy".into(),
-                message: e.to_string(),
-            })?;
+        let mut policy = match &trained {
+            Some(run_dir) => Some(
+                crate::policy::load_policy(run_dir, eval.seed)
+                    .map_err(|e| cell_err("loading the trained policy", &e))?,
+            ),
+            None => None,
+        };
+        let controller = match (cell.controller, policy.as_mut()) {
+            (CellController::Policy, Some(p)) => crate::eval::EvalController::Policy(p.as_mut()),
+            (CellController::Blind, Some(p)) => crate::eval::EvalController::Blind(p.as_mut()),
+            (CellController::Operator, _) => crate::eval::EvalController::operator(),
+            (CellController::Replay, _) => {
+                let demo =
+                    crate::demos::demo_path(demos_dir.as_deref().unwrap_or(Path::new(".")), 0);
+                let model = eval
+                    .scene
+                    .robot_model()
+                    .map_err(|e| cell_err("the replay's robot model", &e))?;
+                let layout = crate::robot::JointLayout::action25(&model)
+                    .map_err(|e| cell_err("the replay's action layout", &e))?;
+                crate::eval::EvalController::Replay(
+                    crate::control::ReplayController::load_actions(&demo, &layout)
+                        .map_err(|e| cell_err("reading the demonstration to replay", &e))?,
+                )
+            }
+            (c, None) => {
+                return Err(cell_err(
+                    "planning",
+                    &format!("a {c:?} cell needs a trained policy and names none"),
+                ))
+            }
+        };
         let config = crate::eval::EvalConfig {
             episodes: eval.episodes,
             steps: eval.steps,
             ..Default::default()
         };
         let steps = eval.steps;
-        let s = crate::eval::evaluate(
-            policy.as_mut(),
+        let s = crate::eval::evaluate_controller(
+            controller,
             &eval.scene,
             cell.task,
             eval.view,
@@ -425,20 +480,17 @@ pub fn run_cell(
                 }
             },
         )
-        .map_err(|e| ExperimentError::Cell {
-            cell: cell.id[..12].to_string(),
-            what: "evaluation".into(),
-            message: e.to_string(),
-        })?;
+        .map_err(|e| cell_err("evaluation", &e))?;
         result.rounds = s.rounds;
         result.successes = s.successes;
         result.attempts = s.attempts;
         result.mean_score = s.mean_score;
+        result.score_sq_sum = s.episodes.iter().map(|e| e.score_sq_sum).sum();
         result.success_rate = s.success_rate;
+        result.interval95 = s.interval95;
+        result.episodes = s.episodes.len();
         result.policy_ms_mean = s.policy_ms_mean;
-        result.train_seed = train.train.seed;
         result.eval_seed = eval.seed;
-        result.final_loss = Some(loss);
     }
     let bytes =
         serde_json::to_vec_pretty(&result).map_err(|e| ExperimentError::file(&result_path, e))?;
@@ -448,7 +500,10 @@ pub fn run_cell(
 }
 
 /// Runs every unfinished cell on `jobs` workers (cells sharing a stage wait for it). A failing
-/// cell does not stop the others; its error is returned beside the finished results.
+/// cell does not stop the others; its error is returned beside the finished results. The cores of
+/// the process-wide pool are split between the jobs: each cell's training and inference run on a
+/// pool of `threads / jobs` workers (at least one), so one job uses every core and two jobs on two
+/// cores use one each instead of four threads fighting for two.
 pub fn run_all(
     plan: &Plan,
     dirs: &SweepDirs,
@@ -456,27 +511,46 @@ pub fn run_all(
     status: Status<'_>,
     on_done: &(dyn Fn(&CellResult) + Sync),
 ) -> Result<Vec<Result<CellResult, ExperimentError>>, ExperimentError> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(jobs.max(1))
-        .build()
-        .map_err(|e| ExperimentError::Sweep {
-            dir: dirs.root.display().to_string(),
-            message: format!("cannot start {jobs} workers: {e}"),
-        })?;
-    Ok(pool.install(|| {
+    // `jobs` OS threads take cells in index order; each cell's work runs on its own pool of
+    // `threads / jobs` workers. (Not a rayon pool of `jobs` workers: a rayon worker that waits
+    // for another pool runs its own pool's queued jobs meanwhile, so one job would start cells
+    // while its first is still training.)
+    let jobs = jobs.max(1);
+    let per_job = (rayon::current_num_threads() / jobs).max(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<Result<CellResult, ExperimentError>>>> =
         (0..plan.cells.len())
-            .into_par_iter()
-            .with_max_len(1)
-            .map(|i| {
-                let r = run_cell(plan, dirs, i, status);
+            .map(|_| std::sync::Mutex::new(None))
+            .collect();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.min(plan.cells.len().max(1)) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= plan.cells.len() {
+                    break;
+                }
+                let r = crate::util::with_threads(per_job, || run_cell(plan, dirs, i, status))
+                    .map_err(|message| ExperimentError::Sweep {
+                        dir: dirs.root.display().to_string(),
+                        message,
+                    })
+                    .and_then(|r| r);
                 match &r {
                     Ok(c) => on_done(c),
                     Err(e) => tracing::error!(cell = i, "{e}"),
                 }
-                r
-            })
-            .collect()
-    }))
+                *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+            });
+        }
+    });
+    Ok(results
+        .into_iter()
+        .map(|m| {
+            m.into_inner()
+                .unwrap_or_else(|e| e.into_inner())
+                .expect("every cell index is taken by one worker")
+        })
+        .collect())
 }
 
 /// The cell index of an array task: `--index`, else the scheduler's variables in order.

@@ -14,8 +14,8 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use burn::module::AutodiffModule;
-use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::module::{AutodiffModule, ModuleMapper, Param};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, Optimizer};
 use burn::record::{BinFileRecorder, FullPrecisionSettings, Recorder};
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
@@ -42,6 +42,11 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     pub log_every: usize,
     pub seed: u64,
+    /// Data parallelism: each batch is split into this many shards whose losses and gradients are
+    /// computed concurrently on the thread pool and summed in a fixed order. The result depends on
+    /// the shard count, never on the thread count, so a seed trains the same on 1, 2 or 64 cores;
+    /// 1 is the unsplit batch (what a GPU wants).
+    pub shards: usize,
 }
 
 impl TrainConfig {
@@ -69,6 +74,7 @@ impl Default for TrainConfig {
             checkpoint_every: 100,
             log_every: 10,
             seed: 0,
+            shards: 2,
         }
     }
 }
@@ -243,8 +249,8 @@ fn batch<B: burn::tensor::backend::Backend>(
 /// deployed (EMA) model is saved and read back. iDP3, DP3 and DP all train through
 /// [`run_training`], so the optimizer, schedules, EMA, metrics, checkpoints and `--resume` are
 /// one code path.
-pub trait TrainTask<B: AutodiffBackend> {
-    type Model: AutodiffModule<B> + Clone;
+pub trait TrainTask<B: AutodiffBackend>: Sync {
+    type Model: AutodiffModule<B> + Clone + Send + Sync;
     /// A fresh model whose initial weights depend only on `seed`.
     fn init(&self, device: &B::Device, seed: u64) -> Result<Self::Model, PolicyError>;
     /// Re-applies what a weight record does not hold (frozen parameters) after a resume.
@@ -465,8 +471,13 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
         .map_err(|e| io(&metrics_path, e))?;
 
     while state.step < tc.steps {
-        let loss = task.loss(&model, tc.batch_size, &mut state.rng, device);
-        let value: f32 = loss.clone().into_scalar().elem();
+        let (value, grads) = sharded_step(
+            &model,
+            tc.batch_size,
+            tc.shards,
+            &mut state.rng,
+            |m, samples, rng| task.loss(m, samples.len(), rng, device),
+        );
         if !value.is_finite() {
             return Err(PolicyError::Config(format!(
                 "train: the loss is {value} at step {}",
@@ -474,7 +485,6 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
             )));
         }
         let lr = tc.lr * cosine_with_warmup(state.step, tc.warmup_steps, tc.steps);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(lr, model, grads);
         state.step += 1;
         state.loss = value;
@@ -502,6 +512,88 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
         final_loss: state.loss,
         run_dir: run_dir.to_path_buf(),
     })
+}
+
+/// A module's trainable parameters as new autodiff leaves (same parameter ids, values and frozen
+/// flags), so each shard records its own graph: two shards never share a node.
+struct FreshLeaves;
+
+impl<B: AutodiffBackend> ModuleMapper<B> for FreshLeaves {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let (id, tensor, mapper) = param.consume();
+        let trainable = tensor.is_require_grad();
+        let leaf = tensor.detach();
+        Param::from_mapped_value(
+            id,
+            if trainable { leaf.require_grad() } else { leaf },
+            mapper,
+        )
+    }
+}
+
+/// The loss value and gradients of one training step on a batch of `batch` samples, split into
+/// `shards` shards run concurrently on the current thread pool (see [`TrainConfig::shards`]).
+/// `loss(model, samples, rng)` is the mean loss of the batch's samples `samples`; each shard's is
+/// weighted by its share of the batch, so the summed gradient is the whole batch's. Shard `k`
+/// draws from its own generator derived from one draw of `rng`, and the gradients are summed in
+/// shard order: the result depends on `shards`, never on the thread count. With one shard this
+/// is exactly the unsplit step, drawing from `rng` directly.
+pub fn sharded_step<B, M>(
+    model: &M,
+    batch: usize,
+    shards: usize,
+    rng: &mut Rng,
+    loss: impl Fn(&M, std::ops::Range<usize>, &mut Rng) -> Tensor<B, 1> + Sync,
+) -> (f32, GradientsParams)
+where
+    B: AutodiffBackend,
+    M: AutodiffModule<B> + Clone + Send + Sync,
+{
+    let shards = shards.clamp(1, batch.max(1));
+    if shards == 1 {
+        let l = loss(model, 0..batch, rng);
+        let value: f32 = l.clone().into_scalar().elem();
+        return (value, GradientsParams::from_grads(l.backward(), model));
+    }
+    let seed = rng.next_u64();
+    let (base, extra) = (batch / shards, batch % shards);
+    let start = |k: usize| k * base + k.min(extra);
+    let shard = |k: usize| {
+        let samples = start(k)..start(k + 1);
+        let weight = samples.len() as f64 / batch as f64;
+        let shard_model = model.clone().map(&mut FreshLeaves);
+        let mut shard_rng = Rng::derive(seed, &format!("shard-{k}"));
+        let l = loss(&shard_model, samples, &mut shard_rng);
+        let value: f32 = l.clone().into_scalar().elem();
+        let grads = GradientsParams::from_grads(l.mul_scalar(weight).backward(), &shard_model);
+        (value * weight as f32, grads)
+    };
+    // Shards run on their own OS threads, not as rayon tasks: a rayon worker waiting inside a
+    // backend kernel may run another queued task on its stack, and burn's autodiff holds its
+    // graph locks across kernels, so a stolen shard could wait on a lock its own thread holds.
+    // The kernels' own parallelism still goes to the rayon pool. With one worker in the pool
+    // (`--threads 1`, or a sweep job's share), the shards run one after another.
+    let parts: Vec<(f32, GradientsParams)> = if rayon::current_num_threads() <= 1 {
+        (0..shards).map(shard).collect()
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (1..shards).map(|k| scope.spawn(move || shard(k))).collect();
+            let mut parts = vec![shard(0)];
+            parts.extend(
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
+            );
+            parts
+        })
+    };
+    let mut sum = GradientsAccumulator::<M>::new();
+    let mut value = 0.0f32;
+    for (v, g) in parts {
+        value += v;
+        sum.accumulate(model, g);
+    }
+    (value, sum.grads())
 }
 
 /// Draws `loss_curve.png` (log-scale loss against step) from the metrics file, so a run shows

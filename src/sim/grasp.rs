@@ -1,14 +1,31 @@
-//! Grasp assist: how a closed Inspire hand holds an object.
+//! How a closed Inspire hand holds an object: one grasp model for every task, read by
+//! demonstrations, evaluation and deployment alike.
 //!
 //! Rapier with one solver iteration (the speed recipe) cannot hold an 80 g cup by finger friction
 //! reliably: five 7 mm capsules on a 5-DoF arm whose wrist pitch and roll iDP3 never commands give
-//! a grasp that depends on millimetre-level finger placement. The harness therefore uses the
-//! common simulator rule of a "weld on closure": when a hand's *commanded* closure passes
-//! [`GraspConfig::close_at`] while its grasp point lies within [`GraspConfig::capture_distance`]
-//! of an object's surface, the object turns kinematic and follows the hand rigidly; when the
-//! commanded closure falls below [`GraspConfig::release_at`], it turns dynamic again with the
-//! hand's velocity. The fingers still move and collide physically, the rule never moves an object
-//! the hand is not at, and it is deterministic. Task monitors read grasps from here.
+//! a grasp that depends on millimetre-level finger placement. The harness therefore assists a
+//! grasp, but only one a hand really makes:
+//! - **Taking** needs contact: during [`GraspConfig::close_window`] seconds after the hand's
+//!   *commanded* closure rises through [`GraspConfig::close_at`], an object is taken once the
+//!   thumb and at least one finger touch it (Rapier's contact graph) with the grasp point within
+//!   [`GraspConfig::capture_distance`] of its surface. A hand that closed before it arrived, or
+//!   that hovers half-closed, takes nothing; Pour's particles never touch the hand and are never
+//!   taken.
+//! - **Holding** is a force-limited attachment, not a weld: the object stays a dynamic body
+//!   driven each step toward its pose in the hand (taken at the moment of capture, so it turns
+//!   with the wrist in every task) by at most [`GraspConfig::hold_force`] and
+//!   [`GraspConfig::hold_torque`], the Inspire RH56's grip. It still collides with the world:
+//!   pressed into the table it stops there. When contact or load holds it back by more than
+//!   [`GraspConfig::slip_distance`], it slides in the fingers (its place in the hand is taken
+//!   anew), and when the grasp point has slid off it by more than the capture distance it slips
+//!   out; when it is twisted by more than [`GraspConfig::slip_angle`] it pivots in the grasp, so
+//!   a tilted cup pressed onto the table rights itself as it would between real fingers.
+//! - **Letting go**: the commanded closure falls below [`GraspConfig::release_at`]. A released
+//!   object touches the robot again once it is clear of the hand.
+//!
+//! With `enabled = false` there is no assist at all: objects move only by the fingers' contact
+//! and friction (the friction-only mode). The rules are deterministic. Task monitors read grasps
+//! from here.
 
 use rapier3d::math::{Pose, Vector};
 use rapier3d::prelude::*;
@@ -38,13 +55,13 @@ pub fn hand_link_name(side: Side) -> &'static str {
     }
 }
 
-/// When a hand takes and lets go of an object.
+/// When a hand takes and lets go of an object, and how firmly it holds it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GraspConfig {
-    /// Off: objects move only by contact forces.
+    /// Off: no assist; objects move only by contact forces and friction (friction-only mode).
     pub enabled: bool,
-    /// Commanded closure (0 open, 1 closed) above which a hand takes an object.
+    /// Commanded closure (0 open, 1 closed) the hand must rise through to take an object.
     pub close_at: f32,
     /// Commanded closure below which a held object is let go.
     pub release_at: f32,
@@ -52,10 +69,25 @@ pub struct GraspConfig {
     /// (0 = the grasp point inside solid material). A cup is hollow: on its axis the grasp point
     /// is a wall's distance, 3 cm for the lab cup, from the nearest surface.
     pub capture_distance: f32,
-    /// Whether a held object turns with the hand. Off (the default), it keeps the orientation it
-    /// had when taken and only follows the grasp point, as a person keeps a cup level whatever
-    /// their wrist does; the Pour task turns it on, since tipping the cup is the point.
-    pub follow_rotation: bool,
+    /// Seconds after the closure rose through `close_at` during which the closing fingers may
+    /// take an object they touch; later, the hand is closed and sweeping, and takes nothing.
+    pub close_window: f64,
+    /// Whether the thumb and a finger must touch the object to take it (off: the grasp point's
+    /// distance alone decides, the old weld-on-closure rule, kept for comparison).
+    pub require_contact: bool,
+    /// Largest force (N) the grasp applies to keep the object in the hand. The RH56's rated grip
+    /// is 10 N per finger and 15 N at the thumb; with a friction coefficient near 0.5 that holds
+    /// about 25 N against slipping.
+    pub hold_force: f32,
+    /// Largest torque (N m) the grasp applies against twisting: a few newtons of grip at the ~3 cm
+    /// lever of the contacts, enough to carry a 0.3 kg bottle tilted by 20 degrees, not enough to
+    /// keep a cup tilted that is pressed onto the table by its rim.
+    pub hold_torque: f32,
+    /// The object slides in the fingers when held back from its place in the hand by more than
+    /// this (m).
+    pub slip_distance: f32,
+    /// The object pivots in the grasp when twisted from its place in the hand by more than this (rad).
+    pub slip_angle: f32,
 }
 
 impl Default for GraspConfig {
@@ -65,7 +97,12 @@ impl Default for GraspConfig {
             close_at: 0.3,
             release_at: 0.2,
             capture_distance: 0.04,
-            follow_rotation: false,
+            close_window: 1.0,
+            require_contact: true,
+            hold_force: 25.0,
+            hold_torque: 0.3,
+            slip_distance: 0.01,
+            slip_angle: 0.5,
         }
     }
 }
@@ -90,6 +127,22 @@ impl GraspConfig {
                 self.capture_distance
             ));
         }
+        if !(self.close_window > 0.0 && self.close_window.is_finite()) {
+            return Err(format!(
+                "grasp.close_window = {} s is not a positive time",
+                self.close_window
+            ));
+        }
+        for (name, v) in [
+            ("hold_force", self.hold_force),
+            ("hold_torque", self.hold_torque),
+            ("slip_distance", self.slip_distance),
+            ("slip_angle", self.slip_angle),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("grasp.{name} = {v} is not a positive number"));
+            }
+        }
         Ok(())
     }
 }
@@ -98,10 +151,11 @@ impl GraspConfig {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Held {
     pub object: usize,
-    /// Object pose in the hand base link frame, fixed at the moment of capture.
+    /// The hand's capture count when it took the object: a new grasp is a new number, also when
+    /// the same object is taken again between two looks.
+    pub capture: u32,
+    /// Object pose in the hand base link frame: fixed at capture, taken anew when it pivots.
     pub relative: Pose,
-    /// World offset of the object's frame from the grasp point at capture (level carry).
-    pub offset: Vector,
 }
 
 /// Per-hand grasp state.
@@ -109,6 +163,8 @@ pub struct Held {
 pub(crate) struct GraspState {
     pub config: GraspConfig,
     pub hands: [HandSlot; 2],
+    /// Released objects that do not touch the robot yet: (object, hand) until clear of that hand.
+    pub releasing: Vec<(usize, Side)>,
 }
 
 #[derive(Clone, Debug)]
@@ -118,6 +174,13 @@ pub(crate) struct HandSlot {
     /// The four finger joints (little, ring, middle, index) whose mean commanded opening is the
     /// hand's closure.
     pub fingers: [(usize, f32, f32); 4],
+    /// The links of the thumb and of the four fingers (what must touch an object to take it).
+    pub thumb_links: Vec<LinkId>,
+    pub finger_links: Vec<LinkId>,
+    /// When the commanded closure last rose through `close_at` (None while open).
+    pub closed_since: Option<f64>,
+    /// Objects taken so far.
+    pub captures: u32,
     pub held: Option<Held>,
 }
 
@@ -138,16 +201,41 @@ impl GraspState {
                 })?;
                 fingers[k] = (j, l.lower, l.upper);
             }
+            let links = |names: &[&str]| -> Result<Vec<LinkId>, RobotError> {
+                names
+                    .iter()
+                    .map(|n| model.require_link(&format!("{p}{n}")))
+                    .collect()
+            };
             Ok(HandSlot {
                 side,
                 link: model.require_link(hand_link_name(side))?,
                 fingers,
+                thumb_links: links(&[
+                    "thumb_proximal_base",
+                    "thumb_proximal",
+                    "thumb_intermediate",
+                    "thumb_distal",
+                ])?,
+                finger_links: links(&[
+                    "index_proximal",
+                    "index_intermediate",
+                    "middle_proximal",
+                    "middle_intermediate",
+                    "ring_proximal",
+                    "ring_intermediate",
+                    "pinky_proximal",
+                    "pinky_intermediate",
+                ])?,
+                closed_since: None,
+                captures: 0,
                 held: None,
             })
         };
         Ok(Self {
             config,
             hands: [slot(Side::Left)?, slot(Side::Right)?],
+            releasing: Vec::new(),
         })
     }
 }

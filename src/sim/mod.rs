@@ -478,8 +478,13 @@ impl Simulator {
         for k in 0..2 {
             if self.grasp.hands[k].held.map(|h| h.object) == Some(index) {
                 self.grasp.hands[k].held = None;
-                self.let_go(index);
             }
+        }
+        // Put down away from the hands: it touches the robot again at once.
+        self.grasp.releasing.retain(|&(o, _)| o != index);
+        let c = self.env.objects[index].collider;
+        if self.env.objects[index].kind != "particle" {
+            self.world.colliders[c].set_collision_groups(world::env_groups());
         }
         let b = &mut self.world.bodies[self.env.objects[index].body];
         b.set_position(
@@ -557,73 +562,183 @@ impl Simulator {
         );
     }
 
-    /// Returns a held object to the physics: dynamic again, touching the robot again. It keeps
-    /// the velocity it had as a kinematic body (the hand's), so a released cup moves on as let go.
-    fn let_go(&mut self, object: usize) {
-        let o = &self.env.objects[object];
-        self.world.bodies[o.body].set_body_type(RigidBodyType::Dynamic, true);
-        self.world.colliders[o.collider].set_collision_groups(world::env_groups());
+    /// Lets go of a held object: it touches the robot again once it is clear of the hand (see
+    /// [`Self::restore_released`]), so a cup let go among the fingers is not flung by them.
+    fn let_go(&mut self, object: usize, side: Side) {
+        tracing::debug!(
+            time = self.time,
+            object,
+            ?side,
+            tilt = task::tilt(self, object),
+            "grasp: let go"
+        );
+        self.grasp.releasing.push((object, side));
     }
 
-    /// The grasp assist, once per physics step (see [`grasp`]): captures, releases and moves held
-    /// objects with their hands.
+    /// Released objects clear of the hand that let them go collide with the robot again.
+    fn restore_released(&mut self) {
+        const CLEAR: f32 = 0.06;
+        let mut k = 0;
+        while k < self.grasp.releasing.len() {
+            let (o, side) = self.grasp.releasing[k];
+            let still_held = self
+                .grasp
+                .hands
+                .iter()
+                .any(|h| h.held.map(|h| h.object) == Some(o));
+            if still_held {
+                self.grasp.releasing.swap_remove(k);
+            } else if self.distance_to_object(o, self.grasp_point(side)) > CLEAR {
+                let c = self.env.objects[o].collider;
+                self.world.colliders[c].set_collision_groups(world::env_groups());
+                self.grasp.releasing.swap_remove(k);
+            } else {
+                k += 1;
+            }
+        }
+    }
+
+    /// Whether the thumb and at least one finger of `slot`'s hand touch collider `c` now.
+    fn pinches(&self, slot: &grasp::HandSlot, c: ColliderHandle) -> bool {
+        let (mut thumb, mut finger) = (false, false);
+        for pair in self.world.narrow_phase.contact_pairs_with(c) {
+            if !pair.has_any_active_contact() {
+                continue;
+            }
+            let other = if pair.collider1 == c {
+                pair.collider2
+            } else {
+                pair.collider1
+            };
+            if let Some(&(link, _)) = self.collider_links.get(&other) {
+                thumb |= slot.thumb_links.contains(&link);
+                finger |= slot.finger_links.contains(&link);
+            }
+        }
+        thumb && finger
+    }
+
+    /// The grasp assist, once per physics step before it (see [`grasp`]): closure edges, captures
+    /// by contact, the force-limited hold, slips and releases.
     fn update_grasps(&mut self) {
         if !self.grasp.config.enabled {
             return;
         }
+        self.restore_released();
         let t = self.time;
+        let dt = self.config.dt() as f32;
+        let cfg = self.grasp.config.clone();
         for k in 0..2 {
             let slot = &self.grasp.hands[k];
+            let side = slot.side;
             let closure = slot.closure(|j| self.robot.reference.at(j, t).0);
+            if closure < cfg.release_at {
+                self.grasp.hands[k].closed_since = None;
+            } else if closure >= cfg.close_at && slot.closed_since.is_none() {
+                self.grasp.hands[k].closed_since = Some(t);
+            }
+            let slot = &self.grasp.hands[k];
             let hand = self.robot.link_pose(&self.world.bodies, slot.link);
             match slot.held {
-                Some(h) if closure < self.grasp.config.release_at => {
+                Some(h) if closure < cfg.release_at => {
                     self.grasp.hands[k].held = None;
-                    self.let_go(h.object);
+                    self.let_go(h.object, side);
                 }
                 Some(h) => {
-                    let b = &mut self.world.bodies[self.env.objects[h.object].body];
-                    let next = if self.grasp.config.follow_rotation {
-                        hand * h.relative
-                    } else {
-                        // Level carry: the object keeps its orientation and its world offset
-                        // from the grasp point.
-                        let point = hand.transform_point(grasp::grasp_offset(slot.side));
-                        Pose::from_parts(point + h.offset, b.position().rotation)
+                    let hand_body = self.robot.link_bodies[slot.link]
+                        .expect("every link has a body")
+                        .handle;
+                    let target = hand * h.relative;
+                    let (v_ff, w_ff) = {
+                        let hb = &self.world.bodies[hand_body];
+                        (hb.velocity_at_point(target.translation), hb.angvel())
                     };
-                    b.set_next_kinematic_position(next);
+                    let b = &mut self.world.bodies[self.env.objects[h.object].body];
+                    let pose = *b.position();
+                    let lag = target.translation - pose.translation;
+                    let mut h = h;
+                    if lag.length() > cfg.slip_distance {
+                        // Held back (by the table, a wall, its load) beyond what friction holds:
+                        // it slides in the fingers and is held where it now is.
+                        let relative = hand.inverse() * pose;
+                        h.relative = Pose::from_parts(relative.translation, h.relative.rotation);
+                        self.grasp.hands[k].held = Some(h);
+                        let point = hand.transform_point(grasp::grasp_offset(side));
+                        if self.distance_to_object(h.object, point) > cfg.capture_distance {
+                            tracing::debug!(time = t, object = h.object, "grasp: slipped out");
+                            self.grasp.hands[k].held = None;
+                            self.let_go(h.object, side);
+                        }
+                        continue;
+                    }
+                    let m = b.mass().max(1e-4);
+                    let (v, w) = (b.linvel(), b.angvel());
+                    let gravity = self.world.gravity;
+                    let dv = (lag / dt + v_ff - v - gravity * dt)
+                        .clamp_length_max(cfg.hold_force * dt / m);
+                    b.set_linvel(v + dv, true);
+                    let twist = target.rotation * pose.rotation.inverse();
+                    let twist = if twist.w < 0.0 { -twist } else { twist };
+                    let angle = twist.to_scaled_axis();
+                    if angle.length() > cfg.slip_angle {
+                        // Twisted in the fingers beyond their grip (a tilted cup set down on the
+                        // table rights itself): it pivots and is held there.
+                        let relative = hand.inverse() * pose;
+                        h.relative = Pose::from_parts(h.relative.translation, relative.rotation);
+                        self.grasp.hands[k].held = Some(h);
+                        continue;
+                    }
+                    let inv = b.mass_properties().local_mprops.inv_principal_inertia;
+                    let inertia = [inv.x, inv.y, inv.z]
+                        .iter()
+                        .filter(|&&i| i > 0.0)
+                        .map(|&i| 1.0 / i)
+                        .fold(1e-6f32, f32::max);
+                    let dw =
+                        (angle / dt + w_ff - w).clamp_length_max(cfg.hold_torque * dt / inertia);
+                    b.set_angvel(w + dw, true);
                 }
-                None if closure >= self.grasp.config.close_at => {
-                    let point = hand.transform_point(grasp::grasp_offset(slot.side));
+                None => {
+                    let in_window = slot
+                        .closed_since
+                        .is_some_and(|t0| t - t0 <= cfg.close_window);
+                    if !in_window {
+                        continue;
+                    }
+                    let point = hand.transform_point(grasp::grasp_offset(side));
                     let taken: Vec<usize> = self
                         .grasp
                         .hands
                         .iter()
                         .filter_map(|s| s.held.map(|h| h.object))
                         .collect();
+                    let slot = &self.grasp.hands[k];
                     let best = (0..self.env.objects.len())
-                        .filter(|o| !taken.contains(o))
+                        .filter(|o| !taken.contains(o) && self.env.objects[*o].kind != "particle")
                         .map(|o| (o, self.distance_to_object(o, point)))
-                        .filter(|&(_, d)| d <= self.grasp.config.capture_distance)
+                        .filter(|&(_, d)| d <= cfg.capture_distance)
+                        .filter(|&(o, _)| {
+                            !cfg.require_contact || self.pinches(slot, self.env.objects[o].collider)
+                        })
                         .min_by(|a, b| a.1.total_cmp(&b.1));
                     if let Some((o, _)) = best {
                         let obj = &self.env.objects[o];
-                        let b = &mut self.world.bodies[obj.body];
-                        let relative = hand.inverse() * *b.position();
-                        let offset = b.position().translation - point;
-                        b.set_body_type(RigidBodyType::KinematicPositionBased, true);
-                        // A held object no longer touches the robot: an infinitely stiff
-                        // kinematic body pressing on finger links would blow the arm up.
+                        let relative = hand.inverse() * *self.world.bodies[obj.body].position();
+                        // A held object does not touch the robot: the fingers would fight the
+                        // attachment. It still touches the world.
                         self.world.colliders[obj.collider]
                             .set_collision_groups(world::held_groups());
-                        self.grasp.hands[k].held = Some(Held {
+                        self.grasp.releasing.retain(|&(r, _)| r != o);
+                        tracing::debug!(time = t, object = o, ?side, "grasp: taken");
+                        let slot = &mut self.grasp.hands[k];
+                        slot.captures += 1;
+                        slot.held = Some(grasp::Held {
                             object: o,
+                            capture: slot.captures,
                             relative,
-                            offset,
                         });
                     }
                 }
-                None => {}
             }
         }
     }

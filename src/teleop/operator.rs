@@ -19,6 +19,11 @@ use crate::robot::Side;
 use crate::sim::task::{TaskKind, TaskScene};
 use crate::util::rng::Rng;
 
+/// How far below resting contact the operator aims the sponge while wiping (m): pressed onto the
+/// table it stops there, turns flat against it and slides in the fingers (`sim::grasp`), as a
+/// person presses a sponge down.
+const WIPE_PRESS: f32 = 0.012;
+
 /// How the simulated person behaves.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -394,7 +399,7 @@ impl ScriptedOperator {
                 }
                 TaskKind::Wipe => {
                     let first = self.sweep.first().copied().unwrap_or(seen.scene.goal);
-                    let down = first + up * (self.grasp_height - 0.002);
+                    let down = first + up * (self.grasp_height - WIPE_PRESS);
                     self.go(Phase::Work, t, self.pose(down), 0.7, (1.0, 1.0));
                 }
             },
@@ -402,7 +407,7 @@ impl ScriptedOperator {
                 TaskKind::Wipe if !self.sweep.is_empty() => {
                     self.sweep.remove(0);
                     if let Some(&next) = self.sweep.first() {
-                        let p = self.pose(next + up * (self.grasp_height - 0.002));
+                        let p = self.pose(next + up * (self.grasp_height - WIPE_PRESS));
                         self.go(Phase::Work, t, p, 1.0, (1.0, 1.0));
                     } else {
                         let p = self.segment.to;

@@ -2,6 +2,7 @@
 
 pub mod chart;
 pub mod rng;
+pub mod stats;
 
 use std::io::Write;
 use std::path::Path;
@@ -59,4 +60,38 @@ pub fn process_cpu_seconds() -> Option<f64> {
     let stime: f64 = f.get(12)?.parse().ok()?;
     // Linux reports clock ticks of USER_HZ, 100 on every mainstream configuration.
     Some((utime + stime) / 100.0)
+}
+
+/// Logical cores this process may run on (the affinity mask where the OS reports it).
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+/// Sizes the process-wide rayon pool that the CPU backend's GEMMs, the batched matmuls and the
+/// sweep workers share: `threads` workers, or one per available core when `None`. Called once,
+/// before any parallel work; returns the number of workers.
+pub fn init_threads(threads: Option<usize>) -> Result<usize, String> {
+    let n = match threads {
+        Some(0) => return Err("--threads 0: give at least one thread".into()),
+        Some(n) => n,
+        None => available_cores(),
+    };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .map_err(|e| format!("cannot start {n} worker threads: {e}"))?;
+    Ok(n)
+}
+
+/// Runs `work` on a private pool of `threads` workers: what the work's parallel kernels see as
+/// `rayon::current_num_threads()`. Used to split the cores between concurrent jobs without
+/// oversubscribing, and by the benchmarks to measure one thread against all of them.
+pub fn with_threads<R: Send>(threads: usize, work: impl FnOnce() -> R + Send) -> Result<R, String> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| format!("cannot start {threads} worker threads: {e}"))?;
+    Ok(pool.install(work))
 }

@@ -77,8 +77,14 @@ pub enum TaskEvent {
         success: bool,
         score: f64,
     },
-    /// The task object was put back at a new pose for the next round.
-    Respawn { round: u32, position: [f32; 3] },
+    /// The task object was put back at a new pose for the next round. `forced`: the hands had
+    /// not cleared it within [`RESPAWN_TIMEOUT`], so it was taken from them.
+    Respawn {
+        round: u32,
+        position: [f32; 3],
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        forced: bool,
+    },
     /// Wipe: a dirt mark was wiped off.
     Cleaned { round: u32, mark: usize },
 }
@@ -94,6 +100,9 @@ pub struct TaskStats {
     pub attempts: u32,
     /// Sum of the rounds' scores (fractions for Pour and Wipe).
     pub score_sum: f64,
+    /// Sum of their squares (the spread behind a mean score's interval).
+    #[serde(default)]
+    pub score_sq_sum: f64,
 }
 
 impl TaskStats {
@@ -120,6 +129,7 @@ impl TaskStats {
         self.rounds += 1;
         self.successes += success as u32;
         self.score_sum += score;
+        self.score_sq_sum += score * score;
         events.push(TaskEvent::RoundEnd {
             round: *round,
             outcome,
@@ -171,12 +181,10 @@ pub enum TaskError {
 }
 
 /// The simulator configuration a task runs under, the one place demonstrations and evaluation
-/// take it from: a held cup turns with the wrist in Pour (tipping it is the task), and is carried
-/// level otherwise (see `sim::grasp`).
-pub fn sim_config_for(kind: TaskKind, base: &crate::sim::SimConfig) -> crate::sim::SimConfig {
-    let mut c = base.clone();
-    c.grasp.follow_rotation |= kind == TaskKind::Pour;
-    c
+/// take it from. Every task now shares one grasp model (`sim::grasp`); the hook stays so that a
+/// task-specific physics setting has one home.
+pub fn sim_config_for(_kind: TaskKind, base: &crate::sim::SimConfig) -> crate::sim::SimConfig {
+    base.clone()
 }
 
 /// Builds a task on a scene. `seed` drives respawn poses (derived per round).
@@ -220,10 +228,17 @@ pub fn holder(sim: &Simulator, object: usize) -> Option<Side> {
         .find(|&s| sim.held(s).map(|h| h.object) == Some(object))
 }
 
-/// Rising edges of each hand's commanded closure through the grasp threshold.
+/// Rising edges of each hand's commanded closure through the grasp threshold, and the grasp
+/// attempts they make.
 #[derive(Clone, Debug, Default)]
 pub struct ClosureEdges {
     closed: [bool; 2],
+    /// The hands whose closure rose through the threshold at the last [`Self::update`].
+    rose: Vec<Side>,
+    /// A closing edge near the object was counted and no capture has claimed it yet.
+    edge_counted: [bool; 2],
+    /// The last capture (the hand's capture number) seen holding the object.
+    seen_capture: [u32; 2],
 }
 
 impl ClosureEdges {
@@ -237,29 +252,53 @@ impl ClosureEdges {
             let k = s.index();
             if !self.closed[k] && c >= at {
                 self.closed[k] = true;
+                self.edge_counted[k] = false;
                 out.push(s);
             } else if self.closed[k] && c < release {
                 self.closed[k] = false;
             }
         }
+        self.rose.clone_from(&out);
         out
     }
-}
 
-/// Counts a grasp attempt for every hand that closed this tick within `radius` of `object`.
-pub(crate) fn count_attempts(
-    sim: &Simulator,
-    closed: &[Side],
-    object: usize,
-    radius: f32,
-    round: u32,
-    stats: &mut TaskStats,
-    events: &mut Vec<TaskEvent>,
-) {
-    for &hand in closed {
-        if sim.distance_to_object(object, sim.grasp_point(hand)) <= radius {
-            stats.attempts += 1;
-            events.push(TaskEvent::GraspAttempt { round, hand });
+    /// Counts the grasp attempts of this tick: every hand whose closure rose at this tick's
+    /// [`Self::update`] within `radius` of `object`, and every capture of `object` that no such edge accounts for
+    /// (a second grasp within one closure, or a grasp of a hand that closed farther away), so
+    /// each grasp is an attempt and successes never exceed attempts.
+    pub(crate) fn count_attempts(
+        &mut self,
+        sim: &Simulator,
+        object: usize,
+        radius: f32,
+        round: u32,
+        stats: &mut TaskStats,
+        events: &mut Vec<TaskEvent>,
+    ) {
+        for hand in Side::BOTH {
+            let k = hand.index();
+            let mut attempt = false;
+            if self.rose.contains(&hand)
+                && sim.distance_to_object(object, sim.grasp_point(hand)) <= radius
+            {
+                attempt = true;
+                self.edge_counted[k] = true;
+            }
+            if let Some(h) = sim.held(hand).filter(|h| h.object == object) {
+                if h.capture != self.seen_capture[k] {
+                    self.seen_capture[k] = h.capture;
+                    if self.edge_counted[k] {
+                        // The grasp the counted closing edge attempted.
+                        self.edge_counted[k] = false;
+                    } else {
+                        attempt = true;
+                    }
+                }
+            }
+            if attempt {
+                stats.attempts += 1;
+                events.push(TaskEvent::GraspAttempt { round, hand });
+            }
         }
     }
 }
@@ -300,10 +339,18 @@ pub struct Respawner {
     scene: Scene,
     seed: u64,
     pending: Option<([f64; 3], f64)>,
+    /// When the hands were first asked to clear (simulated s).
+    waiting_since: Option<f64>,
 }
 
 /// Hands must be this far (m) from the new pose before the object reappears there.
 const RESPAWN_CLEARANCE: f32 = 0.15;
+/// A respawn waits at most this long (s) for the hands: a controller parked at the cup, or one
+/// that never opens its hand, cannot freeze an episode. Then the object is taken from the hand
+/// and placed at the first of a few fresh draws away from both hands (the planned pose if none is).
+pub const RESPAWN_TIMEOUT: f64 = 5.0;
+/// Fresh poses tried after a timeout.
+const RESPAWN_REDRAWS: u32 = 8;
 
 impl Respawner {
     fn new(scene: &Scene, object: usize, spec: Object, seed: u64) -> Self {
@@ -313,6 +360,7 @@ impl Respawner {
             scene: scene.clone(),
             seed,
             pending: None,
+            waiting_since: None,
         }
     }
 
@@ -326,20 +374,43 @@ impl Respawner {
         self.pending.is_some()
     }
 
-    /// Places the object when the hands are clear; returns its new position when it did.
-    fn try_place(&mut self, sim: &mut Simulator) -> Option<[f32; 3]> {
+    /// Places the object when the hands are clear, or by force after [`RESPAWN_TIMEOUT`]; returns
+    /// its new position and whether it was forced.
+    fn try_place(&mut self, sim: &mut Simulator) -> Option<([f32; 3], bool)> {
         let (p, yaw) = self.pending?;
-        let at = Vector::new(p[0] as f32, p[1] as f32, p[2] as f32);
-        let clear = Side::BOTH.into_iter().all(|s| {
-            sim.held(s).is_none()
-                && (sim.grasp_point(s) - at).length() > RESPAWN_CLEARANCE
-                && sim.hand_closure(s) < sim.config().grasp.release_at
-        });
-        if !clear {
+        let now = sim.time();
+        let since = *self.waiting_since.get_or_insert(now);
+        let at = |p: [f64; 3]| Vector::new(p[0] as f32, p[1] as f32, p[2] as f32);
+        let away = |sim: &Simulator, p: [f64; 3]| {
+            Side::BOTH
+                .into_iter()
+                .all(|s| (sim.grasp_point(s) - at(p)).length() > RESPAWN_CLEARANCE)
+        };
+        let clear = away(sim, p)
+            && Side::BOTH.into_iter().all(|s| {
+                sim.held(s).is_none() && sim.hand_closure(s) < sim.config().grasp.release_at
+            });
+        let forced = !clear;
+        let (p, yaw) = if clear {
+            (p, yaw)
+        } else if now - since >= RESPAWN_TIMEOUT {
+            (1..=RESPAWN_REDRAWS)
+                .map(|k| {
+                    let mut rng = Rng::derive(
+                        self.seed,
+                        &format!("respawn-{}-redraw-{k}-{now:.3}", self.spec.name),
+                    );
+                    self.scene.sample_object_pose(&self.spec, &mut rng)
+                })
+                .find(|&(q, _)| away(sim, q))
+                .unwrap_or((p, yaw))
+        } else {
             return None;
-        }
+        };
         sim.place_object(self.object, p, yaw);
         self.pending = None;
-        Some([at.x, at.y, at.z])
+        self.waiting_since = None;
+        let a = at(p);
+        Some(([a.x, a.y, a.z], forced))
     }
 }

@@ -19,8 +19,8 @@
 use rapier3d::math::Vector;
 
 use super::{
-    count_attempts, find_object, holder, tilt, ClosureEdges, Outcome, Respawner, RestTimer, Task,
-    TaskError, TaskEvent, TaskKind, TaskScene, TaskStats,
+    find_object, holder, tilt, ClosureEdges, Outcome, Respawner, RestTimer, Task, TaskError,
+    TaskEvent, TaskKind, TaskScene, TaskStats,
 };
 pub use super::{ATTEMPT_RADIUS, REST_SPEED};
 use crate::robot::Side;
@@ -105,21 +105,21 @@ impl Task for PickPlace {
             self.spawn = sim.object_pose(self.object).translation;
             self.round_start = now;
         }
-        let closed = self.edges.update(sim);
+        self.edges.update(sim);
         if self.respawner.is_pending() {
-            if let Some(p) = self.respawner.try_place(sim) {
+            if let Some((p, forced)) = self.respawner.try_place(sim) {
                 self.spawn = Vector::new(p[0], p[1], p[2]);
                 self.round_start = now;
                 events.push(TaskEvent::Respawn {
                     round: self.round,
                     position: p,
+                    forced,
                 });
             }
             return events;
         }
-        count_attempts(
+        self.edges.count_attempts(
             sim,
-            &closed,
             self.object,
             ATTEMPT_RADIUS,
             self.round,

@@ -10,8 +10,8 @@
 use rapier3d::math::Vector;
 
 use super::{
-    count_attempts, find_object, holder, tilt, ClosureEdges, Outcome, Respawner, RestTimer, Task,
-    TaskError, TaskEvent, TaskKind, TaskScene, TaskStats, ATTEMPT_RADIUS,
+    find_object, holder, tilt, ClosureEdges, Outcome, Respawner, RestTimer, Task, TaskError,
+    TaskEvent, TaskKind, TaskScene, TaskStats, ATTEMPT_RADIUS,
 };
 use crate::scene::{Object, Scene, Shape, Spawn};
 use crate::sim::Simulator;
@@ -171,12 +171,13 @@ impl Task for Pour {
     fn update(&mut self, sim: &mut Simulator) -> Vec<TaskEvent> {
         let mut events = Vec::new();
         let now = sim.time();
-        let closed = self.edges.update(sim);
+        self.edges.update(sim);
         if self.respawner.is_pending() {
-            if let Some(p) = self.respawner.try_place(sim) {
+            if let Some((p, forced)) = self.respawner.try_place(sim) {
                 events.push(TaskEvent::Respawn {
                     round: self.round,
                     position: p,
+                    forced,
                 });
             } else {
                 return events;
@@ -187,9 +188,8 @@ impl Task for Pour {
             self.round_start = now;
             return events;
         }
-        count_attempts(
+        self.edges.count_attempts(
             sim,
-            &closed,
             self.cup,
             ATTEMPT_RADIUS,
             self.round,

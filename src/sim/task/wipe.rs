@@ -12,8 +12,8 @@ use rapier3d::math::{Pose, Vector};
 use rapier3d::prelude::ColliderHandle;
 
 use super::{
-    count_attempts, find_object, holder, ClosureEdges, Outcome, Respawner, RestTimer, Task,
-    TaskError, TaskEvent, TaskKind, TaskScene, TaskStats, ATTEMPT_RADIUS,
+    find_object, holder, ClosureEdges, Outcome, Respawner, RestTimer, Task, TaskError, TaskEvent,
+    TaskKind, TaskScene, TaskStats, ATTEMPT_RADIUS,
 };
 use crate::scene::{Scene, Shape};
 use crate::sim::{Simulator, SurfaceMaterial};
@@ -141,12 +141,13 @@ impl Task for Wipe {
     fn update(&mut self, sim: &mut Simulator) -> Vec<TaskEvent> {
         let mut events = Vec::new();
         let now = sim.time();
-        let closed = self.edges.update(sim);
+        self.edges.update(sim);
         if self.respawner.is_pending() {
             match self.respawner.try_place(sim) {
-                Some(p) => events.push(TaskEvent::Respawn {
+                Some((p, forced)) => events.push(TaskEvent::Respawn {
                     round: self.round,
                     position: p,
+                    forced,
                 }),
                 None => return events,
             }
@@ -156,9 +157,8 @@ impl Task for Wipe {
             self.round_start = now;
             return events;
         }
-        count_attempts(
+        self.edges.count_attempts(
             sim,
-            &closed,
             self.sponge,
             ATTEMPT_RADIUS,
             self.round,
