@@ -38,7 +38,7 @@ fn cup_in_hand(sim: &Simulator) -> [f64; 3] {
 }
 
 /// Steps `seconds` and returns whether the right hand held `object` at any step.
-fn held_within(sim: &mut Simulator, object: usize, seconds: f64) -> bool {
+fn held_at_any_step(sim: &mut Simulator, object: usize, seconds: f64) -> bool {
     let n = (seconds / sim.dt()).round() as usize;
     let mut held = false;
     for _ in 0..n {
@@ -46,11 +46,6 @@ fn held_within(sim: &mut Simulator, object: usize, seconds: f64) -> bool {
         held |= sim.held(Side::Right).map(|h| h.object) == Some(object);
     }
     held
-}
-
-/// Steps until `seconds` pass; returns whether the right hand held `object` at any step.
-fn held_at_any_step(sim: &mut Simulator, object: usize, seconds: f64) -> bool {
-    held_within(sim, object, seconds)
 }
 
 fn with_grasp(f: impl FnOnce(&mut idp3::sim::GraspConfig)) -> SimConfig {

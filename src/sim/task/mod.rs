@@ -242,24 +242,22 @@ pub struct ClosureEdges {
 }
 
 impl ClosureEdges {
-    /// Hands that closed during this tick.
-    pub fn update(&mut self, sim: &Simulator) -> Vec<Side> {
+    /// Notes the hands that closed during this tick (read by [`Self::count_attempts`]).
+    pub fn update(&mut self, sim: &Simulator) {
         let at = sim.config().grasp.close_at;
         let release = sim.config().grasp.release_at;
-        let mut out = Vec::new();
+        self.rose.clear();
         for s in Side::BOTH {
             let c = sim.hand_closure(s);
             let k = s.index();
             if !self.closed[k] && c >= at {
                 self.closed[k] = true;
                 self.edge_counted[k] = false;
-                out.push(s);
+                self.rose.push(s);
             } else if self.closed[k] && c < release {
                 self.closed[k] = false;
             }
         }
-        self.rose.clone_from(&out);
-        out
     }
 
     /// Counts the grasp attempts of this tick: every hand whose closure rose at this tick's
