@@ -250,6 +250,27 @@ fn configs_are_tagged_and_their_errors_named() {
         ),
         (vec![512, 1024, 2048], 100, 4, 2, 3, 64)
     );
+    // DP as iDP3's repository configures it (`dp_224x224_r3m.yaml`): iDP3's U-Net and 50
+    // timesteps, not the original DP's [512, 1024, 2048] and 100.
+    let PolicyConfig::Dp(d) = PolicyConfig::profile(Method::Dp, Profile::Paper) else {
+        unreachable!()
+    };
+    assert_eq!(
+        (
+            d.down_dims.clone(),
+            d.train_timesteps,
+            d.horizon,
+            d.n_obs_steps
+        ),
+        (vec![256, 512, 1024], 50, 16, 2)
+    );
+    // The reference's batch and epochs per method.
+    use idp3::policy::registry::{reference_epochs, reference_train_config};
+    assert_eq!(
+        [Method::Idp3, Method::Dp3, Method::Dp]
+            .map(|m| (reference_train_config(m).batch_size, reference_epochs(m))),
+        [(64, 301.0), (128, 3000.0), (32, 301.0)]
+    );
     // TOML with the tag, and the plain iDP3 config of older runs.
     let toml_text = "type = \"dp\"\n".to_string() + &toml::to_string(&DpConfig::cpu()).unwrap();
     assert_eq!(

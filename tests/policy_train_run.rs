@@ -44,12 +44,27 @@ fn tc() -> TrainConfig {
         warmup_steps: 3,
         checkpoint_every: 4,
         log_every: 1,
+        keep_steps: vec![6, 12],
         ..TrainConfig::default()
     }
 }
 
+/// The metric lines without their wall-clock time (the one value a resumed run may change).
+fn without_wall_time(metrics: &str) -> Vec<serde_json::Value> {
+    metrics
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            assert!(v["wall_s"].as_f64().is_some_and(|w| w >= 0.0), "{l}");
+            v.as_object_mut().unwrap().remove("wall_s");
+            v
+        })
+        .collect()
+}
+
 fn act(run: &std::path::Path, cfg: &Idp3Config) -> Vec<u32> {
-    let mut p = Idp3Policy::<Flex>::load(&run.join("checkpoint"), Default::default(), 0).unwrap();
+    let dir = idp3::policy::registry::checkpoint_dir(run);
+    let mut p = Idp3Policy::<Flex>::load(&dir, Default::default(), 0).unwrap();
     let mut rng = Rng::new(5);
     let obs = Observation {
         points: (0..cfg.num_points)
@@ -90,6 +105,18 @@ fn an_interrupted_run_resumes_to_the_same_result() {
         assert!(a.join("checkpoint").join(f).exists(), "{f}");
     }
     assert!(a.join("train_config.json").exists() && a.join("policy_config.json").exists());
+    // The kept steps' policies, the last one the final checkpoint's EMA policy.
+    for step in [6, 12] {
+        let snap = TrainConfig::snapshot_dir(&a, step);
+        assert!(snap.join("model.mpk").exists(), "{}", snap.display());
+    }
+    assert!(!TrainConfig::snapshot_dir(&a, 4).exists());
+    assert_eq!(
+        act(&TrainConfig::snapshot_dir(&a, 12), &cfg),
+        act(&a, &cfg),
+        "the step-12 snapshot is the final policy"
+    );
+    assert_ne!(act(&TrainConfig::snapshot_dir(&a, 6), &cfg), act(&a, &cfg));
 
     // Interrupted after step 10 (the last checkpoint is step 8), then resumed.
     let b = temp("b");
@@ -104,8 +131,8 @@ fn an_interrupted_run_resumes_to_the_same_result() {
     let s = train::<B>(&cfg, &tc(), &d, &b, true, &device, |_, _| true).unwrap();
     assert_eq!(s.resumed_from, 8);
     assert_eq!(
-        std::fs::read_to_string(b.join("metrics.jsonl")).unwrap(),
-        metrics,
+        without_wall_time(&std::fs::read_to_string(b.join("metrics.jsonl")).unwrap()),
+        without_wall_time(&metrics),
         "no line lost or duplicated, the same values"
     );
     assert_eq!(

@@ -87,13 +87,25 @@ fn tiny_plan() -> Plan {
     plan(&e, Profile::Cpu, Path::new("."), "tiny.toml").unwrap()
 }
 
-/// The columns of `results.csv` that must not depend on interruptions (not the latency).
+/// The columns of `results.csv` that must not depend on interruptions (not the latency, not the
+/// training wall time).
 fn outcomes(dir: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(dir.join("results.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let timed = ["policy_ms_mean", "train_wall_s"].map(|c| {
+        header
+            .iter()
+            .position(|h| *h == c)
+            .unwrap_or_else(|| panic!("no column {c}"))
+    });
     text.lines()
         .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            [&f[..17], &f[18..]].concat().join(",")
+            l.split(',')
+                .enumerate()
+                .filter(|(i, _)| !timed.contains(i))
+                .map(|(_, f)| f)
+                .collect::<Vec<_>>()
+                .join(",")
         })
         .collect()
 }
@@ -290,6 +302,133 @@ fn plans_are_deterministic_and_seeds_follow_the_cell_identity() {
     }
 }
 
+/// One method, one setting: a learning curve over two checkpoints of one run, with a held-out
+/// demonstration for the offline action error.
+const CURVE: &str = r#"
+name = "curve"
+[profile.cpu]
+demo_rounds = 1
+demo_max_seconds = 40
+heldout_demos = 1
+heldout_samples = 3
+train_steps = 8
+checkpoint_steps = [4, 8]
+batch_size = 4
+eval_episodes = 1
+eval_steps = 30
+[profile.paper]
+demo_rounds = 20
+train_epochs = 300.0
+batch_size = 64
+eval_episodes = 3
+eval_steps = 1000
+
+[[method]]
+name = "iDP3"
+policy = "idp3"
+points = 256
+
+[[setting]]
+name = "1st-1"
+task = "pick_place"
+view = "ego"
+demos = 1
+"#;
+
+#[test]
+fn a_learning_curve_evaluates_each_checkpoint_with_its_budget_and_offline_error() {
+    let d = tmp("curve");
+    let file = d.join("curve.toml");
+    std::fs::write(&file, CURVE).unwrap();
+    let e = Experiment::parse(CURVE, "curve.toml", Path::new(".")).unwrap();
+    let pl = plan(&e, Profile::Cpu, Path::new("."), "curve.toml").unwrap();
+    assert_eq!(
+        pl.rows,
+        [
+            "Operator (control)",
+            "Blind iDP3 (control)",
+            "iDP3 @ 4 steps",
+            "iDP3 @ 8 steps"
+        ]
+    );
+    assert_eq!(pl.trains.len(), 1, "one run gives both points");
+    assert_eq!(pl.trains[0].train.keep_steps, [4, 8]);
+    // The blind row evaluates the last checkpoint.
+    let blind = pl
+        .cells
+        .iter()
+        .find(|c| c.method.starts_with("Blind"))
+        .unwrap();
+    assert_eq!(blind.train_step, Some(8));
+    // An epoch-based length trains twice the steps on twice the frames.
+    let paper = plan(&e, Profile::Paper, Path::new("."), "curve.toml").unwrap();
+    let t = &paper.trains[0];
+    assert_eq!(t.resolved(6400).steps, 30_000);
+    assert_eq!(t.resolved(12_800).steps, 60_000);
+    assert_eq!(t.resolved(12_800).warmup_steps, 500);
+    assert!((t.epochs_of(30_000, 6400) - 300.0).abs() < 1e-9);
+
+    let out = d.join("out");
+    let o = sweep(&file, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        "| iDP3 @ 4 steps |",
+        "| iDP3 @ 8 steps |",
+        "## Training budget and offline action error",
+        "## Learning curve",
+    ] {
+        assert!(report.contains(needle), "{needle} not in {report}");
+    }
+    assert!(out.join("charts/learning_curve.png").is_file());
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    let policy_rows: Vec<&Vec<&str>> = rows.iter().filter(|r| r[3] == "policy").collect();
+    assert_eq!(policy_rows.len(), 2);
+    for (r, (steps, samples)) in policy_rows.iter().zip([("4", "16"), ("8", "32")]) {
+        assert_eq!(r[col("train_steps")], steps);
+        assert_eq!(r[col("train_samples")], samples);
+        let rmse: f64 = r[col("heldout_action_rmse")].parse().unwrap();
+        let hold: f64 = r[col("heldout_hold_rmse")].parse().unwrap();
+        assert!(rmse.is_finite() && rmse > 0.0 && hold.is_finite(), "{r:?}");
+        assert!(r[col("train_epochs")].parse::<f64>().unwrap() > 0.0);
+    }
+    // The snapshots exist and the metrics hold one offline line per checkpoint.
+    let train = std::fs::read_dir(out.join("cache/train"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.is_dir())
+        .unwrap();
+    for step in [4, 8] {
+        assert!(idp3::policy::train::TrainConfig::snapshot_dir(&train, step)
+            .join("model.mpk")
+            .exists());
+    }
+    let metrics = std::fs::read_to_string(train.join("metrics.jsonl")).unwrap();
+    assert_eq!(
+        metrics.matches("heldout_action_rmse").count(),
+        2,
+        "{metrics}"
+    );
+    // Two demonstrations were recorded: one trains, one is held out.
+    let demos = std::fs::read_dir(out.join("cache/demos"))
+        .unwrap()
+        .flatten()
+        .find(|e| e.path().is_dir())
+        .unwrap()
+        .path()
+        .join("demos");
+    assert!(demos.join("demo_0001.mcap").exists());
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 #[test]
 fn plan_run_cell_and_collect_work_as_array_tasks() {
     let d = tmp("array");
@@ -474,6 +613,30 @@ fn malformed_experiment_files_name_the_field_and_value() {
             vec!["profile.cpu.train_steps", "at least 1"],
         ),
         (
+            "train_steps = 8",
+            "train_steps = 8\ntrain_epochs = 2.0",
+            vec!["profile.cpu.train_steps", "at most one"],
+        ),
+        (
+            "train_steps = 8",
+            "train_epochs = -1.0",
+            vec!["profile.cpu.train_epochs", "-1"],
+        ),
+        (
+            "train_steps = 8",
+            "train_steps = 8\ncheckpoint_steps = [4, 9]",
+            vec![
+                "profile.cpu.checkpoint_steps",
+                "[4, 9]",
+                "at most train_steps = 8",
+            ],
+        ),
+        (
+            "train_steps = 8",
+            "train_epochs = 3.0\ncheckpoint_steps = [4]",
+            vec!["profile.cpu.checkpoint_steps", "needs `train_steps`"],
+        ),
+        (
             "policy = \"dp\"",
             "policy = \"dpp\"",
             vec!["bad.toml", "dpp"],
@@ -523,6 +686,24 @@ fn shipped_experiments_parse_and_plan() {
     }
     assert!(n >= 5, "{n} experiment files");
     assert_eq!(Experiment::quick().name, "quick");
+    // The paper profile of the baselines trains each method by its reference recipe: its batch,
+    // its epochs over the setting's frames (twice the steps for twice the frames).
+    let p = Path::new(dir).join("baselines.toml");
+    let (e, base) = Experiment::load(&p).unwrap();
+    let pl = plan(&e, Profile::Paper, &base, "baselines.toml").unwrap();
+    for t in &pl.trains {
+        let (batch, epochs) = match t.policy {
+            PolicyConfig::Idp3(_) => (64, 301.0),
+            PolicyConfig::Dp3(_) => (128, 3000.0),
+            PolicyConfig::Dp(_) => (32, 301.0),
+        };
+        assert_eq!(t.train.batch_size, batch);
+        assert_eq!(t.epochs.as_ref().map(|e| e.epochs), Some(epochs));
+        let one = t.resolved(4000).steps;
+        assert_eq!(one, (epochs * 4000.0 / batch as f64).ceil() as usize);
+        assert!(t.resolved(8000).steps >= 2 * one - 1);
+    }
+    assert!(pl.demos.iter().all(|d| d.heldout == 1));
 }
 
 #[test]

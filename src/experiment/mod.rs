@@ -79,8 +79,29 @@ pub struct ProfileSpec {
     /// A demonstration gives up after this much simulated time (s).
     #[serde(default = "default_demo_max_seconds")]
     pub demo_max_seconds: f64,
-    pub train_steps: usize,
-    pub batch_size: usize,
+    /// Held-out demonstrations per setting (recorded beside the training ones, never trained
+    /// on): the offline action error of every evaluated checkpoint is measured on them.
+    #[serde(default)]
+    pub heldout_demos: usize,
+    /// Predicted action chunks per evaluated checkpoint for that error.
+    #[serde(default = "default_heldout_samples")]
+    pub heldout_samples: usize,
+    /// Training length in optimizer steps; or give `train_epochs` instead; with neither, each
+    /// method trains its reference's epochs ([`crate::policy::registry::reference_epochs`]).
+    #[serde(default)]
+    pub train_steps: Option<usize>,
+    /// Training length in epochs over the setting's training frames (the reference's measure:
+    /// iDP3 301 epochs, DP3 3000), so two demonstrations train twice the steps of one.
+    #[serde(default)]
+    pub train_epochs: Option<f64>,
+    /// Steps at which each training's policy is evaluated (one training run, several points of a
+    /// learning curve; each at most `train_steps`). Empty: the final policy only.
+    #[serde(default)]
+    pub checkpoint_steps: Vec<usize>,
+    /// Samples per optimizer step; default: each method's reference batch (iDP3 64, DP3 128,
+    /// DP 32).
+    #[serde(default)]
+    pub batch_size: Option<usize>,
     /// Learning-rate warm-up (the reference: 500); default min(500, train_steps / 10).
     #[serde(default)]
     pub warmup_steps: Option<usize>,
@@ -94,6 +115,10 @@ pub struct ProfileSpec {
     /// Independent repetitions (training and evaluation) of every cell.
     #[serde(default = "one")]
     pub replicates: u32,
+}
+
+fn default_heldout_samples() -> usize {
+    64
 }
 
 fn default_demo_max_seconds() -> f64 {
@@ -284,10 +309,49 @@ impl Experiment {
         }
         for (pname, p) in [("cpu", &self.profile.cpu), ("paper", &self.profile.paper)] {
             let f = |k: &str| format!("profile.{pname}.{k}");
+            match (p.train_steps, p.train_epochs) {
+                (Some(_), Some(_)) => {
+                    return Err(bad(
+                        f("train_steps"),
+                        format!("{:?}", p.train_steps),
+                        "give at most one of `train_steps` and `train_epochs`",
+                    ))
+                }
+                (Some(0), _) => {
+                    return Err(bad(f("train_steps"), "0".into(), "must be at least 1"))
+                }
+                (_, Some(e)) if !(e.is_finite() && e > 0.0) => {
+                    return Err(bad(
+                        f("train_epochs"),
+                        e.to_string(),
+                        "must be a positive number of epochs",
+                    ))
+                }
+                _ => {}
+            }
+            if !p.checkpoint_steps.is_empty() {
+                let Some(total) = p.train_steps else {
+                    return Err(bad(
+                        f("checkpoint_steps"),
+                        format!("{:?}", p.checkpoint_steps),
+                        "needs `train_steps` (the steps of an epoch-based length are known only after the demonstrations)",
+                    ));
+                };
+                if p.checkpoint_steps.windows(2).any(|w| w[0] >= w[1])
+                    || p.checkpoint_steps[0] == 0
+                    || p.checkpoint_steps.last().is_some_and(|&s| s > total)
+                {
+                    return Err(bad(
+                        f("checkpoint_steps"),
+                        format!("{:?}", p.checkpoint_steps),
+                        &format!("must increase strictly, from 1 to at most train_steps = {total}"),
+                    ));
+                }
+            }
             for (k, v) in [
                 ("demo_rounds", p.demo_rounds as u64),
-                ("train_steps", p.train_steps as u64),
-                ("batch_size", p.batch_size as u64),
+                ("batch_size", p.batch_size.unwrap_or(1) as u64),
+                ("heldout_samples", p.heldout_samples as u64),
                 ("eval_episodes", p.eval_episodes as u64),
                 ("eval_steps", p.eval_steps),
                 ("replicates", p.replicates as u64),

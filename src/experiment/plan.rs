@@ -18,7 +18,7 @@ use std::path::PathBuf;
 
 use crate::policy::dp::PretrainedEncoder;
 use crate::policy::train::TrainConfig;
-use crate::policy::{CloudFrame, PolicyConfig};
+use crate::policy::{CloudFrame, Method, PolicyConfig};
 use crate::scene::Scene;
 use crate::sensor::View;
 use crate::sim::task::TaskKind;
@@ -29,7 +29,11 @@ pub struct DemoStage {
     pub key: String,
     pub task: TaskKind,
     pub view: View,
+    /// Demonstrations trained on: the first `demos` recorded.
     pub demos: usize,
+    /// Held-out demonstrations recorded after them (the offline action error's data).
+    #[serde(default)]
+    pub heldout: usize,
     /// The scene as the experiment named it, and its resolved content (what the key covers).
     pub scene_ref: String,
     pub scene: Scene,
@@ -43,9 +47,61 @@ pub struct TrainStage {
     pub key: String,
     pub demo_key: String,
     pub policy: PolicyConfig,
-    /// The training configuration, its seed derived from the key.
+    /// The training configuration, its seed derived from the key. With `epochs`, its lengths
+    /// are placeholders resolved from the training frames when the stage runs
+    /// ([`TrainStage::resolved`]).
     pub train: TrainConfig,
+    #[serde(default)]
+    pub epochs: Option<EpochLength>,
+    /// Predicted chunks per evaluated checkpoint for the offline action error.
+    #[serde(default = "default_heldout_samples")]
+    pub heldout_samples: usize,
     pub replicate: u32,
+}
+
+fn default_heldout_samples() -> usize {
+    64
+}
+
+/// A training length given in epochs over the training frames, and the profile's schedule
+/// overrides that depend on the resolved step count.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochLength {
+    pub epochs: f64,
+    pub warmup_steps: Option<usize>,
+    pub checkpoint_every: Option<usize>,
+}
+
+impl TrainStage {
+    /// The training configuration for `frames` training frames: steps = ceil(epochs x frames /
+    /// batch) for an epoch-based length, the planned configuration otherwise.
+    pub fn resolved(&self, frames: usize) -> TrainConfig {
+        let mut tc = self.train.clone();
+        if let Some(e) = &self.epochs {
+            let steps = ((e.epochs * frames as f64) / tc.batch_size.max(1) as f64).ceil() as usize;
+            set_lengths(&mut tc, steps.max(1), e.warmup_steps, e.checkpoint_every);
+        }
+        tc
+    }
+
+    /// Epochs that `steps` steps of this stage's batch make over `frames` frames.
+    pub fn epochs_of(&self, steps: usize, frames: usize) -> f64 {
+        (steps * self.train.batch_size) as f64 / frames.max(1) as f64
+    }
+}
+
+/// Fills the step-dependent fields: warm-up min(500, steps / 10), checkpoints every tenth of the
+/// run, a metrics line every min(10, steps / 50) steps, unless the profile says otherwise.
+fn set_lengths(
+    tc: &mut TrainConfig,
+    steps: usize,
+    warmup: Option<usize>,
+    checkpoint_every: Option<usize>,
+) {
+    tc.steps = steps;
+    tc.warmup_steps = warmup.unwrap_or((steps / 10).min(500));
+    tc.checkpoint_every = checkpoint_every.unwrap_or((steps / 10).max(1));
+    tc.log_every = (steps / 50).clamp(1, 10);
 }
 
 /// Where and how long a cell evaluates.
@@ -93,6 +149,10 @@ pub struct Cell {
     pub skip: Option<String>,
     #[serde(default)]
     pub controller: CellController,
+    /// The training step whose policy is evaluated (a checkpoint of a learning curve); `None`:
+    /// the final policy.
+    #[serde(default)]
+    pub train_step: Option<usize>,
 }
 
 /// A resolved experiment: everything `run-cell` needs, so workers never re-expand the file.
@@ -192,15 +252,41 @@ pub fn resolve_policy(m: &MethodSpec, profile: Profile) -> Result<PolicyConfig, 
     Ok(cfg)
 }
 
-fn train_config(p: &super::ProfileSpec) -> TrainConfig {
-    TrainConfig {
-        steps: p.train_steps,
-        batch_size: p.batch_size,
-        warmup_steps: p.warmup_steps.unwrap_or((p.train_steps / 10).min(500)),
-        checkpoint_every: p.checkpoint_every.unwrap_or((p.train_steps / 10).max(1)),
-        log_every: (p.train_steps / 50).clamp(1, 10),
+/// A method's training under a profile: the profile's batch and length, or the method's
+/// reference batch and epochs where the profile names none.
+fn train_config(p: &super::ProfileSpec, method: Method) -> (TrainConfig, Option<EpochLength>) {
+    let reference = crate::policy::registry::reference_train_config(method);
+    let mut tc = TrainConfig {
+        batch_size: p.batch_size.unwrap_or(reference.batch_size),
         seed: 0,
+        keep_steps: p.checkpoint_steps.clone(),
         ..TrainConfig::default()
+    };
+    // Epoch-based lengths resolve when the stage runs; 0 marks the steps as not yet known.
+    set_lengths(
+        &mut tc,
+        p.train_steps.unwrap_or(0),
+        p.warmup_steps,
+        p.checkpoint_every,
+    );
+    let epochs = match (p.train_steps, p.train_epochs) {
+        (None, None) => Some(crate::policy::registry::reference_epochs(method)),
+        (_, e) => e,
+    };
+    let epochs = epochs.map(|epochs| EpochLength {
+        epochs,
+        warmup_steps: p.warmup_steps,
+        checkpoint_every: p.checkpoint_every,
+    });
+    (tc, epochs)
+}
+
+/// A row's name: the method's, with the evaluated training step when the profile evaluates
+/// several checkpoints of one run.
+pub fn row_label(method: &str, step: Option<usize>) -> String {
+    match step {
+        Some(s) => format!("{method} @ {s} steps"),
+        None => method.to_string(),
     }
 }
 
@@ -240,13 +326,17 @@ fn demo_stage(
         world_cloud_in_ego: world_cloud_in_ego && s.view == View::Ego,
         ..DemoConfig::default()
     };
-    let key = content_key("demos", &(&s.task, &s.view, s.demos, &scene, &config));
+    let key = content_key(
+        "demos",
+        &(&s.task, &s.view, s.demos, p.heldout_demos, &scene, &config),
+    );
     Ok(DemoStage {
         seed: seed_of(&key),
         key,
         task: s.task,
         view: s.view,
         demos: s.demos,
+        heldout: p.heldout_demos,
         scene_ref: s.scene.clone(),
         scene,
         config,
@@ -283,7 +373,16 @@ pub fn plan(
         .iter()
         .flatten()
         .any(|c| c.inputs().cloud == Some(CloudFrame::World));
+    // A learning curve evaluates each listed step of one training run; a table the final policy.
+    let steps: Vec<Option<usize>> = if p.checkpoint_steps.is_empty() {
+        vec![None]
+    } else {
+        p.checkpoint_steps.iter().copied().map(Some).collect()
+    };
     for (m, policy) in experiment.methods.iter().zip(&policies) {
+        for &step in &steps {
+            plan.rows.push(row_label(&m.name, step));
+        }
         for s in &experiment.settings {
             let demo = demo_stage(s, p, world, base, source)?;
             let demo_key = demo.key.clone();
@@ -291,64 +390,89 @@ pub fn plan(
                 plan.demos.push(demo);
             }
             let (eval_ref, eval_scene) = resolve_eval_scene(s, base, source)?;
+            // Replicate by replicate, so a learning curve's first seed is complete first.
             for replicate in 0..p.replicates {
-                let mut cell = Cell {
-                    index: plan.cells.len(),
-                    id: String::new(),
-                    method: m.name.clone(),
-                    setting: s.name.clone(),
-                    group: s.group.clone(),
-                    task: s.task,
-                    replicate,
-                    demo_key: demo_key.clone(),
-                    train_key: None,
-                    eval: None,
-                    skip: None,
-                    controller: CellController::Policy,
-                };
-                match policy {
-                    Err(why) => {
-                        cell.id = content_key("skipped", &(&m.name, &s.name, replicate, why));
-                        cell.skip = Some(why.clone());
-                    }
-                    Ok(policy) => {
-                        let mut train = train_config(p);
-                        let train_key =
-                            content_key("train", &(&demo_key, policy, &train, replicate));
-                        train.seed = seed_of(&train_key);
-                        if plan.train(&train_key).is_none() {
-                            plan.trains.push(TrainStage {
-                                key: train_key.clone(),
-                                demo_key: demo_key.clone(),
-                                policy: policy.clone(),
-                                train,
-                                replicate,
-                            });
+                for &step in &steps {
+                    let mut cell = Cell {
+                        index: plan.cells.len(),
+                        id: String::new(),
+                        method: row_label(&m.name, step),
+                        setting: s.name.clone(),
+                        group: s.group.clone(),
+                        task: s.task,
+                        replicate,
+                        demo_key: demo_key.clone(),
+                        train_key: None,
+                        eval: None,
+                        skip: None,
+                        controller: CellController::Policy,
+                        train_step: step,
+                    };
+                    match policy {
+                        Err(why) => {
+                            cell.id =
+                                content_key("skipped", &(&m.name, &s.name, replicate, why, step));
+                            cell.skip = Some(why.clone());
                         }
-                        let id = content_key(
-                            "eval",
-                            &(
-                                &train_key,
-                                &s.task,
-                                &eval_scene,
-                                &s.view,
-                                p.eval_episodes,
-                                p.eval_steps,
-                            ),
-                        );
-                        cell.eval = Some(EvalStage {
-                            scene_ref: eval_ref.clone(),
-                            scene: eval_scene.clone(),
-                            view: s.view,
-                            episodes: p.eval_episodes,
-                            steps: p.eval_steps,
-                            seed: seed_of(&id),
-                        });
-                        cell.id = id;
-                        cell.train_key = Some(train_key);
+                        Ok(policy) => {
+                            let (mut train, epochs) = train_config(p, policy.method());
+                            let train_key = content_key(
+                                "train",
+                                &(&demo_key, policy, &train, &epochs, replicate),
+                            );
+                            train.seed = seed_of(&train_key);
+                            if plan.train(&train_key).is_none() {
+                                plan.trains.push(TrainStage {
+                                    key: train_key.clone(),
+                                    demo_key: demo_key.clone(),
+                                    policy: policy.clone(),
+                                    train,
+                                    epochs,
+                                    heldout_samples: p.heldout_samples,
+                                    replicate,
+                                });
+                            }
+                            // The final policy's cell keeps the key it had before learning
+                            // curves existed.
+                            let id = match step {
+                                None => content_key(
+                                    "eval",
+                                    &(
+                                        &train_key,
+                                        &s.task,
+                                        &eval_scene,
+                                        &s.view,
+                                        p.eval_episodes,
+                                        p.eval_steps,
+                                    ),
+                                ),
+                                Some(step) => content_key(
+                                    "eval-step",
+                                    &(
+                                        &train_key,
+                                        step,
+                                        &s.task,
+                                        &eval_scene,
+                                        &s.view,
+                                        p.eval_episodes,
+                                        p.eval_steps,
+                                    ),
+                                ),
+                            };
+                            cell.eval = Some(EvalStage {
+                                scene_ref: eval_ref.clone(),
+                                scene: eval_scene.clone(),
+                                view: s.view,
+                                episodes: p.eval_episodes,
+                                steps: p.eval_steps,
+                                seed: seed_of(&id),
+                            });
+                            cell.id = id;
+                            cell.train_key = Some(train_key);
+                        }
                     }
+                    plan.cells.push(cell);
                 }
-                plan.cells.push(cell);
             }
         }
     }
@@ -366,14 +490,17 @@ fn add_controls(
     source: &str,
 ) -> Result<(), ExperimentError> {
     let first = experiment.methods.first().map_or("", |m| m.name.as_str());
+    // The blind row evaluates the first method's last evaluated policy.
+    let first_row = row_label(first, p.checkpoint_steps.last().copied());
     let mut cells = Vec::new();
+    let mut rows = Vec::new();
     for &control in &experiment.controls {
         let row = control.row_name(first);
         for s in &experiment.settings {
             let policy_cells: Vec<&Cell> = plan
                 .cells
                 .iter()
-                .filter(|c| c.method == first && c.setting == s.name)
+                .filter(|c| c.method == first_row && c.setting == s.name)
                 .collect();
             for replicate in 0..p.replicates {
                 // The methods' cells of this setting hold its demonstrations and evaluation stage.
@@ -399,20 +526,25 @@ fn add_controls(
                         ),
                     },
                 };
-                let id = content_key(
-                    "eval-control",
-                    &(
-                        control,
-                        &twin.demo_key,
-                        &train_key,
-                        &s.task,
-                        &eval_scene,
-                        &s.view,
-                        p.eval_episodes,
-                        p.eval_steps,
-                        replicate,
-                    ),
+                let train_step = match controller {
+                    CellController::Blind => twin.train_step,
+                    _ => None,
+                };
+                let inputs = (
+                    control,
+                    &twin.demo_key,
+                    &train_key,
+                    &s.task,
+                    &eval_scene,
+                    &s.view,
+                    p.eval_episodes,
+                    p.eval_steps,
+                    replicate,
                 );
+                let id = match train_step {
+                    None => content_key("eval-control", &inputs),
+                    Some(step) => content_key("eval-control-step", &(inputs, step)),
+                };
                 cells.push(Cell {
                     index: 0,
                     id: id.clone(),
@@ -433,13 +565,15 @@ fn add_controls(
                     }),
                     skip,
                     controller,
+                    train_step,
                 });
             }
         }
-        plan.rows.push(row);
+        rows.push(row);
     }
-    plan.rows
-        .extend(experiment.methods.iter().map(|m| m.name.clone()));
+    // The control rows stand above the methods'.
+    rows.append(&mut plan.rows);
+    plan.rows = rows;
     // After the methods' cells: adding or removing a control never renumbers a method's cell.
     let first_index = plan.cells.len();
     for (i, c) in cells.iter_mut().enumerate() {

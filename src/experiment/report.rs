@@ -48,6 +48,20 @@ pub struct Entry {
     pub paper: Option<String>,
     /// Why it did not run, when skipped.
     pub skipped: Option<String>,
+    /// The evaluated policies' training, mean over the finished replicates (none for the
+    /// operator and replay rows): steps, samples, epochs, wall time, offline action error.
+    pub train_steps: Option<f64>,
+    pub train_samples: Option<f64>,
+    pub train_epochs: Option<f64>,
+    pub train_wall_s: Option<f64>,
+    pub heldout_action_rmse: Option<f64>,
+    pub heldout_hold_rmse: Option<f64>,
+}
+
+/// The mean of the values present (`None` when none is).
+fn mean_of(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let v: Vec<f64> = values.flatten().collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
 impl Entry {
@@ -129,6 +143,10 @@ pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentErr
     let mut entries = Vec::new();
     for row in rows(plan) {
         let paper = plan.experiment.methods.iter().find(|m| m.name == row);
+        let control = plan
+            .cells
+            .iter()
+            .any(|c| c.method == row && c.controller != super::plan::CellController::Policy);
         for s in &plan.experiment.settings {
             let planned = plan
                 .cells
@@ -177,10 +195,16 @@ pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentErr
                 pooled_rate,
                 interval95,
                 episodes: ran.iter().map(|c| c.episodes).sum(),
-                control: paper.is_none(),
+                control,
                 policy_ms_mean: ran.iter().map(|c| c.policy_ms_mean).sum::<f64>() / calls,
                 paper: paper.and_then(|m| m.paper.get(&s.name).cloned()),
                 skipped: done.iter().find_map(|c| c.skipped.clone()),
+                train_steps: mean_of(ran.iter().map(|c| c.train_steps.map(|v| v as f64))),
+                train_samples: mean_of(ran.iter().map(|c| c.train_samples.map(|v| v as f64))),
+                train_epochs: mean_of(ran.iter().map(|c| c.train_epochs)),
+                train_wall_s: mean_of(ran.iter().map(|c| c.train_wall_s)),
+                heldout_action_rmse: mean_of(ran.iter().map(|c| c.heldout_action_rmse)),
+                heldout_hold_rmse: mean_of(ran.iter().map(|c| c.heldout_hold_rmse)),
             });
         }
     }
@@ -363,6 +387,46 @@ pub fn write_report(
         ));
         written.push(path);
     }
+    let trained: Vec<&Entry> = c
+        .entries
+        .iter()
+        .filter(|e| e.finished > 0 && e.train_steps.is_some())
+        .collect();
+    if !trained.is_empty() {
+        md.push_str(
+            "\n## Training budget and offline action error\n\nPer row and setting, the mean over \
+             finished replicates: optimizer steps, samples (steps x batch), epochs over the \
+             setting's training frames, training wall time, and the action error (RMSE, rad) on \
+             held-out demonstrations beside what holding still scores there.\n\n\
+             | Row | Setting | steps | samples | epochs | training wall time | held-out action RMSE | hold-still RMSE |\n\
+             |---|---|---|---|---|---|---|---|\n",
+        );
+        let opt = |v: Option<f64>, f: &dyn Fn(f64) -> String| v.map_or("-".into(), f);
+        for e in &trained {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                e.method,
+                e.setting,
+                opt(e.train_steps, &|v| format!("{v:.0}")),
+                opt(e.train_samples, &|v| format!("{v:.0}")),
+                opt(e.train_epochs, &|v| format!("{v:.1}")),
+                opt(e.train_wall_s, &|v| format!("{:.1} min", v / 60.0)),
+                opt(e.heldout_action_rmse, &|v| format!("{v:.4}")),
+                opt(e.heldout_hold_rmse, &|v| format!("{v:.4}")),
+            ));
+        }
+    }
+    if plan.cells.iter().any(|cell| cell.train_step.is_some()) {
+        let path = charts.join("learning_curve.png");
+        std::fs::create_dir_all(&charts).map_err(|e| ExperimentError::file(&charts, e))?;
+        learning_curve_chart(plan, c, &path)?;
+        md.push_str(
+            "\n## Learning curve\n\nSuccess rate against training samples, per setting and \
+             method: the pooled rate with its 95% interval (light lines), the operator (green) \
+             and blind (grey) controls as horizontal lines.\n\n![learning curve](charts/learning_curve.png)\n",
+        );
+        written.push(path);
+    }
     let timing: Vec<&Entry> = c.entries.iter().filter(|e| e.finished > 0).collect();
     if !timing.is_empty() {
         md.push_str(
@@ -396,7 +460,7 @@ pub fn write_report(
     written.push(report);
 
     let mut csv = String::from(
-        "index,id,method,controller,setting,group,task,replicate,status,successes,attempts,rounds,episodes,success_rate,ci95_low,ci95_high,mean_score,policy_ms_mean,train_seed,eval_seed\n",
+        "index,id,method,controller,setting,group,task,replicate,status,successes,attempts,rounds,episodes,success_rate,ci95_low,ci95_high,mean_score,policy_ms_mean,train_seed,eval_seed,train_steps,train_samples,train_epochs,train_wall_s,heldout_action_rmse,heldout_hold_rmse\n",
     );
     let by_index: BTreeMap<usize, &CellResult> = c.cells.iter().map(|r| (r.index, r)).collect();
     for cell in &plan.cells {
@@ -408,7 +472,7 @@ pub fn write_report(
         };
         let num = |f: &dyn Fn(&CellResult) -> String| r.map(|r| f(r)).unwrap_or_default();
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             cell.index,
             cell.id,
             csv_field(&cell.method),
@@ -432,6 +496,16 @@ pub fn write_report(
             num(&|r| format!("{:.3}", r.policy_ms_mean)),
             num(&|r| r.train_seed.to_string()),
             num(&|r| r.eval_seed.to_string()),
+            num(&|r| r.train_steps.map_or(String::new(), |v| v.to_string())),
+            num(&|r| r.train_samples.map_or(String::new(), |v| v.to_string())),
+            num(&|r| r.train_epochs.map_or(String::new(), |v| format!("{v:.3}"))),
+            num(&|r| r.train_wall_s.map_or(String::new(), |v| format!("{v:.1}"))),
+            num(&|r| r
+                .heldout_action_rmse
+                .map_or(String::new(), |v| format!("{v:.6}"))),
+            num(&|r| r
+                .heldout_hold_rmse
+                .map_or(String::new(), |v| format!("{v:.6}"))),
         ));
     }
     let csv_path = root.join("results.csv");
@@ -444,6 +518,112 @@ pub fn write_report(
         .map_err(|e| ExperimentError::file(&json_path, e))?;
     written.push(json_path);
     Ok(written)
+}
+
+/// Draws the learning curve: for each method row family and setting, the pooled success rate
+/// (with its interval as light lines) against the samples its policies trained on; the control
+/// rows as horizontal lines across the range.
+fn learning_curve_chart(plan: &Plan, c: &Collected, path: &Path) -> Result<(), ExperimentError> {
+    use crate::util::chart::{line_chart, Series};
+    /// A polyline and its colour.
+    type Line = (Vec<(f64, f64)>, [u8; 3]);
+    /// One curve: the rate, its interval's lower and upper ends, and its colour.
+    struct Curve {
+        mean: Vec<(f64, f64)>,
+        lo: Vec<(f64, f64)>,
+        hi: Vec<(f64, f64)>,
+        color: [u8; 3],
+    }
+    /// A point: samples, rate and its interval.
+    type Point = (f64, f64, Option<(f64, f64)>);
+    const COLORS: [[u8; 3]; 6] = [
+        [200, 40, 40],
+        [40, 80, 200],
+        [200, 130, 0],
+        [120, 40, 160],
+        [0, 140, 140],
+        [150, 90, 40],
+    ];
+    let mut curves: Vec<Curve> = Vec::new();
+    let mut k = 0;
+    for m in &plan.experiment.methods {
+        for s in &plan.experiment.settings {
+            let mut pts: Vec<Point> = c
+                .entries
+                .iter()
+                .filter(|e| {
+                    e.setting == s.name
+                        && !e.control
+                        && e.finished > 0
+                        && e.method.starts_with(&format!("{} @ ", m.name))
+                })
+                .filter_map(|e| Some((e.train_samples?, e.pooled_rate, e.interval95)))
+                .collect();
+            if pts.is_empty() {
+                continue;
+            }
+            pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let color = COLORS[k % COLORS.len()];
+            k += 1;
+            curves.push(Curve {
+                mean: pts.iter().map(|p| (p.0, p.1)).collect(),
+                lo: pts
+                    .iter()
+                    .map(|p| (p.0, p.2.map_or(p.1, |i| i.0)))
+                    .collect(),
+                hi: pts
+                    .iter()
+                    .map(|p| (p.0, p.2.map_or(p.1, |i| i.1)))
+                    .collect(),
+                color,
+            });
+        }
+    }
+    let (x0, x1) = curves
+        .iter()
+        .flat_map(|c| c.mean.iter().map(|p| p.0))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(x), b.max(x))
+        });
+    let mut flat: Vec<Line> = Vec::new();
+    for Curve {
+        mean,
+        lo,
+        hi,
+        color,
+    } in curves
+    {
+        let light = color.map(|v| ((v as u16 + 2 * 255) / 3) as u8);
+        flat.push((lo, light));
+        flat.push((hi, light));
+        flat.push((mean, color));
+    }
+    if x0.is_finite() {
+        for e in c.entries.iter().filter(|e| e.control && e.finished > 0) {
+            let color = if e.method.starts_with("Operator") {
+                [40, 160, 60]
+            } else {
+                [150, 150, 150]
+            };
+            flat.push((vec![(x0, e.pooled_rate), (x1, e.pooled_rate)], color));
+        }
+    }
+    // Fixes the y axis to [0, 1].
+    flat.push((
+        vec![(x0.min(0.0), 0.0), (x0.min(0.0), 1.0)],
+        [255, 255, 255],
+    ));
+    let series: Vec<Series<'_>> = flat
+        .iter()
+        .map(|(points, color)| Series {
+            points,
+            color: *color,
+        })
+        .collect();
+    let (w, h) = (900u32, 460u32);
+    let img = line_chart(w, h, &series, false);
+    crate::sensor::output::write_rgb_png(path, w, h, &img)
+        .map_err(|e| ExperimentError::file(path, e))
 }
 
 /// Whether `dir` looks like a sweep directory (has a plan).

@@ -92,6 +92,39 @@ pub struct CellResult {
     pub train_seed: u64,
     pub eval_seed: u64,
     pub final_loss: Option<f32>,
+    /// The evaluated policy's training: optimizer steps, samples (steps x batch), epochs over the
+    /// setting's training frames and training wall time up to that step.
+    #[serde(default)]
+    pub train_steps: Option<usize>,
+    #[serde(default)]
+    pub train_samples: Option<usize>,
+    #[serde(default)]
+    pub train_epochs: Option<f64>,
+    #[serde(default)]
+    pub train_wall_s: Option<f64>,
+    /// Its offline action error on the held-out demonstrations (see `policy::offline`), and
+    /// what holding still would score there.
+    #[serde(default)]
+    pub heldout_action_rmse: Option<f64>,
+    #[serde(default)]
+    pub heldout_hold_rmse: Option<f64>,
+}
+
+/// One evaluated checkpoint of a training stage (in its `DONE.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainedCheckpoint {
+    pub step: usize,
+    pub samples: usize,
+    pub epochs: f64,
+    pub wall_s: Option<f64>,
+    pub heldout: Option<crate::policy::offline::ActionError>,
+}
+
+/// What a finished training stage gives its cells.
+struct Trained {
+    run_dir: PathBuf,
+    final_loss: f32,
+    checkpoints: Vec<TrainedCheckpoint>,
 }
 
 /// Writes `plan.json` and `cells.jsonl` into a new sweep directory, or checks that an existing one
@@ -259,8 +292,9 @@ fn demos_stage(
 ) -> Result<PathBuf, ExperimentError> {
     let dir = dirs.demos(&stage.key);
     let what = format!(
-        "{} demos x {} rounds of {} in {} ({:?})",
+        "{} (+{} held-out) demos x {} rounds of {} in {} ({:?})",
         stage.demos,
+        stage.heldout,
         stage.config.rounds,
         stage.task.name(),
         stage.scene_ref,
@@ -273,7 +307,7 @@ fn demos_stage(
             &stage.scene_ref,
             stage.task,
             stage.view,
-            stage.demos,
+            stage.demos + stage.heldout,
             stage.seed,
             &stage.config,
             &dir.join("demos"),
@@ -302,12 +336,16 @@ fn demos_stage(
 
 fn train_stage(
     stage: &TrainStage,
+    demo: &DemoStage,
     demos_dir: &Path,
     dirs: &SweepDirs,
     status: Status<'_>,
-) -> Result<(PathBuf, f32), ExperimentError> {
+) -> Result<Trained, ExperimentError> {
     let dir = dirs.train(&stage.key);
-    let what = format!("training {} steps", stage.train.steps);
+    let what = match &stage.epochs {
+        Some(e) => format!("training {} epochs", e.epochs),
+        None => format!("training {} steps", stage.train.steps),
+    };
     let cell_err = |message: String| ExperimentError::Cell {
         cell: stage.key[..12].to_string(),
         what: what.clone(),
@@ -315,27 +353,138 @@ fn train_stage(
     };
     let done = run_stage(&dir, &what, status, |dir| {
         let ds = crate::record::Dataset::load(demos_dir).map_err(|e| cell_err(e.to_string()))?;
-        let data = crate::policy::episode_data_from_dataset(&ds, &stage.policy.inputs())
+        // The first `demos` recordings train; the ones after them are held out.
+        let is_training = |e: &crate::record::Episode| {
+            (0..demo.demos).any(|i| e.path == crate::demos::demo_path(demos_dir, i))
+        };
+        // (Moved, not copied: a recorded frame holds its clouds and images, so a dataset of a few
+        // thousand frames is gigabytes; only the training arrays are kept while training.)
+        let (train_eps, heldout_eps): (Vec<_>, Vec<_>) =
+            ds.into_episodes().into_iter().partition(is_training);
+        if train_eps.len() != demo.demos {
+            return Err(cell_err(format!(
+                "{} holds {} of the {} training demonstrations",
+                demos_dir.display(),
+                train_eps.len(),
+                demo.demos
+            )));
+        }
+        let inputs = stage.policy.inputs();
+        let heldout = if heldout_eps.is_empty() {
+            None
+        } else {
+            let ds = crate::record::Dataset::from_episodes(demos_dir.to_path_buf(), heldout_eps);
+            Some(
+                crate::policy::episode_data_from_dataset(&ds, &inputs)
+                    .map_err(|e| cell_err(e.to_string()))?,
+            )
+        };
+        let train_ds = crate::record::Dataset::from_episodes(demos_dir.to_path_buf(), train_eps);
+        let data = crate::policy::episode_data_from_dataset(&train_ds, &inputs)
             .map_err(|e| cell_err(e.to_string()))?;
-        let steps = stage.train.steps;
-        let summary = crate::policy::train_policy(
-            &stage.policy,
-            &stage.train,
-            &data,
-            dir,
-            true,
-            |step, loss| {
+        drop(train_ds);
+        let tc = stage.resolved(data.frames());
+        let steps = tc.steps;
+        let summary =
+            crate::policy::train_policy(&stage.policy, &tc, &data, dir, true, |step, loss| {
                 if step % 5 == 0 {
                     status(&format!("training: step {step}/{steps}, loss {loss:.4}"));
                 }
                 true
-            },
-        )
-        .map_err(|e| cell_err(e.to_string()))?;
-        serde_json::to_value(&summary).map_err(|e| ExperimentError::file(dir, e))
+            })
+            .map_err(|e| cell_err(e.to_string()))?;
+        let evaluated: Vec<usize> = if tc.keep_steps.is_empty() {
+            vec![steps]
+        } else {
+            tc.keep_steps.clone()
+        };
+        let metrics = dir.join("metrics.jsonl");
+        let logged = read_metrics(&metrics);
+        let mut checkpoints = Vec::new();
+        let mut lines = Vec::new();
+        for &step in &evaluated {
+            let heldout = match &heldout {
+                None => None,
+                Some(data) => {
+                    status(&format!("offline action error at step {step}"));
+                    let policy_dir = if tc.keep_steps.is_empty() {
+                        dir.to_path_buf()
+                    } else {
+                        crate::policy::train::TrainConfig::snapshot_dir(dir, step)
+                    };
+                    let mut policy = crate::policy::load_policy(&policy_dir, tc.seed)
+                        .map_err(|e| cell_err(e.to_string()))?;
+                    let e = crate::policy::offline::action_error(
+                        policy.as_mut(),
+                        data,
+                        stage.heldout_samples,
+                        tc.seed,
+                    )
+                    .map_err(|e| cell_err(e.to_string()))?;
+                    lines.push(serde_json::json!({
+                        "step": step, "heldout_action_rmse": e.rmse, "heldout_action_mae": e.mae,
+                        "heldout_hold_rmse": e.hold_rmse, "heldout_samples": e.samples,
+                    }));
+                    Some(e)
+                }
+            };
+            checkpoints.push(TrainedCheckpoint {
+                step,
+                samples: step * tc.batch_size,
+                epochs: stage.epochs_of(step, data.frames()),
+                wall_s: logged
+                    .iter()
+                    .find(|v| v["step"].as_u64() == Some(step as u64))
+                    .and_then(|v| v["wall_s"].as_f64()),
+                heldout,
+            });
+        }
+        append_heldout_metrics(&metrics, &lines).map_err(|e| ExperimentError::file(&metrics, e))?;
+        let mut value =
+            serde_json::to_value(&summary).map_err(|e| ExperimentError::file(dir, e))?;
+        value["train_frames"] = data.frames().into();
+        value["checkpoints"] =
+            serde_json::to_value(&checkpoints).map_err(|e| ExperimentError::file(dir, e))?;
+        Ok(value)
     })?;
     let loss = done["final_loss"].as_f64().unwrap_or(f64::NAN) as f32;
-    Ok((dir, loss))
+    let checkpoints = done
+        .get("checkpoints")
+        .cloned()
+        .and_then(|v| serde_json::from_value(v).ok())
+        .unwrap_or_default();
+    Ok(Trained {
+        run_dir: dir,
+        final_loss: loss,
+        checkpoints,
+    })
+}
+
+/// The JSON lines of a metrics file (unreadable lines skipped).
+fn read_metrics(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// Rewrites `metrics.jsonl` with the offline action errors `lines` after the training lines
+/// (replacing any from an interrupted earlier pass), atomically.
+fn append_heldout_metrics(path: &Path, lines: &[serde_json::Value]) -> std::io::Result<()> {
+    if lines.is_empty() {
+        return Ok(());
+    }
+    let mut text: String = std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| !l.contains("\"heldout_action_rmse\""))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    for l in lines {
+        text.push_str(&format!("{l}\n"));
+    }
+    crate::util::write_atomic(path, text.as_bytes())
 }
 
 /// Runs one cell with the stages it needs; returns its result (read back if it had finished).
@@ -388,6 +537,12 @@ pub fn run_cell(
         train_seed: 0,
         eval_seed: 0,
         final_loss: None,
+        train_steps: None,
+        train_samples: None,
+        train_epochs: None,
+        train_wall_s: None,
+        heldout_action_rmse: None,
+        heldout_hold_rmse: None,
     };
     if let Some(eval) = &cell.eval {
         let missing = |what: &str, key: &str| ExperimentError::Sweep {
@@ -401,24 +556,38 @@ pub fn run_cell(
         };
         let label = format!("cell {index} {} / {}", cell.method, cell.setting);
         let tagged = |m: &str| status(&format!("{label}: {m}"));
+        let demo = plan
+            .demo(&cell.demo_key)
+            .ok_or_else(|| missing("demonstrations", &cell.demo_key))?;
         let demos_dir = match cell.controller {
             CellController::Operator => None,
-            _ => {
-                let demo = plan
-                    .demo(&cell.demo_key)
-                    .ok_or_else(|| missing("demonstrations", &cell.demo_key))?;
-                Some(demos_stage(demo, dirs, &tagged)?)
-            }
+            _ => Some(demos_stage(demo, dirs, &tagged)?),
         };
         let trained = match (&cell.train_key, &demos_dir) {
             (Some(train_key), Some(demos_dir)) => {
                 let train = plan
                     .train(train_key)
                     .ok_or_else(|| missing("training", train_key))?;
-                let (run_dir, loss) = train_stage(train, demos_dir, dirs, &tagged)?;
+                let t = train_stage(train, demo, demos_dir, dirs, &tagged)?;
                 result.train_seed = train.train.seed;
-                result.final_loss = Some(loss);
-                Some(run_dir)
+                result.final_loss = Some(t.final_loss);
+                // The evaluated checkpoint: the cell's step, else the last one (the final policy).
+                let point = match cell.train_step {
+                    Some(step) => t.checkpoints.iter().find(|c| c.step == step),
+                    None => t.checkpoints.last(),
+                };
+                if let Some(c) = point {
+                    result.train_steps = Some(c.step);
+                    result.train_samples = Some(c.samples);
+                    result.train_epochs = Some(c.epochs);
+                    result.train_wall_s = c.wall_s;
+                    result.heldout_action_rmse = c.heldout.map(|e| e.rmse);
+                    result.heldout_hold_rmse = c.heldout.map(|e| e.hold_rmse);
+                }
+                Some(match cell.train_step {
+                    Some(step) => crate::policy::train::TrainConfig::snapshot_dir(&t.run_dir, step),
+                    None => t.run_dir,
+                })
             }
             _ => None,
         };

@@ -107,8 +107,9 @@ pub struct DpConfig {
 }
 
 impl DpConfig {
-    /// The published baseline: ResNet18 on 224 x 224 crops to 216, U-Net [512, 1024, 2048]
-    /// (the sizes DP and DP3 share), 100 training steps, 10 DDIM steps, iDP3's horizon 16 with 2
+    /// The published baseline as iDP3's repository configures it: ResNet18 on 224 x 224 crops to
+    /// 216, U-Net [256, 512, 1024] with 50 training timesteps (iDP3's own backbone; the original
+    /// DP's [512, 1024, 2048] and 100 are not what the paper ran), 10 DDIM steps, horizon 16 with 2
     /// observation steps. DP's config asks for 16 action steps, but with horizon 16 and 2
     /// observation steps only 15 follow the current frame, which is what it executes.
     pub fn paper() -> Self {
@@ -123,11 +124,12 @@ impl DpConfig {
             resnet_width: 64,
             pretrained: None,
             color_jitter: ColorJitter::default(),
-            down_dims: vec![512, 1024, 2048],
+            // iDP3's DP config (`dp_224x224_r3m.yaml`): "the same policy backbone as iDP3".
+            down_dims: vec![256, 512, 1024],
             kernel_size: 5,
             n_groups: 8,
             step_embed_dim: 128,
-            train_timesteps: 100,
+            train_timesteps: 50,
             inference_steps: 10,
         }
     }

@@ -11,6 +11,7 @@
 //! - `runtime`: the `Policy` trait used by evaluation and deployment, `Idp3Policy`, checkpoints.
 //! - `dp`, `resnet`: the image Diffusion Policy baseline (ResNet18 with GroupNorm, optional
 //!   pretrained safetensors weights, frozen or fine-tuned).
+//! - `offline`: the action error on held-out demonstration frames (the reference's offline metric).
 //! - `train`: the training loop all methods share. `registry`: the tagged `PolicyConfig` of every
 //!   method, `train_policy` / `load_policy` and training data from demonstrations.
 
@@ -20,6 +21,7 @@ pub mod dp;
 pub mod ema;
 pub mod network;
 pub mod normalizer;
+pub mod offline;
 pub mod registry;
 pub mod resnet;
 pub mod runtime;

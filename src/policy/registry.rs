@@ -237,6 +237,15 @@ pub fn reference_train_config(method: Method) -> TrainConfig {
     }
 }
 
+/// The reference's training length in epochs over the training frames: iDP3 301
+/// (`config/idp3.yaml`), DP3 3000 (DP3's `dp3.yaml`), DP 301 (iDP3's `dp_224x224_r3m.yaml`).
+pub fn reference_epochs(method: Method) -> f64 {
+    match method {
+        Method::Idp3 | Method::Dp => 301.0,
+        Method::Dp3 => 3000.0,
+    }
+}
+
 fn bad_file(file: &str, e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Config(format!(
         "malformed policy config {file}: {}",

@@ -4,7 +4,10 @@
 //!
 //! Run directory:
 //! - `train_config.json`, `policy/config.json`: the resolved configs.
-//! - `metrics.jsonl`: one line per logged step (`step`, `loss`, `lr`, `ema_decay`).
+//! - `metrics.jsonl`: one line per logged step (`step`, `loss`, `lr`, `ema_decay`, `samples`,
+//!   `wall_s`: training seconds so far); sweeps append the offline action error of each
+//!   evaluated checkpoint (`heldout_action_rmse`).
+//! - `snapshots/step_NNNNNN/`: the EMA policy at each of `keep_steps` (a learning curve's points).
 //! - `loss_curve.png`: the loss against step (log scale), redrawn when training stops.
 //! - `checkpoint/`: the EMA policy (`model.mpk`, `config.json`, `normalizer.json`), the only one
 //!   used for evaluation and deployment, and the training state (`train_model.mpk`,
@@ -47,9 +50,18 @@ pub struct TrainConfig {
     /// the shard count, never on the thread count, so a seed trains the same on 1, 2 or 64 cores;
     /// 1 is the unsplit batch (what a GPU wants).
     pub shards: usize,
+    /// Steps at which the EMA policy is also kept in `snapshots/step_NNNNNN/` (a learning curve's
+    /// evaluation points from one run). The schedules still run over `steps`, so a snapshot at
+    /// step 500 of a 6000-step run is that run's policy at step 500, not a 500-step training.
+    pub keep_steps: Vec<usize>,
 }
 
 impl TrainConfig {
+    /// The directory of the policy kept at `step` (see [`TrainConfig::keep_steps`]).
+    pub fn snapshot_dir(run_dir: &Path, step: usize) -> PathBuf {
+        run_dir.join("snapshots").join(format!("step_{step:06}"))
+    }
+
     /// The reference's AdamW (eps 1e-8) with this config's betas and weight decay.
     pub fn optimizer(&self) -> AdamWConfig {
         AdamWConfig::new()
@@ -75,6 +87,7 @@ impl Default for TrainConfig {
             log_every: 10,
             seed: 0,
             shards: 2,
+            keep_steps: Vec::new(),
         }
     }
 }
@@ -177,6 +190,8 @@ pub struct TrainSummary {
     pub steps: usize,
     pub resumed_from: usize,
     pub final_loss: f32,
+    /// Wall-clock seconds of training over every resume (checkpoint writes included).
+    pub wall_s: f64,
     pub run_dir: PathBuf,
 }
 
@@ -185,6 +200,9 @@ struct TrainState {
     step: usize,
     rng: Rng,
     loss: f32,
+    /// Wall-clock seconds spent training so far, over every resume.
+    #[serde(default)]
+    wall_s: f64,
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
@@ -456,6 +474,7 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
                 step: 0,
                 rng: Rng::derive(tc.seed, "train"),
                 loss: f32::NAN,
+                wall_s: 0.0,
             },
         )
     };
@@ -470,6 +489,7 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
         .open(&metrics_path)
         .map_err(|e| io(&metrics_path, e))?;
 
+    let mut last = std::time::Instant::now();
     while state.step < tc.steps {
         let (value, grads) = sharded_step(
             &model,
@@ -489,14 +509,32 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
         state.step += 1;
         state.loss = value;
         let decay = ema.update(&model.valid(), state.step);
-        if state.step % tc.log_every.max(1) == 0 || state.step == tc.steps {
+        state.wall_s += last.elapsed().as_secs_f64();
+        last = std::time::Instant::now();
+        if state.step % tc.log_every.max(1) == 0
+            || state.step == tc.steps
+            || tc.keep_steps.contains(&state.step)
+        {
             writeln!(
                 metrics,
                 "{}",
-                serde_json::json!({"step": state.step, "loss": value, "lr": lr, "ema_decay": decay})
+                serde_json::json!({
+                    "step": state.step, "loss": value, "lr": lr, "ema_decay": decay,
+                    "samples": state.step * tc.batch_size, "wall_s": state.wall_s,
+                })
             )
             .map_err(|e| io(&metrics_path, e))?;
             metrics.flush().map_err(|e| io(&metrics_path, e))?;
+        }
+        if tc.keep_steps.contains(&state.step) {
+            let snap = TrainConfig::snapshot_dir(run_dir, state.step);
+            let tmp = snap.with_extension("partial");
+            let _ = std::fs::remove_dir_all(&tmp);
+            let parent = run_dir.join("snapshots");
+            std::fs::create_dir_all(&parent).map_err(|e| io(&parent, e))?;
+            task.save(&ema.model, &tmp)?;
+            let _ = std::fs::remove_dir_all(&snap);
+            std::fs::rename(&tmp, &snap).map_err(|e| io(&snap, e))?;
         }
         if state.step % tc.checkpoint_every.max(1) == 0 || state.step == tc.steps {
             write_checkpoint(task, &ckpt, &model, &ema.model, &optim, &state, &recorder)?;
@@ -510,6 +548,7 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
         steps: state.step,
         resumed_from,
         final_loss: state.loss,
+        wall_s: state.wall_s,
         run_dir: run_dir.to_path_buf(),
     })
 }
