@@ -65,7 +65,11 @@ pub struct EpisodeResult {
     pub seed: u64,
     pub rounds: u32,
     pub successes: u32,
+    /// Attempts with a known outcome: the last attempt of a round the episode's end interrupts
+    /// is left out (`unresolved_attempts`; see `TaskStats::unresolved_attempts`).
     pub attempts: u32,
+    #[serde(default)]
+    pub unresolved_attempts: u32,
     pub score_sum: f64,
     #[serde(default)]
     pub score_sq_sum: f64,
@@ -86,6 +90,9 @@ pub struct EvalSummary {
     pub rounds: u32,
     pub successes: u32,
     pub attempts: u32,
+    /// Attempts interrupted by an episode's end, left out of `attempts` (at most one per episode).
+    #[serde(default)]
+    pub unresolved_attempts: u32,
     /// Pick&Place: successful grasps over grasp attempts as the paper writes it ("21/38").
     pub grasps: String,
     /// Successes over attempts (Pick&Place) or the mean round score (Pour, Wipe).
@@ -343,7 +350,8 @@ pub fn evaluate_controller(
             seed: ep_seed,
             rounds: st.rounds,
             successes: st.successes,
-            attempts: st.attempts,
+            attempts: st.resolved_attempts(),
+            unresolved_attempts: st.unresolved_attempts(),
             score_sum: st.score_sum,
             score_sq_sum: st.score_sq_sum,
             sim_seconds: rollout
@@ -364,6 +372,7 @@ pub fn evaluate_controller(
     summary.rounds = e.iter().map(|r| r.rounds).sum();
     summary.successes = e.iter().map(|r| r.successes).sum();
     summary.attempts = e.iter().map(|r| r.attempts).sum();
+    summary.unresolved_attempts = e.iter().map(|r| r.unresolved_attempts).sum();
     summary.grasps = format!("{}/{}", summary.successes, summary.attempts);
     let scores = RoundScores {
         rounds: summary.rounds,

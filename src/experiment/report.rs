@@ -29,6 +29,8 @@ pub struct Entry {
     pub planned: usize,
     pub successes: u32,
     pub attempts: u32,
+    /// Attempts cut off by an episode's end (not in `attempts`).
+    pub unresolved_attempts: u32,
     pub rounds: u32,
     /// Mean over replicates of the success rate (Pick&Place: successes / attempts; else score).
     pub rate_mean: f64,
@@ -189,6 +191,7 @@ pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentErr
                 planned,
                 successes,
                 attempts,
+                unresolved_attempts: ran.iter().map(|c| c.unresolved_attempts).sum(),
                 rounds: ran.iter().map(|c| c.rounds).sum(),
                 rate_mean,
                 rate_ci95,
@@ -430,15 +433,18 @@ pub fn write_report(
     let timing: Vec<&Entry> = c.entries.iter().filter(|e| e.finished > 0).collect();
     if !timing.is_empty() {
         md.push_str(
-            "\n## Protocol and policy latency\n\n| Row | Setting | episodes | rounds per episode | ms per action chunk |\n|---|---|---|---|---|\n",
+            "\n## Protocol and policy latency\n\nAn attempt still under way when its episode ends has no outcome: it is left out of \
+             the attempts above and counted here (at most one per episode).\n\n\
+             | Row | Setting | episodes | rounds per episode | attempts cut off by the episode's end | ms per action chunk |\n|---|---|---|---|---|---|\n",
         );
         for e in timing {
             md.push_str(&format!(
-                "| {} | {} | {} | {:.1} | {:.1} |\n",
+                "| {} | {} | {} | {:.1} | {} | {:.1} |\n",
                 e.method,
                 e.setting,
                 e.episodes,
                 e.rounds as f64 / e.episodes.max(1) as f64,
+                e.unresolved_attempts,
                 e.policy_ms_mean
             ));
         }

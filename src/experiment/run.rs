@@ -76,6 +76,9 @@ pub struct CellResult {
     pub rounds: u32,
     pub successes: u32,
     pub attempts: u32,
+    /// Attempts the episodes' ends interrupted, left out of `attempts`.
+    #[serde(default)]
+    pub unresolved_attempts: u32,
     pub mean_score: f64,
     /// Sum of the squared round scores (with `rounds` and `mean_score`, a mean score's interval).
     #[serde(default)]
@@ -528,6 +531,7 @@ pub fn run_cell(
         rounds: 0,
         successes: 0,
         attempts: 0,
+        unresolved_attempts: 0,
         mean_score: 0.0,
         score_sq_sum: 0.0,
         success_rate: 0.0,
@@ -653,6 +657,7 @@ pub fn run_cell(
         result.rounds = s.rounds;
         result.successes = s.successes;
         result.attempts = s.attempts;
+        result.unresolved_attempts = s.unresolved_attempts;
         result.mean_score = s.mean_score;
         result.score_sq_sum = s.episodes.iter().map(|e| e.score_sq_sum).sum();
         result.success_rate = s.success_rate;

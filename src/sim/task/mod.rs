@@ -103,9 +103,32 @@ pub struct TaskStats {
     /// Sum of their squares (the spread behind a mean score's interval).
     #[serde(default)]
     pub score_sq_sum: f64,
+    /// Attempts made in the round still in progress (reset when a round closes).
+    #[serde(default)]
+    pub open_attempts: u32,
 }
 
 impl TaskStats {
+    /// Counts a grasp attempt in the current round.
+    pub(crate) fn record_attempt(&mut self) {
+        self.attempts += 1;
+        self.open_attempts += 1;
+    }
+
+    /// Attempts whose outcome an episode's end leaves unknown: the last attempt of a round still
+    /// in progress (its cup may be on its way to the goal). Its earlier attempts are failures
+    /// (the hand let go and tried again), so at most one per episode is unresolved. Evaluation
+    /// leaves it out of the success rate rather than counting an interrupted grasp as a failure;
+    /// a round that never ends still fails at its time limit.
+    pub fn unresolved_attempts(&self) -> u32 {
+        (self.open_attempts > 0) as u32
+    }
+
+    /// Attempts whose outcome is known (see [`TaskStats::unresolved_attempts`]).
+    pub fn resolved_attempts(&self) -> u32 {
+        self.attempts - self.unresolved_attempts()
+    }
+
     /// Mean score over finished rounds (0 when none).
     pub fn mean_score(&self) -> f64 {
         if self.rounds == 0 {
@@ -127,6 +150,7 @@ impl TaskStats {
         events: &mut Vec<TaskEvent>,
     ) {
         self.rounds += 1;
+        self.open_attempts = 0;
         self.successes += success as u32;
         self.score_sum += score;
         self.score_sq_sum += score * score;
@@ -294,7 +318,7 @@ impl ClosureEdges {
                 }
             }
             if attempt {
-                stats.attempts += 1;
+                stats.record_attempt();
                 events.push(TaskEvent::GraspAttempt { round, hand });
             }
         }
@@ -410,5 +434,53 @@ impl Respawner {
         self.waiting_since = None;
         let a = at(p);
         Some(([a.x, a.y, a.z], forced))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An episode that ends during a round leaves that round's last attempt unresolved, and only
+    /// that one: its earlier misses are failures, and a closed round leaves nothing open.
+    #[test]
+    fn only_the_interrupted_rounds_last_attempt_is_unresolved() {
+        let mut stats = TaskStats::default();
+        let scene = Scene::lab();
+        let mut respawner = Respawner::new(&scene, 0, scene.objects[0].clone(), 0);
+        let (mut round, mut events) = (0, Vec::new());
+        stats.record_attempt();
+        stats.close_round(
+            &mut round,
+            &mut respawner,
+            Outcome::Placed,
+            true,
+            1.0,
+            &mut events,
+        );
+        assert_eq!(
+            (stats.unresolved_attempts(), stats.resolved_attempts()),
+            (0, 1)
+        );
+        // A miss, then a grasp the episode's end interrupts.
+        stats.record_attempt();
+        stats.record_attempt();
+        assert_eq!(
+            (stats.unresolved_attempts(), stats.resolved_attempts()),
+            (1, 2)
+        );
+        assert!(stats.successes <= stats.resolved_attempts());
+        stats.close_round(
+            &mut round,
+            &mut respawner,
+            Outcome::Timeout,
+            false,
+            0.0,
+            &mut events,
+        );
+        assert_eq!(
+            (stats.unresolved_attempts(), stats.resolved_attempts()),
+            (0, 3)
+        );
     }
 }
