@@ -380,7 +380,11 @@ fn a_learning_curve_evaluates_each_checkpoint_with_its_budget_and_offline_error(
     ] {
         assert!(report.contains(needle), "{needle} not in {report}");
     }
-    assert!(out.join("charts/learning_curve.png").is_file());
+    assert!(out.join("charts/success_by_samples.png").is_file());
+    assert!(
+        out.join("charts/curve.png").is_file(),
+        "the table's own chart is kept"
+    );
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap();

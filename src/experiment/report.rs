@@ -420,13 +420,13 @@ pub fn write_report(
         }
     }
     if plan.cells.iter().any(|cell| cell.train_step.is_some()) {
-        let path = charts.join("learning_curve.png");
+        let path = charts.join("success_by_samples.png");
         std::fs::create_dir_all(&charts).map_err(|e| ExperimentError::file(&charts, e))?;
         learning_curve_chart(plan, c, &path)?;
         md.push_str(
             "\n## Learning curve\n\nSuccess rate against training samples, per setting and \
              method: the pooled rate with its 95% interval (light lines), the operator (green) \
-             and blind (grey) controls as horizontal lines.\n\n![learning curve](charts/learning_curve.png)\n",
+             and blind (grey) controls as horizontal lines.\n\n![learning curve](charts/success_by_samples.png)\n",
         );
         written.push(path);
     }
