@@ -47,9 +47,9 @@ pub struct TrainStage {
     pub key: String,
     pub demo_key: String,
     pub policy: PolicyConfig,
-    /// The training configuration, its seed derived from the key. With `epochs`, its lengths
-    /// are placeholders resolved from the training frames when the stage runs
-    /// ([`TrainStage::resolved`]).
+    /// The training configuration, its seed derived from the key. With `epochs`, the step count
+    /// depends on the training frames, known only once the demonstrations exist: `steps` is 0
+    /// in the plan and the stage trains on [`TrainStage::resolved`].
     pub train: TrainConfig,
     #[serde(default)]
     pub epochs: Option<EpochLength>,
@@ -262,7 +262,7 @@ fn train_config(p: &super::ProfileSpec, method: Method) -> (TrainConfig, Option<
         keep_steps: p.checkpoint_steps.clone(),
         ..TrainConfig::default()
     };
-    // Epoch-based lengths resolve when the stage runs; 0 marks the steps as not yet known.
+    // An epoch-based length has no step count until the stage runs (see `TrainStage::train`).
     set_lengths(
         &mut tc,
         p.train_steps.unwrap_or(0),
