@@ -714,6 +714,11 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
                 // Above 1 means burn is faster.
                 out["train_ratio"] = serde_json::json!(bench.train_samples_per_s / tt);
                 out["infer_ratio"] = serde_json::json!(ti / bench.infer_ms);
+                // The peer's rate on the same counted FLOPs and the same peak.
+                let torch_gflops = tt * bench.flops.train_flops as f64 / 1e9;
+                out["torch_train_gflops"] = serde_json::json!(torch_gflops);
+                out["torch_train_peak_fraction"] =
+                    serde_json::json!(torch_gflops / bench.cpu.peak_gflops(bench.threads));
                 out["torch"] = peer;
             }
             Ok(None) => {
@@ -731,6 +736,7 @@ fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
             (Some(tt), Some(ti)) => println!("torch   {tt:>8.2} train samples/s   {ti:>8.1} ms inference   (burn/torch: training {:.2}, inference speed {:.2})", bench.train_samples_per_s / tt, ti / bench.infer_ms),
             _ => println!("torch   not run: {}", out["torch"]["reason"].as_str().unwrap_or("--no-peer")),
         }
+        println!("flops   {:.0} MFLOP per training sample (encoder {:.0} M MACs, U-Net {:.0} M MACs per sample): {:.1} GFLOP/s, {:.1} % of the {:.0} GFLOP/s peak of {} cores ({}; {})", bench.flops.train_flops as f64 / 1e6, bench.flops.encoder_macs as f64 / 1e6, bench.flops.unet_macs as f64 / 1e6, bench.train_gflops, 100.0 * bench.train_peak_fraction, bench.cpu.peak_gflops(bench.threads), bench.threads, bench.cpu.model, bench.cpu.basis);
     }
     Ok(())
 }

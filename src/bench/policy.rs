@@ -13,10 +13,12 @@ use serde::Serialize;
 
 use crate::policy::diffusion::{Idp3Config, Idp3Model};
 use crate::policy::dp::{DpConfig, DpModel, DpPolicy};
+use crate::policy::flops::{self, SampleFlops};
 use crate::policy::runtime::{Idp3Policy, Observation, Policy};
 use crate::policy::train::TrainConfig;
 use crate::policy::Normalizer;
 use crate::policy::PolicyConfig;
+use crate::util::machine::CpuPeak;
 use crate::util::rng::Rng;
 
 /// The PyTorch peer, embedded so the benchmark works from any directory.
@@ -42,6 +44,17 @@ pub struct PolicyBench {
     /// The same with the previous frame's features cached (what evaluation and deployment run).
     pub infer_cached_ms: f64,
     pub inference_steps: usize,
+    /// FLOPs of one training sample, counted from the network's layers (`policy::flops`).
+    pub flops: SampleFlops,
+    /// Training arithmetic rate: `flops.train_flops` x samples per second, GFLOP/s.
+    pub train_gflops: f64,
+    pub train_gflops_1_thread: f64,
+    /// The machine's estimated FP32 peak (`util::machine`).
+    pub cpu: CpuPeak,
+    /// `train_gflops` over the peak of `threads` cores.
+    pub train_peak_fraction: f64,
+    /// `train_gflops_1_thread` over one core's peak.
+    pub train_peak_fraction_1_thread: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -159,9 +172,12 @@ pub fn run(
         params,
         b,
         train_s,
-        uncached,
-        cached,
-        cfg.inference_steps,
+        InferenceMs {
+            uncached,
+            cached,
+            steps: cfg.inference_steps,
+        },
+        flops::idp3(cfg),
     ))
 }
 
@@ -184,6 +200,13 @@ fn train_step_s_by_threads(
         all,
         one: one.unwrap_or(all),
     })
+}
+
+/// Milliseconds per action chunk without and with the frame cache, over `steps` denoising steps.
+struct InferenceMs {
+    uncached: Vec<f64>,
+    cached: Vec<f64>,
+    steps: usize,
 }
 
 /// Median seconds per training step on `threads` workers and on one.
@@ -247,23 +270,31 @@ impl PolicyBench {
         params: usize,
         batch: usize,
         train_s: TrainSeconds,
-        uncached_ms: Vec<f64>,
-        cached_ms: Vec<f64>,
-        inference_steps: usize,
+        infer: InferenceMs,
+        flops: SampleFlops,
     ) -> Self {
+        let cpu = CpuPeak::detect();
+        let (rate, rate_1) = (batch as f64 / train_s.all, batch as f64 / train_s.one);
+        let gflops = |samples_per_s: f64| samples_per_s * flops.train_flops as f64 / 1e9;
         Self {
             profile: profile.to_string(),
             params,
             train_batch: batch,
             threads: train_s.threads,
             train_shards: TrainConfig::default().shards,
-            train_samples_per_s: batch as f64 / train_s.all,
-            train_samples_per_s_1_thread: batch as f64 / train_s.one,
+            train_samples_per_s: rate,
+            train_samples_per_s_1_thread: rate_1,
             train_thread_scaling: train_s.one / train_s.all,
             train_s_per_batch: train_s.all,
-            infer_ms: median(uncached_ms),
-            infer_cached_ms: median(cached_ms),
-            inference_steps,
+            infer_ms: median(infer.uncached),
+            infer_cached_ms: median(infer.cached),
+            inference_steps: infer.steps,
+            flops,
+            train_gflops: gflops(rate),
+            train_gflops_1_thread: gflops(rate_1),
+            train_peak_fraction: gflops(rate) / cpu.peak_gflops(train_s.threads),
+            train_peak_fraction_1_thread: gflops(rate_1) / cpu.peak_gflops(1),
+            cpu,
         }
     }
 }
@@ -412,8 +443,11 @@ pub fn run_dp(
         params,
         b,
         train_s,
-        uncached,
-        cached,
-        cfg.inference_steps,
+        InferenceMs {
+            uncached,
+            cached,
+            steps: cfg.inference_steps,
+        },
+        flops::dp(cfg),
     ))
 }

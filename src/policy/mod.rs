@@ -11,6 +11,8 @@
 //! - `runtime`: the `Policy` trait used by evaluation and deployment, `Idp3Policy`, checkpoints.
 //! - `dp`, `resnet`: the image Diffusion Policy baseline (ResNet18 with GroupNorm, optional
 //!   pretrained safetensors weights, frozen or fine-tuned).
+//! - `flops`: the FLOPs of a forward pass and a training sample, counted layer by layer from a
+//!   config (what the benchmark's fraction of peak divides by).
 //! - `offline`: the action error on held-out demonstration frames (the reference's offline metric).
 //! - `train`: the training loop all methods share. `registry`: the tagged `PolicyConfig` of every
 //!   method, `train_policy` / `load_policy` and training data from demonstrations.
@@ -19,6 +21,7 @@ pub mod conv;
 pub mod diffusion;
 pub mod dp;
 pub mod ema;
+pub mod flops;
 pub mod network;
 pub mod normalizer;
 pub mod offline;

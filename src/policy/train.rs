@@ -612,12 +612,21 @@ where
     // graph locks across kernels, so a stolen shard could wait on a lock its own thread holds.
     // The kernels' own parallelism still goes to the rayon pool. With one worker in the pool
     // (`--threads 1`, or a sweep job's share), the shards run one after another.
-    let parts: Vec<(f32, GradientsParams)> = if rayon::current_num_threads() <= 1 {
+    let threads = rayon::current_num_threads();
+    let parts: Vec<(f32, GradientsParams)> = if threads <= 1 {
         (0..shards).map(shard).collect()
     } else {
+        // Each shard's kernels run on its own share of the workers: shards that all fan their
+        // GEMMs out over the whole pool would put shards x threads threads on the cores.
+        let share = (threads / shards).max(1);
+        let in_share = move |k: usize| {
+            crate::util::with_threads(share, || shard(k)).unwrap_or_else(|_| shard(k))
+        };
         std::thread::scope(|scope| {
-            let handles: Vec<_> = (1..shards).map(|k| scope.spawn(move || shard(k))).collect();
-            let mut parts = vec![shard(0)];
+            let handles: Vec<_> = (1..shards)
+                .map(|k| scope.spawn(move || in_share(k)))
+                .collect();
+            let mut parts = vec![in_share(0)];
             parts.extend(
                 handles
                     .into_iter()
@@ -706,4 +715,56 @@ fn write_checkpoint<B: AutodiffBackend, T: TrainTask<B>, O: Optimizer<T::Model, 
     std::fs::rename(&tmp, dir).map_err(|e| io(dir, e))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::{Autodiff, Flex};
+    use burn::tensor::Distribution;
+
+    type B = Autodiff<Flex>;
+
+    /// The training step's promise (`TrainConfig::shards`): the result depends on the shard count,
+    /// never on the workers. One worker runs the shards in turn; two give each shard one worker;
+    /// four give each two (its GEMMs split). All three must produce the same weights, bit for bit.
+    #[test]
+    fn a_sharded_step_trains_the_same_on_one_two_and_four_workers() {
+        let cfg = Idp3Config::cpu();
+        let device = Default::default();
+        let model = Idp3Model::<B>::new(&cfg, &device);
+        let batch = 4;
+        let uniform = Distribution::Uniform(-0.5, 0.5);
+        let shape = [batch, cfg.n_obs_steps, cfg.num_points, 3];
+        let points = Tensor::<B, 4>::random(shape, uniform, &device);
+        let state =
+            Tensor::<B, 3>::random([batch, cfg.n_obs_steps, cfg.state_dim], uniform, &device);
+        let actions =
+            Tensor::<B, 3>::random([batch, cfg.horizon, cfg.action_dim], uniform, &device);
+        let sched = cfg.scheduler();
+        let step = |workers: usize| {
+            crate::util::with_threads(workers, || {
+                let mut rng = Rng::new(3);
+                let (loss, grads) = sharded_step(&model, batch, 2, &mut rng, |m, s, rng| {
+                    let n = s.len();
+                    let cond = m.global_cond(
+                        points.clone().narrow(0, s.start, n),
+                        state.clone().narrow(0, s.start, n),
+                    );
+                    m.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+                });
+                let mut optim = TrainConfig::default().optimizer().init();
+                let stepped = optim.step(1e-3, model.clone(), grads).valid();
+                let cond = stepped.global_cond(points.clone().inner(), state.clone().inner());
+                let t = Tensor::from_floats([1.0, 7.0, 20.0, 40.0], &device);
+                let out = stepped.unet.forward(actions.clone().inner(), t, cond);
+                (loss, out.into_data().to_vec::<f32>().expect("f32 output"))
+            })
+            .expect("a worker pool")
+        };
+        let one = step(1);
+        assert!(one.0.is_finite());
+        assert_eq!(one, step(2), "two workers");
+        assert_eq!(one, step(4), "four workers");
+    }
 }
