@@ -147,7 +147,10 @@ fn bench_policy_measures_each_method_on_the_network_describe_counts() {
             assert!(v.is_finite() && v > 0.0, "{method} {field}: {bench}");
         }
         // The FLOP count walks the same layers the model has, and the rate is a fraction of a peak.
-        assert_eq!(bench["flops"]["params"], bench["params"], "{method}: {bench}");
+        assert_eq!(
+            bench["flops"]["params"], bench["params"],
+            "{method}: {bench}"
+        );
         let fraction = bench["train_peak_fraction"].as_f64().unwrap_or(f64::NAN);
         assert!(fraction > 0.0 && fraction <= 1.0, "{method}: {bench}");
         assert!(

@@ -619,8 +619,9 @@ where
         // Each shard's kernels run on its own share of the workers: shards that all fan their
         // GEMMs out over the whole pool would put shards x threads threads on the cores.
         let share = (threads / shards).max(1);
-        let in_share = move |k: usize| {
-            crate::util::with_threads(share, || shard(k)).unwrap_or_else(|_| shard(k))
+        let in_share = move |k: usize| match shard_pool(k, share) {
+            Some(pool) => pool.install(|| shard(k)),
+            None => shard(k),
         };
         std::thread::scope(|scope| {
             let handles: Vec<_> = (1..shards)
@@ -642,6 +643,29 @@ where
         sum.accumulate(model, g);
     }
     (value, sum.grads())
+}
+
+/// The worker pool of shard `k` when each shard gets `workers` workers, built once and kept: a
+/// pool built per step starts fresh threads, whose new allocator arenas page-fault the step's
+/// buffers in again every time (measured: DP3's step 13 % slower). `None` if the OS refuses threads.
+fn shard_pool(k: usize, workers: usize) -> Option<std::sync::Arc<rayon::ThreadPool>> {
+    type Pools = std::collections::HashMap<(usize, usize), std::sync::Arc<rayon::ThreadPool>>;
+    static POOLS: std::sync::OnceLock<std::sync::Mutex<Pools>> = std::sync::OnceLock::new();
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    if let Some(pool) = pools.get(&(k, workers)) {
+        return Some(pool.clone());
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(workers)
+        .thread_name(move |i| format!("shard-{k}-{i}"))
+        .build()
+        .ok()?;
+    let pool = std::sync::Arc::new(pool);
+    pools.insert((k, workers), pool.clone());
+    Some(pool)
 }
 
 /// Draws `loss_curve.png` (log-scale loss against step) from the metrics file, so a run shows
