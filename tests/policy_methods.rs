@@ -1,6 +1,6 @@
 //! Every method (iDP3, DP3, DP) through the registry's one code path: training lowers the loss,
-//! checkpoints round-trip, training is deterministic, config errors are named, DP augments only
-//! in training, and pretrained ResNet18 weights load (frozen or fine-tuned) with named errors.
+//! checkpoints round-trip, training is deterministic, config errors are named, DP augments as the
+//! reference does (or, for older runs, only in training), and pretrained ResNet18 weights load (frozen or fine-tuned) with named errors.
 
 use std::path::{Path, PathBuf};
 
@@ -10,8 +10,8 @@ use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 use idp3::policy::diffusion::{EncoderKind, Idp3Config};
 use idp3::policy::dp::{
-    init_dp_model, load_dp_checkpoint, DpConfig, DpModel, DpPolicy, ImagePipeline,
-    PretrainedEncoder, PretrainedMode,
+    init_dp_model, load_dp_checkpoint, rotate_nearest, DpAugmentation, DpConfig, DpModel, DpPolicy,
+    ImagePipeline, PretrainedEncoder, PretrainedMode,
 };
 use idp3::policy::registry::{stored_config, train_policy, CloudFrame, Method, PolicyConfig};
 use idp3::policy::resnet::{torchvision_keys, PretrainedError};
@@ -132,20 +132,26 @@ fn every_method_trains_and_its_loss_falls() {
         let cfg = tiny(method);
         let run = temp(&format!("loss-{}", method.name()));
         let mut losses = Vec::new();
-        let s = train_policy(&cfg, &tc(30), &data(), &run, false, |_, l| {
+        // DP's epsilon-prediction loss starts near 1 (the noise variance) and falls more slowly
+        // than the sample-prediction loss of the point-cloud methods, under augmentations that
+        // change every batch: it gets more steps and a looser bound.
+        let (steps, factor) = if method == Method::Dp {
+            (90, 0.95)
+        } else {
+            (30, 0.8)
+        };
+        let s = train_policy(&cfg, &tc(steps), &data(), &run, false, |_, l| {
             losses.push(l);
             true
         })
         .unwrap();
-        assert_eq!(s.steps, 30);
+        assert_eq!(s.steps, steps);
         assert!(
             losses.iter().all(|l| l.is_finite()),
             "{method:?}: {losses:?}"
         );
-        let (first, last) = (mean(&losses[..6]), mean(&losses[24..]));
-        // DP's epsilon-prediction loss starts near 1 (the noise variance) and falls more slowly
-        // than the sample-prediction loss of the point-cloud methods.
-        let factor = if method == Method::Dp { 0.95 } else { 0.8 };
+        let window = steps / 5;
+        let (first, last) = (mean(&losses[..window]), mean(&losses[steps - window..]));
         assert!(
             last < factor * first,
             "{method:?}: loss {first} -> {last} ({losses:?})"
@@ -317,9 +323,15 @@ fn configs_are_tagged_and_their_errors_named() {
     assert!(e.contains("no images"), "{e}");
 }
 
+/// The augmentation of runs made before the reference's: per-sample crops and jitter in training,
+/// the deterministic centre crop at inference.
 #[test]
-fn dp_augments_only_in_training() {
-    let cfg = tiny_dp();
+fn dp_training_crop_augments_only_in_training() {
+    let cfg = DpConfig {
+        augmentation: DpAugmentation::TrainingCrop,
+        normalize_state: true,
+        ..tiny_dp()
+    };
     let pipe = ImagePipeline::new(&cfg);
     let img: Vec<u8> = (0..IMG * IMG * 3).map(|k| (k * 7 % 251) as u8).collect();
     let eval = pipe.eval_augment();
@@ -355,6 +367,94 @@ fn dp_augments_only_in_training() {
     // A frame without an image is a named error.
     let e = p.act(&Observation::random(0, 3, &mut rng)).unwrap_err();
     assert!(e.to_string().contains("RGB image"), "{e}");
+}
+
+/// iDP3's DP augmentation: crop 0.95, resize back, rotate within ±5°, jitter, drawn at inference
+/// too (one draw per call for all frames), reproducibly for a seed; the network sees full-size
+/// images; the state is not normalised; configs without the fields load as the older runs.
+#[test]
+fn dp_reference_augmentation_crops_resizes_rotates_and_draws_at_inference() {
+    let paper = DpConfig::paper();
+    assert_eq!(
+        (
+            paper.augmentation,
+            paper.image_size,
+            paper.crop_size,
+            paper.input_size(),
+            paper.normalize_state
+        ),
+        (DpAugmentation::Reference, 224, 212, 224, false)
+    );
+    assert_eq!(idp3::policy::dp::REFERENCE_ROTATION_DEG, 5.0);
+    assert_eq!(DpConfig::cpu().crop_size, (0.95f64 * 96.0) as usize);
+    let mut old = serde_json::to_value(DpConfig::cpu()).unwrap();
+    let fields = old.as_object_mut().unwrap();
+    fields.remove("augmentation");
+    fields.remove("normalize_state");
+    let old: DpConfig = serde_json::from_value(old).unwrap();
+    assert_eq!(
+        (old.augmentation, old.normalize_state),
+        (DpAugmentation::TrainingCrop, true)
+    );
+
+    // Rotation: a quarter turn moves the top-left pixel to the bottom-left (counter-clockwise), a
+    // small one keeps the centre and blackens the corners, none is the identity.
+    let side = 8;
+    let img: Vec<[u8; 3]> = (0..side * side).map(|k| [k as u8, 0, 255]).collect();
+    assert_eq!(rotate_nearest(&img, side, 0.0), img);
+    let quarter = rotate_nearest(&img, side, std::f32::consts::FRAC_PI_2);
+    assert_eq!(quarter[(side - 1) * side], img[0]);
+    let big: Vec<[u8; 3]> = vec![[200, 100, 50]; 64 * 64];
+    let turned = rotate_nearest(&big, 64, 5f32.to_radians());
+    assert_eq!(turned[32 * 64 + 32], big[0]);
+    assert_eq!(turned[0], [0, 0, 0]);
+
+    // The pipeline writes full-size images; draws differ and include a rotation within ±5°.
+    let cfg = tiny_dp();
+    assert_eq!(cfg.augmentation, DpAugmentation::Reference);
+    let pipe = ImagePipeline::new(&cfg);
+    assert_eq!(pipe.output_size(), IMG);
+    let img: Vec<u8> = (0..IMG * IMG * 3).map(|k| (k * 7 % 251) as u8).collect();
+    let mut rng = Rng::new(4);
+    let draws: Vec<_> = (0..50).map(|_| pipe.train_augment(&mut rng)).collect();
+    assert!(draws.iter().all(|a| a.rotation.abs() <= 5f32.to_radians()));
+    assert!(draws.iter().any(|a| a.rotation.abs() > 2f32.to_radians()));
+    let mut out = Vec::new();
+    pipe.apply(&img, &draws[0], &mut out);
+    assert_eq!(out.len(), 3 * IMG * IMG);
+    // Without rotation, jitter and with the crop at the origin, the centre pixel is the crop's
+    // centre resized back (a smooth image, so the bilinear value is close to the source).
+    let smooth: Vec<u8> = (0..IMG * IMG)
+        .flat_map(|k| [(k % IMG * 8) as u8, (k / IMG * 8) as u8, 90])
+        .collect();
+    let plain = idp3::policy::dp::Augment {
+        x: 0,
+        y: 0,
+        rotation: 0.0,
+        brightness: 1.0,
+        contrast: 1.0,
+        saturation: 1.0,
+        hue: 0.0,
+    };
+    let mut px = Vec::new();
+    pipe.apply(&smooth, &plain, &mut px);
+    let red_at = |u: usize, v: usize| (px[v * IMG + u] + 1.0) / 2.0 * 255.0;
+    // Output column u samples crop column (u + 0.5) * 20 / 24 - 0.5: red = 8 x that.
+    let expected = ((12.5f32 * 20.0 / 24.0 - 0.5) * 8.0).round();
+    assert!(
+        (red_at(12, 12) - expected).abs() <= 1.0,
+        "{}",
+        red_at(12, 12)
+    );
+
+    // Inference draws: the same observation twice in one episode is encoded under two draws, yet
+    // a reset replays the episode exactly.
+    let d0 = Default::default();
+    let model = DpModel::<Flex>::new_seeded(&cfg, &d0, 1);
+    let norm = Normalizer::fit_limits(&data().action, 4).unwrap();
+    let mut p = DpPolicy::new(model, cfg.clone(), norm, Normalizer::identity(3), d0, 3).unwrap();
+    let pc = PolicyConfig::Dp(cfg);
+    assert_eq!(actions(&mut p, &pc), actions(&mut p, &pc));
 }
 
 /// Writes a ResNet18 file of `width` with torchvision's names (plus BatchNorm statistics and a
@@ -712,7 +812,7 @@ fn dp_overfits_a_fixed_batch() {
     let mut model = DpModel::<A>::new_seeded(&cfg, &d, 0);
     let mut optim = AdamWConfig::new().init::<A, DpModel<A>>();
     let mut rng = Rng::new(9);
-    let (b, c) = (4, cfg.crop_size);
+    let (b, c) = (4, cfg.input_size());
     let img: Vec<f32> = (0..b * 2 * 3 * c * c)
         .map(|_| rng.range(-1.0, 1.0) as f32)
         .collect();

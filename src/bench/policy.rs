@@ -360,7 +360,7 @@ pub fn run_dp(
     let device = Default::default();
     let mut rng = Rng::new(0);
     let b = train_batch.max(1);
-    let (frames, crop) = (b * cfg.n_obs_steps, cfg.crop_size);
+    let (frames, crop) = (b * cfg.n_obs_steps, cfg.input_size());
     let images = |n: usize, rng: &mut Rng| {
         TensorData::new(
             random(n * 3 * crop * crop, -2.0, 2.0, rng),

@@ -4,13 +4,18 @@
 //! epsilon prediction (the one difference from DP3 its author names) and sampled with DDIM.
 //!
 //! Images: the demonstrations' 224 x 224 RGB is resized to `image_size` (224 in `paper`, so a
-//! no-op), then cropped to `crop_size`: at a random place per training sample (shared by the
-//! sample's frames) and in the centre at inference, as DP's crop randomiser does. Training also
-//! applies colour jitter (brightness, contrast, saturation, hue, in that order, one draw per
-//! sample) from the harness's seeded generator; inference never does. Pixels are mapped to
-//! [-1, 1] (DP's image range normaliser) or, with a pretrained encoder, to ImageNet's mean and
-//! standard deviation, which torchvision weights expect. The reference's ±5° random rotation is
-//! not applied.
+//! no-op), then augmented as [`DpAugmentation`] says. `Reference` (both profiles) is iDP3's DP
+//! (`model/vision/timm_obs_encoder.py`): a random crop of `crop_size` (212 of 224, 0.95), resized
+//! back to `image_size`, a random rotation within ±5° (nearest pixel, black fill), colour jitter
+//! (brightness, contrast, saturation, hue, in that order), all in the encoder's forward, so one
+//! draw per batch (per training shard here) and a fresh draw at every inference call, which
+//! therefore encodes all its observation frames again. `TrainingCrop` (what this harness did
+//! before, kept for its checkpoints) crops per training sample, jitters, and takes the centre crop
+//! without jitter at inference, which makes per-frame features cacheable. Draws come from the
+//! harness's seeded generators. Pixels are mapped to [-1, 1] (DP's image range normaliser) or,
+//! with a pretrained encoder, to ImageNet's mean and standard deviation, which torchvision weights
+//! expect. The state enters unnormalised, as the reference's identity normaliser for `agent_pos`
+//! (`normalize_state` restores the min-max normaliser of older runs).
 //!
 //! Pretrained encoders (`pretrained` in [`DpConfig`]): a ResNet18 safetensors file with
 //! torchvision key names (see `resnet` for the keys and the BatchNorm statistics), loaded at the
@@ -79,6 +84,31 @@ impl Default for ColorJitter {
     }
 }
 
+/// How DP augments its images (see the module documentation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DpAugmentation {
+    /// iDP3's DP: random crop, resize back, rotation within ±[`REFERENCE_ROTATION_DEG`], jitter,
+    /// in training and at inference, one draw per batch; the network sees `image_size`.
+    Reference,
+    /// Random crop and jitter per training sample, centre crop at inference; the network sees
+    /// `crop_size`.
+    TrainingCrop,
+}
+
+impl DpAugmentation {
+    fn training_crop() -> Self {
+        DpAugmentation::TrainingCrop
+    }
+}
+
+fn normalize_state_of_older_runs() -> bool {
+    true
+}
+
+/// The reference's `RandomRotation` range, degrees either way.
+pub const REFERENCE_ROTATION_DEG: f32 = 5.0;
+
 /// Sizes of the DP baseline.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -90,7 +120,7 @@ pub struct DpConfig {
     pub state_dim: usize,
     /// Side the RGB image is resized to before cropping.
     pub image_size: usize,
-    /// Side of the (random in training, centred at inference) crop.
+    /// Side of the random crop (`TrainingCrop`: centred at inference).
     pub crop_size: usize,
     /// First-stage channels of the ResNet18 (64: the published network).
     pub resnet_width: usize,
@@ -98,6 +128,12 @@ pub struct DpConfig {
     pub pretrained: Option<PretrainedEncoder>,
     #[serde(default)]
     pub color_jitter: ColorJitter,
+    /// Configs written before this field: `TrainingCrop`, what they trained with.
+    #[serde(default = "DpAugmentation::training_crop")]
+    pub augmentation: DpAugmentation,
+    /// Min-max normalise the state (older runs); the reference leaves it as it is.
+    #[serde(default = "normalize_state_of_older_runs")]
+    pub normalize_state: bool,
     pub down_dims: Vec<usize>,
     pub kernel_size: usize,
     pub n_groups: usize,
@@ -107,8 +143,8 @@ pub struct DpConfig {
 }
 
 impl DpConfig {
-    /// The published baseline as iDP3's repository configures it: ResNet18 on 224 x 224 crops to
-    /// 216, U-Net [256, 512, 1024] with 50 training timesteps (iDP3's own backbone; the original
+    /// The published baseline as iDP3's repository configures it: ResNet18 on 224 x 224 images
+    /// augmented by the reference's crop (212), resize, rotation and jitter, U-Net [256, 512, 1024] with 50 training timesteps (iDP3's own backbone; the original
     /// DP's [512, 1024, 2048] and 100 are not what the paper ran), 10 DDIM steps, horizon 16 with 2
     /// observation steps. DP's config asks for 16 action steps, but with horizon 16 and 2
     /// observation steps only 15 follow the current frame, which is what it executes.
@@ -120,10 +156,13 @@ impl DpConfig {
             action_dim: 25,
             state_dim: 32,
             image_size: 224,
-            crop_size: 216,
+            // RandomCrop(int(0.95 * 224)), then resized back to 224.
+            crop_size: 212,
             resnet_width: 64,
             pretrained: None,
             color_jitter: ColorJitter::default(),
+            augmentation: DpAugmentation::Reference,
+            normalize_state: false,
             // iDP3's DP config (`dp_224x224_r3m.yaml`): "the same policy backbone as iDP3".
             down_dims: vec![256, 512, 1024],
             kernel_size: 5,
@@ -135,15 +174,24 @@ impl DpConfig {
     }
 
     /// Scaled down to train in minutes on two cores: a ResNet18 of width 16 on 96 x 96 images
-    /// cropped to 88, U-Net [64, 128, 256].
+    /// (crops of 91, the reference's 0.95), U-Net [64, 128, 256].
     pub fn cpu() -> Self {
         Self {
             image_size: 96,
-            crop_size: 88,
+            crop_size: 91,
             resnet_width: 16,
             down_dims: vec![64, 128, 256],
             step_embed_dim: 64,
             ..Self::paper()
+        }
+    }
+
+    /// Side of the images the ResNet sees: `image_size` under the reference's augmentation
+    /// (crops are resized back), `crop_size` otherwise.
+    pub fn input_size(&self) -> usize {
+        match self.augmentation {
+            DpAugmentation::Reference => self.image_size,
+            DpAugmentation::TrainingCrop => self.crop_size,
         }
     }
 
@@ -300,16 +348,19 @@ pub struct ImagePipeline {
     pub jitter: ColorJitter,
     /// ImageNet mean/std (pretrained encoders) instead of [-1, 1].
     pub imagenet: bool,
+    pub augmentation: DpAugmentation,
 }
 
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// One sample's augmentation: crop offset and jitter factors.
+/// One draw of the augmentation: crop offset, rotation and jitter factors.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Augment {
     pub x: usize,
     pub y: usize,
+    /// Counter-clockwise, radians (only under `DpAugmentation::Reference`).
+    pub rotation: f32,
     pub brightness: f32,
     pub contrast: f32,
     pub saturation: f32,
@@ -323,15 +374,26 @@ impl ImagePipeline {
             crop_size: cfg.crop_size,
             jitter: cfg.color_jitter.clone(),
             imagenet: cfg.pretrained.is_some(),
+            augmentation: cfg.augmentation,
         }
     }
 
-    /// The inference transform: the centre crop, no jitter.
+    /// Side of the images `apply` writes.
+    pub fn output_size(&self) -> usize {
+        match self.augmentation {
+            DpAugmentation::Reference => self.image_size,
+            DpAugmentation::TrainingCrop => self.crop_size,
+        }
+    }
+
+    /// The deterministic transform: the centre crop, no rotation, no jitter (`TrainingCrop`'s
+    /// inference; under `Reference` inference draws like training).
     pub fn eval_augment(&self) -> Augment {
         let m = (self.image_size - self.crop_size) / 2;
         Augment {
             x: m,
             y: m,
+            rotation: 0.0,
             brightness: 1.0,
             contrast: 1.0,
             saturation: 1.0,
@@ -344,9 +406,18 @@ impl ImagePipeline {
         let span = self.image_size - self.crop_size + 1;
         let j = &self.jitter;
         let f = |rng: &mut Rng, r: f32| rng.range(1.0 - r as f64, 1.0 + r as f64) as f32;
+        let (x, y) = (rng.below(span), rng.below(span));
+        let rotation = match self.augmentation {
+            DpAugmentation::Reference => {
+                let r = REFERENCE_ROTATION_DEG as f64;
+                (rng.range(-r, r) as f32).to_radians()
+            }
+            DpAugmentation::TrainingCrop => 0.0,
+        };
         Augment {
-            x: rng.below(span),
-            y: rng.below(span),
+            x,
+            y,
+            rotation,
             brightness: f(rng, j.brightness),
             contrast: f(rng, j.contrast),
             saturation: f(rng, j.saturation),
@@ -354,20 +425,28 @@ impl ImagePipeline {
         }
     }
 
-    /// `img`: `image_size`^2 RGB bytes, row-major -> CHW floats of the crop, appended to `out`.
+    /// `img`: `image_size`^2 RGB bytes, row-major -> CHW floats of `output_size`^2, appended to
+    /// `out`: the crop (resized back and rotated under `Reference`), jittered, normalised.
     pub fn apply(&self, img: &[u8], a: &Augment, out: &mut Vec<f32>) {
         let (s, c) = (self.image_size, self.crop_size);
-        let mut px: Vec<[f32; 3]> = Vec::with_capacity(c * c);
-        for v in 0..c {
-            for u in 0..c {
-                let i = ((a.y + v) * s + a.x + u) * 3;
-                px.push([
-                    img[i] as f32 / 255.0,
-                    img[i + 1] as f32 / 255.0,
-                    img[i + 2] as f32 / 255.0,
-                ]);
+        let crop: Vec<[u8; 3]> = (0..c * c)
+            .map(|k| {
+                let i = ((a.y + k / c) * s + a.x + k % c) * 3;
+                [img[i], img[i + 1], img[i + 2]]
+            })
+            .collect();
+        let crop = match self.augmentation {
+            DpAugmentation::Reference => {
+                let resized = if c == s {
+                    crop
+                } else {
+                    crate::sensor::resize_rgb(&crop, c as u32, c as u32, s as u32, s as u32)
+                };
+                rotate_nearest(&resized, s, a.rotation)
             }
-        }
+            DpAugmentation::TrainingCrop => crop,
+        };
+        let mut px: Vec<[f32; 3]> = crop.iter().map(|p| p.map(|v| v as f32 / 255.0)).collect();
         let gray = |p: &[f32; 3]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
         if a.brightness != 1.0 {
             for p in &mut px {
@@ -414,6 +493,30 @@ impl ImagePipeline {
             }
         }
     }
+}
+
+/// Rotates a square RGB image of side `side` by `angle` radians counter-clockwise about its
+/// centre, nearest pixel, black where the rotated image does not reach (torchvision's
+/// `RandomRotation` defaults: no expansion, fill 0).
+pub fn rotate_nearest(img: &[[u8; 3]], side: usize, angle: f32) -> Vec<[u8; 3]> {
+    if angle == 0.0 {
+        return img.to_vec();
+    }
+    let (sin, cos) = angle.sin_cos();
+    let centre = side as f32 / 2.0;
+    let mut out = vec![[0u8; 3]; side * side];
+    for v in 0..side {
+        for u in 0..side {
+            // The source of output pixel (u, v): its centre turned by `angle` in (u, v), whose
+            // v axis points down, so the content turns the other way: counter-clockwise.
+            let (x, y) = (u as f32 + 0.5 - centre, v as f32 + 0.5 - centre);
+            let (sx, sy) = (cos * x - sin * y + centre, sin * x + cos * y + centre);
+            if sx >= 0.0 && sy >= 0.0 && (sx as usize) < side && (sy as usize) < side {
+                out[v * side + u] = img[sy as usize * side + sx as usize];
+            }
+        }
+    }
+    out
 }
 
 /// Resizes square RGB bytes of side `from` to side `to` (bilinear, `sensor::resize_rgb`).
@@ -473,8 +576,12 @@ impl<'a> DpTask<'a> {
             ),
             normalizer: Normalizer::fit_limits(&data.action, cfg.action_dim)
                 .ok_or_else(|| PolicyError::Config("dataset: no actions".into()))?,
-            state_norm: Normalizer::fit_limits(&data.state, cfg.state_dim)
-                .ok_or_else(|| PolicyError::Config("dataset: no state".into()))?,
+            state_norm: if cfg.normalize_state {
+                Normalizer::fit_limits(&data.state, cfg.state_dim)
+                    .ok_or_else(|| PolicyError::Config("dataset: no state".into()))?
+            } else {
+                Normalizer::identity(cfg.state_dim)
+            },
             sched: cfg.scheduler(),
             pipeline: ImagePipeline::new(cfg),
             tagged,
@@ -482,7 +589,8 @@ impl<'a> DpTask<'a> {
     }
 
     /// One batch: images [b * n_obs, 3, c, c], state [b * n_obs, d], actions [b, h, a], all
-    /// normalised; `train` picks random crops and jitter, otherwise the inference transform.
+    /// normalised; `train` draws the augmentation (once per batch under `Reference`, per sample
+    /// otherwise), otherwise the deterministic transform.
     pub fn batch<B: Backend>(
         &self,
         size: usize,
@@ -491,7 +599,10 @@ impl<'a> DpTask<'a> {
         device: &B::Device,
     ) -> (Tensor<B, 4>, Tensor<B, 2>, Tensor<B, 3>) {
         let cfg = self.cfg;
-        let (n_obs, h, c) = (cfg.n_obs_steps, cfg.horizon, cfg.crop_size);
+        let (n_obs, h, c) = (cfg.n_obs_steps, cfg.horizon, cfg.input_size());
+        // The reference augments in the encoder's forward: one draw for the whole batch.
+        let batch_augment = (train && cfg.augmentation == DpAugmentation::Reference)
+            .then(|| self.pipeline.train_augment(rng));
         let frame = cfg.image_size * cfg.image_size * 3;
         let mut img = Vec::with_capacity(size * n_obs * 3 * c * c);
         let mut st = Vec::with_capacity(size * n_obs * cfg.state_dim);
@@ -499,10 +610,10 @@ impl<'a> DpTask<'a> {
         for _ in 0..size {
             let w = &self.wins[rng.below(self.wins.len())];
             let frames = window_frames(w, h);
-            let aug = if train {
-                self.pipeline.train_augment(rng)
-            } else {
-                self.pipeline.eval_augment()
+            let aug = match (batch_augment, train) {
+                (Some(aug), _) => aug,
+                (None, true) => self.pipeline.train_augment(rng),
+                (None, false) => self.pipeline.eval_augment(),
             };
             for &f in &frames[..n_obs] {
                 self.pipeline
@@ -673,8 +784,10 @@ pub fn load_dp_checkpoint<B: Backend>(
     Ok((model, cfg, normalizer, obs.state))
 }
 
-/// The DP baseline at inference time. The encoder is deterministic at inference (centre crop, no
-/// jitter), so the previous frames' features are kept and only the new frame is encoded.
+/// The DP baseline at inference time. Under `TrainingCrop` the encoder is deterministic at
+/// inference (centre crop, no jitter), so the previous frames' features are kept and only the new
+/// frame is encoded; under `Reference` every call draws one augmentation for all its frames and
+/// encodes them again, as the reference's forward does.
 pub struct DpPolicy<B: Backend> {
     pub model: DpModel<B>,
     pub config: DpConfig,
@@ -685,7 +798,11 @@ pub struct DpPolicy<B: Backend> {
     device: B::Device,
     seed: u64,
     rng: Rng,
+    /// Draws of the inference augmentation (`Reference`), apart from the sampling noise.
+    augment_rng: Rng,
     history: VecDeque<Tensor<B, 2>>,
+    /// `Reference`: the last frames as images at `image_size` and normalised states.
+    frames: VecDeque<(Vec<u8>, Vec<f32>)>,
 }
 
 impl<B: Backend> DpPolicy<B> {
@@ -708,7 +825,9 @@ impl<B: Backend> DpPolicy<B> {
             device,
             seed,
             rng: Rng::derive(seed, "policy-sampling"),
+            augment_rng: Rng::derive(seed, "policy-augment"),
             history: VecDeque::new(),
+            frames: VecDeque::new(),
         })
     }
 
@@ -717,7 +836,8 @@ impl<B: Backend> DpPolicy<B> {
         Self::new(model, cfg, norm, state, device, seed)
     }
 
-    fn encode(&self, obs: &Observation) -> Result<Tensor<B, 2>, PolicyError> {
+    /// The frame as the encoder takes it: the image at `image_size`, the normalised state.
+    fn prepare(&self, obs: &Observation) -> Result<(Vec<u8>, Vec<f32>), PolicyError> {
         let img = obs.image.as_ref().ok_or_else(|| {
             PolicyError::Observation("the image policy needs an RGB image".into())
         })?;
@@ -744,36 +864,57 @@ impl<B: Backend> DpPolicy<B> {
         }
         let bytes: Vec<u8> = img.pixels.iter().flatten().copied().collect();
         let bytes = resize_square(&bytes, img.width as usize, self.config.image_size);
-        let mut px = Vec::new();
-        self.pipeline
-            .apply(&bytes, &self.pipeline.eval_augment(), &mut px);
-        let c = self.config.crop_size;
         let mut st = obs.state.clone();
         self.state_norm.normalize(&mut st);
-        Ok(self.model.encode_frames(
-            Tensor::from_data(TensorData::new(px, [1, 3, c, c]), &self.device),
-            Tensor::from_data(
-                TensorData::new(st, [1, self.config.state_dim]),
-                &self.device,
-            ),
-        ))
+        Ok((bytes, st))
+    }
+
+    /// Features [frames, feature_dim] of prepared frames, all under one augmentation.
+    fn encode(&self, frames: &[&(Vec<u8>, Vec<f32>)], aug: &Augment) -> Tensor<B, 2> {
+        let (c, d) = (self.pipeline.output_size(), self.config.state_dim);
+        let (mut px, mut st) = (Vec::new(), Vec::new());
+        for (bytes, state) in frames {
+            self.pipeline.apply(bytes, aug, &mut px);
+            st.extend_from_slice(state);
+        }
+        let n = frames.len();
+        self.model.encode_frames(
+            Tensor::from_data(TensorData::new(px, [n, 3, c, c]), &self.device),
+            Tensor::from_data(TensorData::new(st, [n, d]), &self.device),
+        )
+    }
+
+    /// The global condition [1, n_obs * feature_dim] of the current history.
+    fn condition(&mut self) -> Tensor<B, 2> {
+        match self.config.augmentation {
+            DpAugmentation::TrainingCrop => Tensor::cat(self.history.iter().cloned().collect(), 1),
+            DpAugmentation::Reference => {
+                let aug = self.pipeline.train_augment(&mut self.augment_rng);
+                let frames: Vec<_> = self.frames.iter().collect();
+                let f = self.encode(&frames, &aug);
+                f.reshape([1, self.config.global_cond_dim()])
+            }
+        }
     }
 }
 
 impl<B: Backend> Policy for DpPolicy<B> {
     fn reset(&mut self) {
         self.history.clear();
+        self.frames.clear();
         self.rng = Rng::derive(self.seed, "policy-sampling");
+        self.augment_rng = Rng::derive(self.seed, "policy-augment");
     }
 
     fn observe(&mut self, obs: &Observation) -> Result<(), PolicyError> {
-        let f = self.encode(obs)?;
-        while self.history.len() + 1 < self.config.n_obs_steps {
-            self.history.push_back(f.clone());
-        }
-        self.history.push_back(f);
-        while self.history.len() > self.config.n_obs_steps {
-            self.history.pop_front();
+        let frame = self.prepare(obs)?;
+        let n = self.config.n_obs_steps;
+        match self.config.augmentation {
+            DpAugmentation::TrainingCrop => {
+                let f = self.encode(&[&frame], &self.pipeline.eval_augment());
+                push_filled(&mut self.history, f, n);
+            }
+            DpAugmentation::Reference => push_filled(&mut self.frames, frame, n),
         }
         Ok(())
     }
@@ -796,7 +937,7 @@ impl<B: Backend> Policy for DpPolicy<B> {
 
     fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError> {
         self.observe(obs)?;
-        let cond = Tensor::cat(self.history.iter().cloned().collect(), 1);
+        let cond = self.condition();
         let x = self.model.sample(
             &self.scheduler,
             self.config.inference_steps,
@@ -812,5 +953,17 @@ impl<B: Backend> Policy for DpPolicy<B> {
             self.config.n_obs_steps,
             self.config.n_action_steps,
         )
+    }
+}
+
+/// Appends `item` to a history of `n` entries, repeating the first one until it is full (the
+/// first frame of an episode stands in for the frames before it, as the reference pads).
+fn push_filled<T: Clone>(history: &mut VecDeque<T>, item: T, n: usize) {
+    while history.len() + 1 < n {
+        history.push_back(item.clone());
+    }
+    history.push_back(item);
+    while history.len() > n {
+        history.pop_front();
     }
 }

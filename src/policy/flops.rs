@@ -128,7 +128,7 @@ pub fn idp3(cfg: &Idp3Config) -> SampleFlops {
 
 /// The image Diffusion Policy (ResNet18 per observation frame on the crop, then the U-Net).
 pub fn dp(cfg: &DpConfig) -> SampleFlops {
-    let per_frame = resnet18(cfg.resnet_width, cfg.crop_size);
+    let per_frame = resnet18(cfg.resnet_width, cfg.input_size());
     let encoder = Cost {
         macs: per_frame.macs * cfg.n_obs_steps as u64,
         params: per_frame.params,
