@@ -98,6 +98,20 @@ impl SampleFlops {
     }
 }
 
+/// The U-Net of a config: iDP3's and DP's configs name its sizes alike.
+macro_rules! unet_of {
+    ($cfg:expr) => {
+        unet(
+            $cfg.action_dim,
+            $cfg.global_cond_dim(),
+            $cfg.step_embed_dim,
+            &$cfg.down_dims,
+            $cfg.kernel_size,
+            $cfg.horizon,
+        )
+    };
+}
+
 /// iDP3 / DP3 (point encoder and state MLP per observation frame, then the U-Net).
 pub fn idp3(cfg: &Idp3Config) -> SampleFlops {
     let n = cfg.num_points;
@@ -110,38 +124,21 @@ pub fn idp3(cfg: &Idp3Config) -> SampleFlops {
     };
     let state = linear(cfg.state_dim, cfg.state_hidden, true, 1)
         + linear(cfg.state_hidden, cfg.state_out, true, 1);
-    let per_frame = points + state;
-    let encoder = Cost {
-        macs: per_frame.macs * frames as u64,
-        params: per_frame.params,
-    };
-    let unet = unet(
-        cfg.action_dim,
-        cfg.global_cond_dim(),
-        cfg.step_embed_dim,
-        &cfg.down_dims,
-        cfg.kernel_size,
-        cfg.horizon,
-    );
-    SampleFlops::new(encoder, unet)
+    SampleFlops::new(over_frames(points + state, frames), unet_of!(cfg))
 }
 
 /// The image Diffusion Policy (ResNet18 per observation frame on the crop, then the U-Net).
 pub fn dp(cfg: &DpConfig) -> SampleFlops {
     let per_frame = resnet18(cfg.resnet_width, cfg.input_size());
-    let encoder = Cost {
-        macs: per_frame.macs * cfg.n_obs_steps as u64,
+    SampleFlops::new(over_frames(per_frame, cfg.n_obs_steps), unet_of!(cfg))
+}
+
+/// A per-frame encoder's cost over a sample's `frames` observation frames (same parameters).
+fn over_frames(per_frame: Cost, frames: usize) -> Cost {
+    Cost {
+        macs: per_frame.macs * frames as u64,
         params: per_frame.params,
-    };
-    let unet = unet(
-        cfg.action_dim,
-        cfg.global_cond_dim(),
-        cfg.step_embed_dim,
-        &cfg.down_dims,
-        cfg.kernel_size,
-        cfg.horizon,
-    );
-    SampleFlops::new(encoder, unet)
+    }
 }
 
 /// iDP3's per-point encoder over `n` points of one frame (`PyramidPointEncoder`).
