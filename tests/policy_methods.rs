@@ -413,7 +413,7 @@ fn dp_reference_augmentation_crops_resizes_rotates_and_draws_at_inference() {
     let cfg = tiny_dp();
     assert_eq!(cfg.augmentation, DpAugmentation::Reference);
     let pipe = ImagePipeline::new(&cfg);
-    assert_eq!(pipe.output_size(), IMG);
+    assert_eq!(pipe.output_size, IMG);
     let img: Vec<u8> = (0..IMG * IMG * 3).map(|k| (k * 7 % 251) as u8).collect();
     let mut rng = Rng::new(4);
     let draws: Vec<_> = (0..50).map(|_| pipe.train_augment(&mut rng)).collect();

@@ -41,7 +41,9 @@ pub struct PolicyBench {
     pub train_s_per_batch: f64,
     /// One action chunk at batch 1: two frames encoded plus the denoising steps (the peer's work).
     pub infer_ms: f64,
-    /// The same with the previous frame's features cached (what evaluation and deployment run).
+    /// The same through the policy as evaluation and deployment run it (with the previous
+    /// frame's features cached where the method allows: not DP under the reference's
+    /// augmentation, which draws and encodes every frame again).
     pub infer_cached_ms: f64,
     pub inference_steps: usize,
     /// FLOPs of one training sample, counted from the network's layers (`policy::flops`).
@@ -347,8 +349,8 @@ pub fn run_torch_peer(
 
 /// The image Diffusion Policy on the same protocol as [`run`]: a training step on a batch of
 /// random crops and states (ResNet18-GN encoder, U-Net, epsilon loss, AdamW), then batch-1
-/// inference with two frames encoded (`infer_ms`, the peer's work) and through `DpPolicy` with
-/// the previous frame's features cached (`infer_cached_ms`).
+/// inference with two frames encoded (`infer_ms`, the peer's work) and through `DpPolicy` as
+/// evaluation runs it (`infer_cached_ms`).
 pub fn run_dp(
     profile: &str,
     cfg: &DpConfig,

@@ -349,6 +349,8 @@ pub struct ImagePipeline {
     /// ImageNet mean/std (pretrained encoders) instead of [-1, 1].
     pub imagenet: bool,
     pub augmentation: DpAugmentation,
+    /// Side of the images `apply` writes (`DpConfig::input_size`).
+    pub output_size: usize,
 }
 
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -375,14 +377,7 @@ impl ImagePipeline {
             jitter: cfg.color_jitter.clone(),
             imagenet: cfg.pretrained.is_some(),
             augmentation: cfg.augmentation,
-        }
-    }
-
-    /// Side of the images `apply` writes.
-    pub fn output_size(&self) -> usize {
-        match self.augmentation {
-            DpAugmentation::Reference => self.image_size,
-            DpAugmentation::TrainingCrop => self.crop_size,
+            output_size: cfg.input_size(),
         }
     }
 
@@ -871,7 +866,7 @@ impl<B: Backend> DpPolicy<B> {
 
     /// Features [frames, feature_dim] of prepared frames, all under one augmentation.
     fn encode(&self, frames: &[&(Vec<u8>, Vec<f32>)], aug: &Augment) -> Tensor<B, 2> {
-        let (c, d) = (self.pipeline.output_size(), self.config.state_dim);
+        let (c, d) = (self.pipeline.output_size, self.config.state_dim);
         let (mut px, mut st) = (Vec::new(), Vec::new());
         for (bytes, state) in frames {
             self.pipeline.apply(bytes, aug, &mut px);

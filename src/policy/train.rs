@@ -607,11 +607,12 @@ where
         let grads = GradientsParams::from_grads(l.mul_scalar(weight).backward(), &shard_model);
         (value * weight as f32, grads)
     };
-    // Shards run on their own OS threads, not as rayon tasks: a rayon worker waiting inside a
-    // backend kernel may run another queued task on its stack, and burn's autodiff holds its
-    // graph locks across kernels, so a stolen shard could wait on a lock its own thread holds.
-    // The kernels' own parallelism still goes to the rayon pool. With one worker in the pool
-    // (`--threads 1`, or a sweep job's share), the shards run one after another.
+    // Shards are never tasks of one shared rayon pool: a rayon worker waiting inside a backend
+    // kernel may run another queued task on its stack, and burn's autodiff holds its graph locks
+    // across kernels, so a stolen shard could wait on a lock its own thread holds. Each shard is
+    // started from its own OS thread into its own pool (`shard_pool`), whose workers only ever
+    // hold that shard's kernels. With one worker in the caller's pool (`--threads 1`, or a sweep
+    // job's share), the shards run one after another.
     let threads = rayon::current_num_threads();
     let parts: Vec<(f32, GradientsParams)> = if threads <= 1 {
         (0..shards).map(shard).collect()
