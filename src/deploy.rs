@@ -27,7 +27,7 @@ use crate::hardware::{
     ControlLoop, Controller, DepthCamera, GroundTruth, HalError, JointState, MotorPower,
     RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog, WatchdogConfig,
 };
-use crate::policy::runtime::Policy;
+use crate::policy::Policy;
 use crate::record::EpisodeMeta;
 use crate::robot::{JointLayout, RobotModel};
 use crate::rollout::{EpisodeRecorder, EventHook, Rollout, RolloutError, Until};
@@ -309,7 +309,7 @@ pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployE
         dir: run_dir.display().to_string(),
         message,
     };
-    let cfg = crate::policy::registry::stored_config(run_dir).map_err(|e| bad(e.to_string()))?;
+    let cfg = crate::policy::stored_config(run_dir).map_err(|e| bad(e.to_string()))?;
     let (_, _, _, action_dim, state_dim) = cfg.shape();
     if state_dim != 32 || action_dim != 25 {
         return Err(bad(format!(

@@ -16,7 +16,7 @@ use crate::control::{
     Agent, Blind, OperatorController, PolicyController, ReplayController, Uncommanded,
 };
 use crate::hardware::{GroundTruth, SafetyConfig, SafetyLayer, SimBackend};
-use crate::policy::runtime::Policy;
+use crate::policy::Policy;
 use crate::record::EpisodeMeta;
 use crate::robot::JointLayout;
 use crate::rollout::{EpisodeRecorder, Rollout, Until};

@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use idp3::bench::sim::{reaching_run, run_mujoco_peer, SimReport};
-use idp3::policy::{Method, PolicyConfig, Profile};
+use idp3::policy::{ComputeDevice, Method, PolicyConfig, Profile};
 use idp3::robot::RobotModel;
 use idp3::scene::Scene;
 use idp3::sensor::{L515Mode, NoiseConfig, View};
@@ -122,9 +122,9 @@ struct EvalArgs {
     /// Also record every episode as OUT/episode_NNN.mcap (opens in Foxglove or Rerun).
     #[arg(long)]
     record: bool,
-    /// Inference backend: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
-    backend: BackendArg,
+    /// Inference device: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
+    #[arg(long = "device", alias = "backend", value_enum, default_value_t = ComputeDevice::Cpu)]
+    device: ComputeDevice,
     /// With `--controller operator`: the person it plays, `human` (the demonstrations' default)
     /// or `clean`.
     #[arg(long, value_enum)]
@@ -372,34 +372,9 @@ struct TrainArgs {
     /// Continue from the run directory's last checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Backend: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
-    backend: BackendArg,
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum BackendArg {
-    Cpu,
-    Cuda,
-    Wgpu,
-}
-
-impl BackendArg {
-    fn name(self) -> &'static str {
-        match self {
-            BackendArg::Cpu => "cpu",
-            BackendArg::Cuda => "cuda",
-            BackendArg::Wgpu => "wgpu",
-        }
-    }
-
-    /// The error for a backend this build lacks, naming the cargo feature that adds it.
-    fn missing(self) -> anyhow::Error {
-        anyhow::anyhow!(
-            "--backend {0}: this build has no {0} backend; build with `cargo build --release --features {0}`",
-            self.name()
-        )
-    }
+    /// Device: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
+    #[arg(long = "device", alias = "backend", value_enum, default_value_t = ComputeDevice::Cpu)]
+    device: ComputeDevice,
 }
 
 #[derive(Subcommand)]
@@ -469,31 +444,15 @@ struct BenchRenderArgs {
     json: bool,
 }
 
-/// The policy of a run directory on the chosen inference backend.
+/// The policy of a run directory on the chosen inference device.
 fn load_eval_policy(
     run_dir: &Path,
-    backend: BackendArg,
+    device: ComputeDevice,
     seed: u64,
-) -> Result<Box<dyn idp3::policy::runtime::Policy>> {
-    let ckpt = idp3::policy::registry::checkpoint_dir(run_dir);
-    match backend {
-        BackendArg::Cpu => idp3::policy::load_policy(&ckpt, seed),
-        #[cfg(feature = "cuda")]
-        BackendArg::Cuda => idp3::policy::registry::load_policy_on::<burn::backend::Cuda>(
-            &ckpt,
-            Default::default(),
-            seed,
-        ),
-        #[cfg(feature = "wgpu")]
-        BackendArg::Wgpu => idp3::policy::registry::load_policy_on::<burn::backend::Wgpu>(
-            &ckpt,
-            Default::default(),
-            seed,
-        ),
-        #[allow(unreachable_patterns)]
-        other => return Err(other.missing()),
-    }
-    .with_context(|| format!("cannot load the policy from {}", ckpt.display()))
+) -> Result<Box<dyn idp3::policy::Policy>> {
+    let ckpt = idp3::policy::factory::checkpoint_dir(run_dir);
+    idp3::policy::load_policy_with(device, &ckpt, seed)
+        .with_context(|| format!("cannot load the policy from {}", ckpt.display()))
 }
 
 fn load_scene(path: Option<&Path>) -> Result<(Scene, RobotModel)> {
@@ -761,16 +720,14 @@ fn policy_config(
 }
 
 fn cmd_train(a: TrainArgs) -> Result<()> {
-    use idp3::policy::train::TrainConfig;
+    use idp3::policy::TrainConfig;
     let cfg = policy_config(a.config.as_deref(), a.method, a.profile)?;
-    if a.backend != BackendArg::Cpu && !backend_built(a.backend) {
-        return Err(a.backend.missing());
-    }
+    a.device.check()?;
     let data = match (&a.data, &a.demos) {
         (Some(zarr), _) => idp3::data::read_episodes(zarr)?,
         (None, Some(dir)) => {
             let ds = idp3::record::Dataset::load(dir)?;
-            idp3::policy::episode_data_from_dataset(&ds, &cfg.inputs())?
+            idp3::data::episode_data_from_dataset(&ds, &cfg.inputs())?
         }
         (None, None) => anyhow::bail!("give --data ZARR or --demos DIR"),
     };
@@ -796,49 +753,11 @@ fn cmd_train(a: TrainArgs) -> Result<()> {
         pb.set_message(format!("loss {loss:.4}"));
         true
     };
-    let summary = match a.backend {
-        BackendArg::Cpu => {
-            idp3::policy::train_policy(&cfg, &tc, &data, &a.out, a.resume, progress)?
-        }
-        #[cfg(feature = "cuda")]
-        BackendArg::Cuda => {
-            idp3::policy::registry::train_policy_on::<burn::backend::Autodiff<burn::backend::Cuda>>(
-                &cfg,
-                &tc,
-                &data,
-                &a.out,
-                a.resume,
-                &Default::default(),
-                progress,
-            )?
-        }
-        #[cfg(feature = "wgpu")]
-        BackendArg::Wgpu => {
-            idp3::policy::registry::train_policy_on::<burn::backend::Autodiff<burn::backend::Wgpu>>(
-                &cfg,
-                &tc,
-                &data,
-                &a.out,
-                a.resume,
-                &Default::default(),
-                progress,
-            )?
-        }
-        #[allow(unreachable_patterns)]
-        other => return Err(other.missing()),
-    };
+    let summary =
+        idp3::policy::train_policy_with(a.device, &cfg, &tc, &data, &a.out, a.resume, progress)?;
     pb.finish_and_clear();
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
-}
-
-/// Whether this binary was built with `backend`'s cargo feature.
-fn backend_built(backend: BackendArg) -> bool {
-    match backend {
-        BackendArg::Cpu => true,
-        BackendArg::Cuda => cfg!(feature = "cuda"),
-        BackendArg::Wgpu => cfg!(feature = "wgpu"),
-    }
 }
 
 fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
@@ -1089,7 +1008,7 @@ fn cmd_eval(a: EvalArgs) -> Result<()> {
         EvalControllerArg::Policy | EvalControllerArg::Blind
     );
     let mut policy = match (needs_policy, &a.checkpoint) {
-        (true, Some(dir)) => Some(load_eval_policy(dir, a.backend, a.seed)?),
+        (true, Some(dir)) => Some(load_eval_policy(dir, a.device, a.seed)?),
         (true, None) => anyhow::bail!("`--controller policy|blind` needs `--checkpoint RUN_DIR`"),
         (false, _) => None,
     };

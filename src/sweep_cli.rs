@@ -9,6 +9,7 @@ use idp3::experiment::report::{collect, write_report};
 use idp3::experiment::run::{self, SweepDirs};
 use idp3::experiment::slurm::{script, SlurmOptions};
 use idp3::experiment::{Experiment, Profile, QUICK_EXPERIMENT_NAME};
+use idp3::policy::ComputeDevice;
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args)]
@@ -35,6 +36,9 @@ struct SweepRunArgs {
     /// Cells run at once.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
+    /// Where cells train and evaluate: `cpu`, or `cuda` / `wgpu` in builds with those features.
+    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
+    device: ComputeDevice,
     /// Print the collected results as JSON.
     #[arg(long)]
     json: bool,
@@ -68,6 +72,10 @@ struct RunCellArgs {
     index: Option<usize>,
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Where the cell trains and evaluates: `cpu`, or `cuda` / `wgpu` in builds with those
+    /// features.
+    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
+    device: ComputeDevice,
 }
 
 #[derive(Args)]
@@ -84,6 +92,9 @@ struct SlurmArgs {
     mem: String,
     #[arg(long, default_value_t = 0)]
     gpus: u32,
+    /// The device every task uses (default: `cuda` when `--gpus` asks for GPUs, else `cpu`).
+    #[arg(long, value_enum)]
+    device: Option<ComputeDevice>,
     /// At most this many cells at once.
     #[arg(long)]
     concurrency: Option<u32>,
@@ -176,7 +187,8 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
             let p = run::read_plan(&a.dir)?;
             let index = run::array_index(a.index)?;
             let dirs = SweepDirs::new(&a.dir, a.cache.as_deref());
-            let r = run::run_cell(&p, &dirs, index, &|m: &str| {
+            a.device.check()?;
+            let r = run::run_cell(&p, &dirs, a.device, index, &|m: &str| {
                 tracing::info!("{m}");
             })?;
             println!("{}", serde_json::to_string_pretty(&r)?);
@@ -196,6 +208,11 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
                     cpus_per_task: a.cpus,
                     mem: a.mem,
                     gpus: a.gpus,
+                    device: a.device.unwrap_or(if a.gpus > 0 {
+                        ComputeDevice::Cuda
+                    } else {
+                        ComputeDevice::Cpu
+                    }),
                     concurrency: a.concurrency,
                     exe,
                 },
@@ -223,6 +240,7 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
 }
 
 fn run_sweep(a: SweepRunArgs) -> Result<()> {
+    a.device.check()?;
     let p = load(a.file.as_deref(), a.profile)?;
     let out = a.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-{}", p.experiment.name, p.profile.name()))
@@ -237,6 +255,7 @@ fn run_sweep(a: SweepRunArgs) -> Result<()> {
     let results = run::run_all(
         &p,
         &dirs,
+        a.device,
         a.jobs,
         &|m: &str| pb.set_message(m.to_string()),
         &|_| {

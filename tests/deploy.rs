@@ -8,9 +8,9 @@ use std::process::Command;
 
 use burn::backend::Flex;
 use idp3::deploy::DeployConfig;
-use idp3::policy::diffusion::{Idp3Config, Idp3Model};
-use idp3::policy::normalizer::Normalizer;
-use idp3::policy::runtime::save_checkpoint;
+use idp3::policy::common::normalizer::Normalizer;
+use idp3::policy::idp3::save_checkpoint;
+use idp3::policy::idp3::{Idp3Config, Idp3Model};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("idp3-deploy-{name}-{}", std::process::id()));

@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 
 use idp3::demos::{generate_one, DemoConfig};
 use idp3::eval::{evaluate, EvalConfig};
-use idp3::policy::runtime::{Observation, Policy, PolicyError};
+use idp3::policy::{Observation, Policy, PolicyError};
 use idp3::scene::Scene;
 use idp3::sensor::View;
 use idp3::sim::task::TaskKind;
@@ -138,11 +138,10 @@ fn evaluation_counts_what_the_staged_episode_counted() {
 /// observation each one asks for.
 #[test]
 fn every_method_trains_on_demonstrations_and_evaluates() {
-    use idp3::policy::diffusion::{EncoderKind, Idp3Config};
+    use idp3::data::episode_data_from_dataset;
     use idp3::policy::dp::DpConfig;
-    use idp3::policy::{
-        episode_data_from_dataset, load_policy, train_policy, CloudFrame, PolicyConfig,
-    };
+    use idp3::policy::idp3::{EncoderKind, Idp3Config};
+    use idp3::policy::{load_policy, train_policy, CloudFrame, PolicyConfig};
     let scene = Scene::lab();
     let dir = std::env::temp_dir().join(format!("idp3-eval-methods-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -209,7 +208,7 @@ fn every_method_trains_on_demonstrations_and_evaluates() {
             None => assert_eq!((data.image_size, data.points.len()), (224, 0)),
         }
         let run = dir.join(cfg.method().name());
-        let tc = idp3::policy::train::TrainConfig {
+        let tc = idp3::policy::TrainConfig {
             steps: 2,
             batch_size: 4,
             ..Default::default()

@@ -20,7 +20,7 @@ use idp3::hardware::realsense::{self, RawFrame, StreamCamera, WithCamera};
 use idp3::hardware::{
     HalError, JointCommander, JointStateReader, ManualClock, MotorPower, PowerState,
 };
-use idp3::policy::runtime::{Observation, Policy, PolicyError};
+use idp3::policy::{Observation, Policy, PolicyError};
 
 #[derive(Default)]
 struct Server {

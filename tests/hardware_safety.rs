@@ -20,7 +20,7 @@ use idp3::hardware::{
     Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
     PowerState, RobotBackend, SimBackend,
 };
-use idp3::policy::runtime::{Observation, Policy, PolicyError};
+use idp3::policy::{Observation, Policy, PolicyError};
 use idp3::robot::{JointLayout, RobotModel};
 use idp3::sensor::DepthFrame;
 

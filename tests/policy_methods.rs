@@ -1,4 +1,4 @@
-//! Every method (iDP3, DP3, DP) through the registry's one code path: training lowers the loss,
+//! Every method (iDP3, DP3, DP) through the factory's one code path: training lowers the loss,
 //! checkpoints round-trip, training is deterministic, config errors are named, DP augments as the
 //! reference does (or, for older runs, only in training), and pretrained ResNet18 weights load (frozen or fine-tuned) with named errors.
 
@@ -8,16 +8,18 @@ use burn::backend::Flex;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
-use idp3::policy::diffusion::{EncoderKind, Idp3Config};
+use idp3::data::EpisodeData;
+use idp3::policy::dp::resnet::{torchvision_keys, PretrainedError};
 use idp3::policy::dp::{
     init_dp_model, load_dp_checkpoint, rotate_nearest, DpAugmentation, DpConfig, DpModel, DpPolicy,
     ImagePipeline, PretrainedEncoder, PretrainedMode,
 };
-use idp3::policy::registry::{stored_config, train_policy, CloudFrame, Method, PolicyConfig};
-use idp3::policy::resnet::{torchvision_keys, PretrainedError};
-use idp3::policy::runtime::{Idp3Policy, Observation, Policy, PolicyError};
-use idp3::policy::train::{EpisodeData, TrainConfig};
+use idp3::policy::idp3::Idp3Policy;
+use idp3::policy::idp3::{EncoderKind, Idp3Config};
+use idp3::policy::TrainConfig;
 use idp3::policy::{load_policy, Normalizer, Profile};
+use idp3::policy::{stored_config, train_policy, CloudFrame, Method, PolicyConfig};
+use idp3::policy::{Observation, Policy, PolicyError};
 use idp3::util::rng::Rng;
 
 mod common;
@@ -218,7 +220,7 @@ fn dp3_normalises_observations_and_reads_world_clouds() {
 fn plain_idp3_checkpoints_still_load() {
     let cfg = tiny_idp3();
     let d = Default::default();
-    let model = idp3::policy::diffusion::Idp3Model::<Flex>::new_seeded(&cfg, &d, 3);
+    let model = idp3::policy::idp3::Idp3Model::<Flex>::new_seeded(&cfg, &d, 3);
     let norm = Normalizer::fit_limits(&data().action, 4).unwrap();
     let mut p = Idp3Policy::new(model, cfg.clone(), norm, d, 1).unwrap();
     let dir = temp("legacy");
@@ -271,7 +273,7 @@ fn configs_are_tagged_and_their_errors_named() {
         (vec![256, 512, 1024], 50, 16, 2)
     );
     // The reference's batch and epochs per method.
-    use idp3::policy::registry::{reference_epochs, reference_train_config};
+    use idp3::policy::factory::{reference_epochs, reference_train_config};
     assert_eq!(
         [Method::Idp3, Method::Dp3, Method::Dp]
             .map(|m| (reference_train_config(m).batch_size, reference_epochs(m))),
@@ -779,7 +781,7 @@ fn ego_dataset(frames: usize) -> idp3::record::Dataset {
 
 #[test]
 fn demonstrations_give_each_method_its_input_or_a_named_error() {
-    use idp3::policy::episode_data_from_dataset;
+    use idp3::data::episode_data_from_dataset;
     let ds = ego_dataset(5);
     let d = episode_data_from_dataset(&ds, &tiny(Method::Idp3).inputs()).unwrap();
     assert_eq!(

@@ -3,7 +3,8 @@
 use burn::backend::Flex;
 use burn::module::Module;
 use burn::tensor::{Distribution, Tensor};
-use idp3::policy::network::{ConditionalUnet1d, PyramidPointEncoder, StateMlp};
+use idp3::policy::common::unet::ConditionalUnet1d;
+use idp3::policy::idp3::encoder::{PyramidPointEncoder, StateMlp};
 
 type B = Flex;
 
@@ -34,8 +35,8 @@ fn shapes_flow_through_encoder_and_unet() {
 
 #[test]
 fn encoder_ablation_variants_have_their_documented_sizes() {
-    use idp3::policy::diffusion::{EncoderKind, Idp3Config, Idp3Model};
-    use idp3::policy::network::MlpPointEncoder;
+    use idp3::policy::idp3::encoder::MlpPointEncoder;
+    use idp3::policy::idp3::{EncoderKind, Idp3Config, Idp3Model};
     let d = Default::default();
     // DP3's encoder with 64 outputs plus DP3's 24-d state MLP: the logged 0.0648 M obs encoder.
     let dp3 = MlpPointEncoder::<B>::new(&[64, 128, 256], 64, false, &d);

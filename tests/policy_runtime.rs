@@ -4,10 +4,11 @@
 use burn::backend::Flex;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::Tensor;
-use idp3::policy::diffusion::{Idp3Config, Idp3Model};
-use idp3::policy::ema::Ema;
-use idp3::policy::runtime::{load_checkpoint, Idp3Policy, Observation, Policy, PolicyError};
+use idp3::policy::common::ema::Ema;
+use idp3::policy::idp3::{load_checkpoint, Idp3Policy};
+use idp3::policy::idp3::{Idp3Config, Idp3Model};
 use idp3::policy::Normalizer;
+use idp3::policy::{Observation, Policy, PolicyError};
 use idp3::util::rng::Rng;
 
 type B = Flex;

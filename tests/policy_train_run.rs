@@ -2,9 +2,12 @@
 //! to the same result; bad datasets are named.
 
 use burn::backend::{Autodiff, Flex};
-use idp3::policy::diffusion::Idp3Config;
-use idp3::policy::runtime::{Idp3Policy, Observation, Policy};
-use idp3::policy::train::{train, EpisodeData, TrainConfig};
+use idp3::data::EpisodeData;
+use idp3::policy::idp3::train;
+use idp3::policy::idp3::Idp3Config;
+use idp3::policy::idp3::Idp3Policy;
+use idp3::policy::TrainConfig;
+use idp3::policy::{Observation, Policy};
 use idp3::util::rng::Rng;
 
 mod common;
@@ -63,7 +66,7 @@ fn without_wall_time(metrics: &str) -> Vec<serde_json::Value> {
 }
 
 fn act(run: &std::path::Path, cfg: &Idp3Config) -> Vec<u32> {
-    let dir = idp3::policy::registry::checkpoint_dir(run);
+    let dir = idp3::policy::factory::checkpoint_dir(run);
     let mut p = Idp3Policy::<Flex>::load(&dir, Default::default(), 0).unwrap();
     let mut rng = Rng::new(5);
     let obs = Observation {

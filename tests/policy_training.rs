@@ -1,11 +1,12 @@
 //! The diffusion policy trains on CPU: it overfits a tiny synthetic dataset, deterministically.
 
 use burn::backend::{Autodiff, Flex};
+use burn::module::AutodiffModule;
 use burn::optim::{GradientsParams, Optimizer};
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
-use idp3::policy::diffusion::{Idp3Config, Idp3Model};
-use idp3::policy::train::TrainConfig;
+use burn::tensor::{Distribution, Tensor, TensorData};
+use idp3::policy::idp3::{Idp3Config, Idp3Model};
+use idp3::policy::TrainConfig;
 use idp3::util::rng::Rng;
 
 mod common;
@@ -111,4 +112,51 @@ fn training_is_deterministic_for_a_seed() {
     assert_eq!(sa, sb);
     let (c, _) = train(15, 4);
     assert_ne!(a, c);
+}
+
+/// The training step's promise (`TrainConfig::shards`): the result depends on the shard count,
+/// never on the workers. One worker runs the shards in turn; two give each shard one worker;
+/// four give each two (its GEMMs split). All three must produce the same weights, bit for bit.
+#[test]
+fn a_sharded_step_trains_the_same_on_one_two_and_four_workers() {
+    let cfg = Idp3Config::cpu();
+    let device = Default::default();
+    let model = Idp3Model::<B>::new(&cfg, &device);
+    let batch = 4;
+    let uniform = Distribution::Uniform(-0.5, 0.5);
+    let shape = [batch, cfg.n_obs_steps, cfg.num_points, 3];
+    let points = Tensor::<B, 4>::random(shape, uniform, &device);
+    let state = Tensor::<B, 3>::random([batch, cfg.n_obs_steps, cfg.state_dim], uniform, &device);
+    let actions = Tensor::<B, 3>::random([batch, cfg.horizon, cfg.action_dim], uniform, &device);
+    let sched = cfg.scheduler();
+    let step = |workers: usize| {
+        idp3::util::with_threads(workers, || {
+            let mut rng = Rng::new(3);
+            let (loss, grads) = idp3::policy::common::trainer::sharded_step(
+                &model,
+                batch,
+                2,
+                &mut rng,
+                |m, s, rng| {
+                    let n = s.len();
+                    let cond = m.global_cond(
+                        points.clone().narrow(0, s.start, n),
+                        state.clone().narrow(0, s.start, n),
+                    );
+                    m.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+                },
+            );
+            let mut optim = TrainConfig::default().optimizer().init::<B, Idp3Model<B>>();
+            let stepped = optim.step(1e-3, model.clone(), grads).valid();
+            let cond = stepped.global_cond(points.clone().inner(), state.clone().inner());
+            let t = Tensor::from_floats([1.0, 7.0, 20.0, 40.0], &device);
+            let out = stepped.unet.forward(actions.clone().inner(), t, cond);
+            (loss, out.into_data().to_vec::<f32>().expect("f32 output"))
+        })
+        .expect("a worker pool")
+    };
+    let one = step(1);
+    assert!(one.0.is_finite());
+    assert_eq!(one, step(2), "two workers");
+    assert_eq!(one, step(4), "four workers");
 }

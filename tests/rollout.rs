@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use idp3::demos::{generate, DemoConfig};
 use idp3::eval::{evaluate, evaluate_controller, EvalConfig, EvalController};
-use idp3::policy::runtime::{Observation, Policy, PolicyError};
+use idp3::policy::{Observation, Policy, PolicyError};
 use idp3::scene::Scene;
 use idp3::sensor::View;
 use idp3::sim::task::TaskKind;

@@ -411,7 +411,7 @@ fn a_learning_curve_evaluates_each_checkpoint_with_its_budget_and_offline_error(
         .find(|p| p.is_dir())
         .unwrap();
     for step in [4, 8] {
-        assert!(idp3::policy::train::TrainConfig::snapshot_dir(&train, step)
+        assert!(idp3::policy::TrainConfig::snapshot_dir(&train, step)
             .join("model.mpk")
             .exists());
     }
@@ -553,7 +553,41 @@ fn plan_run_cell_and_collect_work_as_array_tasks() {
     assert!(s.contains("#SBATCH --array=0-5%2"), "{s}");
     assert!(s.contains("#SBATCH --partition=gpu"));
     assert!(s.contains("sweep run-cell"));
+    assert!(
+        s.contains(" --device cpu\n"),
+        "no GPUs asked for: the CPU; {s}"
+    );
     assert!(out.join("logs").is_dir());
+    // Asking Slurm for GPUs makes the tasks train and evaluate on them.
+    let o = Command::new(exe())
+        .args([
+            "sweep",
+            "slurm-script",
+            out.to_str().unwrap(),
+            "--gpus",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let s = std::fs::read_to_string(out.join("sweep.sbatch")).unwrap();
+    assert!(
+        s.contains("#SBATCH --gpus=1") && s.contains(" --device cuda\n"),
+        "{s}"
+    );
+    if !cfg!(feature = "cuda") {
+        // A device this build lacks is refused before any work, naming the feature.
+        let o = Command::new(exe())
+            .args(["sweep", "run-cell", out.to_str().unwrap(), "--index", "1"])
+            .args(["--device", "cuda"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("--features cuda"),
+            "{err}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -5,11 +5,11 @@ use std::process::Command;
 
 use idp3::data::blosc::{self, BloscError, BloscOptions, Shuffle};
 use idp3::data::zarr::{read_array, write_array, write_array_with};
+use idp3::data::EpisodeData;
 use idp3::data::{
     read_episodes, read_replay_store, write_episodes, write_replay_store, write_replay_store_with,
     Compression, ReplayImages, ReplayStore,
 };
-use idp3::policy::train::EpisodeData;
 use idp3::util::rng::Rng;
 
 fn temp(name: &str) -> std::path::PathBuf {

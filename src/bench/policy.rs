@@ -11,13 +11,14 @@ use burn::optim::Optimizer;
 use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
 
-use crate::policy::diffusion::{Idp3Config, Idp3Model};
 use crate::policy::dp::{DpConfig, DpModel, DpPolicy};
 use crate::policy::flops::{self, SampleFlops};
-use crate::policy::runtime::{Idp3Policy, Observation, Policy};
-use crate::policy::train::TrainConfig;
+use crate::policy::idp3::Idp3Policy;
+use crate::policy::idp3::{Idp3Config, Idp3Model};
 use crate::policy::Normalizer;
 use crate::policy::PolicyConfig;
+use crate::policy::TrainConfig;
+use crate::policy::{Observation, Policy};
 use crate::util::machine::CpuPeak;
 use crate::util::rng::Rng;
 
@@ -220,7 +221,7 @@ struct TrainSeconds {
 
 /// Median seconds of one training step (loss and backward in the training's shards, then AdamW)
 /// over `iters` timed steps after an untimed warm-up step: the step `idp3 train` runs
-/// ([`crate::policy::train::sharded_step`] with the default shard count).
+/// ([`crate::policy::common::trainer::sharded_step`] with the default shard count).
 fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>> + Clone + Send + Sync>(
     mut model: M,
     batch: usize,
@@ -233,7 +234,8 @@ fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>> + Clone + Send + Syn
     let mut times = Vec::new();
     for i in 0..=iters.max(1) {
         let t = Instant::now();
-        let (_, grads) = crate::policy::train::sharded_step(&model, batch, tc.shards, rng, &loss);
+        let (_, grads) =
+            crate::policy::common::trainer::sharded_step(&model, batch, tc.shards, rng, &loss);
         model = optim.step(1e-4, model, grads);
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());

@@ -4,7 +4,7 @@
 
 use super::Agent;
 use crate::hardware::{Controller, JointState};
-use crate::policy::registry::PolicyInputs;
+use crate::policy::PolicyInputs;
 use crate::record::RgbImage;
 use crate::sim::task::Task;
 use crate::sim::Simulator;

@@ -17,7 +17,7 @@ pub use reaching::ReachingTrajectory;
 pub use replay::{ReplayController, ReplayError};
 
 use crate::hardware::Controller;
-use crate::policy::registry::PolicyInputs;
+use crate::policy::PolicyInputs;
 use crate::record::RgbImage;
 use crate::sim::task::Task;
 use crate::sim::Simulator;

@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use std::time::Instant;
 
 use crate::hardware::{Controller, JointState};
-use crate::policy::runtime::{Observation, Policy};
+use crate::policy::{Observation, Policy};
 use crate::record::RgbImage;
 use crate::robot::JointLayout;
 
@@ -141,7 +141,7 @@ impl Controller for PolicyController<'_> {
 }
 
 impl super::Agent for PolicyController<'_> {
-    fn wants(&self) -> Option<crate::policy::registry::PolicyInputs> {
+    fn wants(&self) -> Option<crate::policy::PolicyInputs> {
         self.needs_frame().then(|| self.policy.inputs())
     }
 

@@ -1,5 +1,7 @@
-//! Datasets on disk.
+//! Where recordings become training data, so data flows one way: record -> data -> policy.
 //!
+//! - `episodes`: [`EpisodeData`], episodes in memory as training reads them, built from recorded
+//!   demonstrations by what a policy reads ([`PolicyInputs`]: which cloud, whether the image).
 //! - `zarr`: Zarr v2 stores in iDP3's `ReplayBuffer` layout (`data/state`, `data/action`,
 //!   `data/point_cloud`, optional `data/img`, `meta/episode_ends`; reference section 2c).
 //!   [`write_episodes`]/[`read_episodes`] feed `idp3 train`; [`write_replay_store`]/
@@ -9,9 +11,13 @@
 //!   library has to be linked.
 
 pub mod blosc;
+pub mod episodes;
 pub mod zarr;
 
 pub use blosc::{BloscError, BloscOptions, Shuffle};
+pub use episodes::{
+    episode_data_from_dataset, CloudFrame, DatasetError, EpisodeData, PolicyInputs,
+};
 pub use zarr::{
     read_episodes, read_replay_store, write_episodes, write_replay_store, write_replay_store_with,
     Compression, ReplayImages, ReplayStore, ZarrError,

@@ -23,7 +23,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::{Deserialize, Serialize};
 
 use super::blosc::{self, BloscOptions};
-use crate::policy::train::EpisodeData;
+use crate::data::EpisodeData;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ZarrError {

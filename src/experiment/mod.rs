@@ -22,8 +22,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::policy::diffusion::EncoderKind;
 pub use crate::policy::dp::PretrainedMode;
+use crate::policy::idp3::EncoderKind;
 pub use crate::policy::{Method, Profile};
 use crate::scene::Scene;
 use crate::sensor::View;
@@ -87,7 +87,7 @@ pub struct ProfileSpec {
     #[serde(default = "default_heldout_samples")]
     pub heldout_samples: usize,
     /// Training length in optimizer steps; or give `train_epochs` instead; with neither, each
-    /// method trains its reference's epochs ([`crate::policy::registry::reference_epochs`]).
+    /// method trains its reference's epochs ([`crate::policy::factory::reference_epochs`]).
     #[serde(default)]
     pub train_steps: Option<usize>,
     /// Training length in epochs over the setting's training frames (the reference's measure:

@@ -17,7 +17,7 @@ use crate::demos::DemoConfig;
 use std::path::PathBuf;
 
 use crate::policy::dp::PretrainedEncoder;
-use crate::policy::train::TrainConfig;
+use crate::policy::TrainConfig;
 use crate::policy::{CloudFrame, Method, PolicyConfig};
 use crate::scene::Scene;
 use crate::sensor::View;
@@ -255,7 +255,7 @@ pub fn resolve_policy(m: &MethodSpec, profile: Profile) -> Result<PolicyConfig, 
 /// A method's training under a profile: the profile's batch and length, or the method's
 /// reference batch and epochs where the profile names none.
 fn train_config(p: &super::ProfileSpec, method: Method) -> (TrainConfig, Option<EpochLength>) {
-    let reference = crate::policy::registry::reference_train_config(method);
+    let reference = crate::policy::factory::reference_train_config(method);
     let mut tc = TrainConfig {
         batch_size: p.batch_size.unwrap_or(reference.batch_size),
         seed: 0,
@@ -270,7 +270,7 @@ fn train_config(p: &super::ProfileSpec, method: Method) -> (TrainConfig, Option<
         p.checkpoint_every,
     );
     let epochs = match (p.train_steps, p.train_epochs) {
-        (None, None) => Some(crate::policy::registry::reference_epochs(method)),
+        (None, None) => Some(crate::policy::factory::reference_epochs(method)),
         (_, e) => e,
     };
     let epochs = epochs.map(|epochs| EpochLength {

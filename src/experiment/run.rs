@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::plan::{Cell, CellController, DemoStage, Plan, TrainStage};
 use super::ExperimentError;
+use crate::policy::ComputeDevice;
 
 /// A lock not refreshed for this long belongs to a dead worker.
 pub const STALE_LOCK_SECS: u64 = 300;
@@ -342,6 +343,7 @@ fn train_stage(
     demo: &DemoStage,
     demos_dir: &Path,
     dirs: &SweepDirs,
+    device: ComputeDevice,
     status: Status<'_>,
 ) -> Result<Trained, ExperimentError> {
     let dir = dirs.train(&stage.key);
@@ -378,24 +380,31 @@ fn train_stage(
         } else {
             let ds = crate::record::Dataset::from_episodes(demos_dir.to_path_buf(), heldout_eps);
             Some(
-                crate::policy::episode_data_from_dataset(&ds, &inputs)
+                crate::data::episode_data_from_dataset(&ds, &inputs)
                     .map_err(|e| cell_err(e.to_string()))?,
             )
         };
         let train_ds = crate::record::Dataset::from_episodes(demos_dir.to_path_buf(), train_eps);
-        let data = crate::policy::episode_data_from_dataset(&train_ds, &inputs)
+        let data = crate::data::episode_data_from_dataset(&train_ds, &inputs)
             .map_err(|e| cell_err(e.to_string()))?;
         drop(train_ds);
         let tc = stage.resolved(data.frames());
         let steps = tc.steps;
-        let summary =
-            crate::policy::train_policy(&stage.policy, &tc, &data, dir, true, |step, loss| {
+        let summary = crate::policy::train_policy_with(
+            device,
+            &stage.policy,
+            &tc,
+            &data,
+            dir,
+            true,
+            |step, loss| {
                 if step % 5 == 0 {
                     status(&format!("training: step {step}/{steps}, loss {loss:.4}"));
                 }
                 true
-            })
-            .map_err(|e| cell_err(e.to_string()))?;
+            },
+        )
+        .map_err(|e| cell_err(e.to_string()))?;
         let evaluated: Vec<usize> = if tc.keep_steps.is_empty() {
             vec![steps]
         } else {
@@ -413,9 +422,9 @@ fn train_stage(
                     let policy_dir = if tc.keep_steps.is_empty() {
                         dir.to_path_buf()
                     } else {
-                        crate::policy::train::TrainConfig::snapshot_dir(dir, step)
+                        crate::policy::TrainConfig::snapshot_dir(dir, step)
                     };
-                    let mut policy = crate::policy::load_policy(&policy_dir, tc.seed)
+                    let mut policy = crate::policy::load_policy_with(device, &policy_dir, tc.seed)
                         .map_err(|e| cell_err(e.to_string()))?;
                     let e = crate::policy::offline::action_error(
                         policy.as_mut(),
@@ -494,6 +503,7 @@ fn append_heldout_metrics(path: &Path, lines: &[serde_json::Value]) -> std::io::
 pub fn run_cell(
     plan: &Plan,
     dirs: &SweepDirs,
+    device: ComputeDevice,
     index: usize,
     status: Status<'_>,
 ) -> Result<CellResult, ExperimentError> {
@@ -572,7 +582,7 @@ pub fn run_cell(
                 let train = plan
                     .train(train_key)
                     .ok_or_else(|| missing("training", train_key))?;
-                let t = train_stage(train, demo, demos_dir, dirs, &tagged)?;
+                let t = train_stage(train, demo, demos_dir, dirs, device, &tagged)?;
                 result.train_seed = train.train.seed;
                 result.final_loss = Some(t.final_loss);
                 // The evaluated checkpoint: the cell's step, else the last one (the final policy).
@@ -589,7 +599,7 @@ pub fn run_cell(
                     result.heldout_hold_rmse = c.heldout.map(|e| e.hold_rmse);
                 }
                 Some(match cell.train_step {
-                    Some(step) => crate::policy::train::TrainConfig::snapshot_dir(&t.run_dir, step),
+                    Some(step) => crate::policy::TrainConfig::snapshot_dir(&t.run_dir, step),
                     None => t.run_dir,
                 })
             }
@@ -598,7 +608,7 @@ pub fn run_cell(
         tagged("evaluating");
         let mut policy = match &trained {
             Some(run_dir) => Some(
-                crate::policy::load_policy(run_dir, eval.seed)
+                crate::policy::load_policy_with(device, run_dir, eval.seed)
                     .map_err(|e| cell_err("loading the trained policy", &e))?,
             ),
             None => None,
@@ -681,6 +691,7 @@ pub fn run_cell(
 pub fn run_all(
     plan: &Plan,
     dirs: &SweepDirs,
+    device: ComputeDevice,
     jobs: usize,
     status: Status<'_>,
     on_done: &(dyn Fn(&CellResult) + Sync),
@@ -703,12 +714,13 @@ pub fn run_all(
                 if i >= plan.cells.len() {
                     break;
                 }
-                let r = crate::util::with_threads(per_job, || run_cell(plan, dirs, i, status))
-                    .map_err(|message| ExperimentError::Sweep {
-                        dir: dirs.root.display().to_string(),
-                        message,
-                    })
-                    .and_then(|r| r);
+                let r =
+                    crate::util::with_threads(per_job, || run_cell(plan, dirs, device, i, status))
+                        .map_err(|message| ExperimentError::Sweep {
+                            dir: dirs.root.display().to_string(),
+                            message,
+                        })
+                        .and_then(|r| r);
                 match &r {
                     Ok(c) => on_done(c),
                     Err(e) => tracing::error!(cell = i, "{e}"),

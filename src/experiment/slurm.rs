@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use super::plan::Plan;
+use crate::policy::ComputeDevice;
 
 /// What the script asks the scheduler for.
 #[derive(Clone, Debug)]
@@ -16,6 +17,8 @@ pub struct SlurmOptions {
     pub cpus_per_task: u32,
     pub mem: String,
     pub gpus: u32,
+    /// The compute device each task trains and evaluates on (`--device`).
+    pub device: ComputeDevice,
     /// At most this many array tasks at once (`%K`).
     pub concurrency: Option<u32>,
     /// The `idp3` binary the tasks run (this one by default).
@@ -58,8 +61,9 @@ pub fn script(plan: &Plan, dir: &Path, o: &SlurmOptions) -> String {
          set -euo pipefail\n\
          mkdir -p {dir}/logs\n\
          export RAYON_NUM_THREADS=\"${{SLURM_CPUS_PER_TASK:-1}}\"\n\
-         exec {} sweep run-cell {dir}\n",
-        o.exe
+         exec {} sweep run-cell {dir} --device {}\n",
+        o.exe,
+        o.device.name()
     ));
     s
 }

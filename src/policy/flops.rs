@@ -12,8 +12,8 @@
 
 use serde::Serialize;
 
-use super::diffusion::{EncoderKind, Idp3Config, DP3_ENCODER_DIMS};
 use super::dp::DpConfig;
+use super::idp3::{EncoderKind, Idp3Config, DP3_ENCODER_DIMS};
 
 /// Multiply-accumulates of one pass and the parameters of the layers that did them.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -268,8 +268,8 @@ fn resnet18(width: usize, side: usize) -> Cost {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy::diffusion::Idp3Model;
     use crate::policy::dp::DpModel;
+    use crate::policy::idp3::Idp3Model;
     use burn::backend::Flex;
     use burn::module::Module;
 

@@ -1,40 +1,44 @@
-//! Policies: iDP3 and the diffusion machinery its baselines share.
+//! Policies: iDP3 and its baselines, laid out as lerobot lays out its policies.
 //!
-//! - `scheduler`: the noise schedule, DDIM steps (the reference's and the textbook one), LR and EMA
-//!   schedules. `normalizer`: per-dimension min-max. `sampler`: training windows with padding.
-//!   These do not depend on the network backend.
-//! - `conv`: the U-Net's 1-D convolutions as one GEMM each (burn's CPU path re-lays out the
-//!   weights on every call).
-//! - `network`: the pyramid point encoder, state MLP and conditional 1-D U-Net in burn, generic
-//!   over the backend. `diffusion`: the iDP3 model, its typed config (`paper` and `cpu` profiles),
-//!   loss and sampling. `ema`: the weight average that is evaluated and deployed.
-//! - `runtime`: the `Policy` trait used by evaluation and deployment, `Idp3Policy`, checkpoints.
-//! - `dp`, `resnet`: the image Diffusion Policy baseline (ResNet18 with GroupNorm, optional
-//!   pretrained safetensors weights, frozen or fine-tuned).
-//! - `flops`: the FLOPs of a forward pass and a training sample, counted layer by layer from a
-//!   config (what the benchmark's fraction of peak divides by).
-//! - `offline`: the action error on held-out demonstration frames (the reference's offline metric).
-//! - `train`: the training loop all methods share. `registry`: the tagged `PolicyConfig` of every
-//!   method, `train_policy` / `load_policy` and training data from demonstrations.
+//! - `interface`: what evaluation and deployment drive ([`Policy`], [`Observation`],
+//!   [`PolicyError`]); re-exported here.
+//! - `factory`: the tagged [`PolicyConfig`] of every method, and training ([`train_policy`]) and
+//!   loading ([`load_policy`]) any of them from a config or a run directory.
+//! - `common`: what every method shares: the noise schedule and the one DDIM sampling loop
+//!   (`scheduler`, `diffusion`), the conditional 1-D U-Net (`unet`, `conv`), normalisers,
+//!   training windows, the observation history, the EMA, checkpoint files and the training loop
+//!   (`trainer`).
+//! - `idp3`: the point-cloud policy: its config (with the encoder ablations), point encoders,
+//!   model, inference policy and training task. DP3 is the same network on another data path
+//!   (world-frame clouds, normalised observations, the MLP encoder), so it is a config of this
+//!   folder, not a folder of its own.
+//! - `dp`: the image Diffusion Policy: config, ResNet18-GN, image augmentation, model, inference
+//!   policy and training task.
+//! - `device`: [`ComputeDevice`], the backend (`cpu`, or `cuda` / `wgpu` behind features) that
+//!   training, evaluation and sweeps take.
+//! - `flops`: the FLOPs of a forward pass and a training sample per method (what the benchmark's
+//!   fraction of peak divides by). `offline`: the action error on held-out demonstrations.
+//!
+//! Imports run one way: `interface` and `common` know no method; the method folders use them;
+//! `factory`, `flops` and `offline` sit on top.
 
-pub mod conv;
-pub mod diffusion;
+pub mod common;
+pub mod device;
 pub mod dp;
-pub mod ema;
+pub mod factory;
 pub mod flops;
-pub mod network;
-pub mod normalizer;
+pub mod idp3;
+pub mod interface;
 pub mod offline;
-pub mod registry;
-pub mod resnet;
-pub mod runtime;
-pub mod sampler;
-pub mod scheduler;
-pub mod train;
 
-pub use normalizer::Normalizer;
-pub use registry::{
-    episode_data_from_dataset, load_policy, train_policy, CloudFrame, Method, PolicyConfig,
-    PolicyInputs, Profile,
+pub use common::normalizer::{Normalizer, ObsNormalizer};
+pub use common::scheduler::{DdimScheduler, DdimVariant, Prediction};
+pub use common::trainer::{TrainConfig, TrainSummary};
+pub use device::ComputeDevice;
+pub use factory::{
+    load_policy, load_policy_on, load_policy_with, stored_config, train_policy, train_policy_on,
+    train_policy_with, CpuBackend, Method, PolicyConfig, Profile,
 };
-pub use scheduler::{DdimScheduler, DdimVariant, Prediction};
+pub use interface::{Observation, Policy, PolicyError};
+
+pub use crate::data::{CloudFrame, PolicyInputs};

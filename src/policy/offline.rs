@@ -10,9 +10,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::runtime::{Observation, Policy, PolicyError};
-use super::train::EpisodeData;
-use crate::record::RgbImage;
+use super::interface::{Observation, Policy, PolicyError};
+use crate::data::EpisodeData;
+use crate::sensor::RgbImage;
 use crate::util::rng::Rng;
 
 /// The error of predicted against demonstrated actions (joint targets, radians; hand openings

@@ -3,14 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::sensor::pointcloud::Point;
-
-/// An 8-bit RGB image, row-major, `width * height` pixels.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RgbImage {
-    pub width: u32,
-    pub height: u32,
-    pub pixels: Vec<[u8; 3]>,
-}
+pub use crate::sensor::RgbImage;
 
 /// A named ground-truth pose in the world frame (a robot link, an object, a camera).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -23,7 +23,7 @@ use crate::control::Agent;
 use crate::hardware::{
     Clock, ControlLoop, DepthCamera, GroundTruth, HalError, RobotBackend, SafetyLayer,
 };
-use crate::policy::registry::{CloudFrame, PolicyInputs};
+use crate::policy::{CloudFrame, PolicyInputs};
 use crate::record::{FrameRecord, RecordError, RgbImage};
 use crate::robot::JointLayout;
 use crate::sensor::pointcloud::{egocentric_cloud, world_cloud, Point};

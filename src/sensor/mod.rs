@@ -6,11 +6,12 @@
 //! - [`render`]: the tiled CPU ray caster (depth, incidence, material label, colour).
 //! - [`noise`]: range noise, dropout, flying pixels, quantisation, range limits; seeded.
 //! - [`pointcloud`]: the pipeline stages as plain functions.
-//! - [`output`]: PNG and PLY files.
+//! - [`output`]: PNG and PLY files. [`image`]: the RGB image type every later stage reads.
 //! - [`SimCamera`]: an egocentric (head link) or third-person camera on the simulator.
 
 pub mod camera;
 pub mod geometry;
+pub mod image;
 pub mod noise;
 pub mod output;
 pub mod pointcloud;
@@ -22,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 pub use camera::{Intrinsics, L515Mode};
 pub use geometry::SceneGeometry;
+pub use image::RgbImage;
 pub use noise::NoiseConfig;
 pub use render::{RenderOptions, RenderOutput};
 

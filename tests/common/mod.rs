@@ -1,6 +1,6 @@
 //! Shared test fixtures.
 
-use idp3::policy::diffusion::Idp3Config;
+use idp3::policy::idp3::Idp3Config;
 
 /// A policy small enough to train in seconds: 2 U-Net levels, horizon 8, 4-d actions, 3-d state.
 pub fn tiny_policy() -> Idp3Config {

@@ -26,34 +26,9 @@ use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
-/// What can be wrong with a pretrained weight file; every variant names the file.
-#[derive(Debug, thiserror::Error)]
-pub enum PretrainedError {
-    #[error("pretrained encoder {file}: cannot read the file: {message}")]
-    MissingFile { file: String, message: String },
-    #[error("pretrained encoder {file}: not a safetensors file: {message}")]
-    Format { file: String, message: String },
-    #[error(
-        "pretrained encoder {file}: key `{key}` is missing (torchvision ResNet18 names expected)"
-    )]
-    MissingKey { file: String, key: String },
-    #[error(
-        "pretrained encoder {file}: `{key}` has shape {found:?}, the encoder needs {expected:?}"
-    )]
-    WrongShape {
-        file: String,
-        key: String,
-        expected: Vec<usize>,
-        found: Vec<usize>,
-    },
-    #[error("pretrained encoder {file}: `{key}` is {dtype}; only F32 is read")]
-    Dtype {
-        file: String,
-        key: String,
-        dtype: String,
-    },
-}
+pub use crate::policy::interface::PretrainedError;
 
+/// GroupNorm groups for `channels` (DP: `channels / 16`).
 fn groups(channels: usize) -> usize {
     (channels / 16).max(1)
 }

@@ -1,11 +1,10 @@
 //! One entry point for every method: a tagged, self-describing [`PolicyConfig`] (iDP3 with its
-//! ablations, DP3, DP), what observation each needs ([`PolicyInputs`]), training
-//! ([`train_policy`]) and loading ([`load_policy`]) through one code path, and the training data
-//! built from recorded demonstrations ([`episode_data_from_dataset`]).
+//! ablations, DP3, DP), what observation each needs ([`PolicyInputs`]), and training
+//! ([`train_policy`]) and loading ([`load_policy`]) through one code path.
 //!
 //! A run directory keeps the resolved tagged config (`policy_config.json`, and `policy.json` in
 //! its `checkpoint/`), so loading needs nothing but the directory. Checkpoints from before the
-//! registry (a plain `Idp3Config` in `config.json`, no `policy.json`) load as iDP3.
+//! factory (a plain `Idp3Config` in `config.json`, no `policy.json`) load as iDP3.
 //!
 //! Config files (JSON or TOML) name the method in `type`:
 //! `{"type": "dp3", "horizon": 4, ...}` or, in TOML, `type = "dp"` followed by the `DpConfig`
@@ -18,10 +17,15 @@ use burn::module::Module;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use serde::{Deserialize, Serialize};
 
-use super::diffusion::{Idp3Config, Idp3Model};
-use super::dp::{DpConfig, DpModel, DpPolicy, DpTask};
-use super::runtime::{Idp3Policy, Policy, PolicyError};
-use super::train::{run_training, EpisodeData, PointTask, TrainConfig, TrainSummary};
+use super::common::checkpoint::io;
+use super::common::trainer::{run_training, TrainConfig, TrainSummary};
+use super::device::ComputeDevice;
+use super::dp::task::DpTask;
+use super::dp::{DpConfig, DpModel, DpPolicy};
+use super::idp3::task::PointTask;
+use super::idp3::{Idp3Config, Idp3Model, Idp3Policy};
+use super::interface::{Policy, PolicyError};
+use crate::data::{CloudFrame, EpisodeData, PolicyInputs};
 
 /// The methods the paper compares.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -60,27 +64,6 @@ impl Profile {
             Profile::Paper => "paper",
         }
     }
-}
-
-/// The frame a policy's point cloud is expressed in.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CloudFrame {
-    /// The camera's optical frame, depth-range cropped (iDP3's egocentric cloud).
-    Camera,
-    /// The world frame, workspace-cropped and farthest-point sampled (DP3).
-    World,
-}
-
-/// Which observation a policy reads.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct PolicyInputs {
-    /// The point cloud and its frame; `None` for image policies.
-    pub cloud: Option<CloudFrame>,
-    /// Whether the RGB image is read.
-    pub image: bool,
-    /// Points per frame (0 without a cloud).
-    pub num_points: usize,
 }
 
 /// A policy of any method, tagged by `type`.
@@ -168,7 +151,7 @@ impl PolicyConfig {
     }
 
     /// Parses a config file's text: JSON when `json`, TOML otherwise. A file without `type` is
-    /// read as a plain `Idp3Config` (the format before the registry). Errors name the file.
+    /// read as a plain `Idp3Config` (the format before the factory). Errors name the file.
     pub fn parse(text: &str, json: bool, file: &str) -> Result<PolicyConfig, PolicyError> {
         let value: serde_json::Value = if json {
             serde_json::from_str(text).map_err(|e| bad_file(file, e))?
@@ -188,7 +171,7 @@ impl PolicyConfig {
 
     /// Reads a config file (`.json` as JSON, anything else as TOML); see [`Self::parse`].
     pub fn load(path: &Path) -> Result<PolicyConfig, PolicyError> {
-        let text = std::fs::read_to_string(path).map_err(|e| super::runtime::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
         let json = path.extension().is_some_and(|e| e == "json");
         Self::parse(&text, json, &path.display().to_string())
     }
@@ -276,6 +259,44 @@ pub fn train_policy(
     )
 }
 
+/// Trains any method on `device` (see [`train_policy_on`]); a device this build lacks is an
+/// error naming the cargo feature.
+pub fn train_policy_with(
+    device: ComputeDevice,
+    cfg: &PolicyConfig,
+    tc: &TrainConfig,
+    data: &EpisodeData,
+    run_dir: &Path,
+    resume: bool,
+    progress: impl FnMut(usize, f32) -> bool,
+) -> Result<TrainSummary, PolicyError> {
+    device.check()?;
+    match device {
+        #[cfg(feature = "cuda")]
+        ComputeDevice::Cuda => train_policy_on::<Autodiff<burn::backend::Cuda>>(
+            cfg,
+            tc,
+            data,
+            run_dir,
+            resume,
+            &Default::default(),
+            progress,
+        ),
+        #[cfg(feature = "wgpu")]
+        ComputeDevice::Wgpu => train_policy_on::<Autodiff<burn::backend::Wgpu>>(
+            cfg,
+            tc,
+            data,
+            run_dir,
+            resume,
+            &Default::default(),
+            progress,
+        ),
+        // `check` refused the devices this build lacks.
+        _ => train_policy(cfg, tc, data, run_dir, resume, progress),
+    }
+}
+
 /// Trains (or, with `resume`, continues) any method in `run_dir` on backend `B`. The run
 /// directory's `policy_config.json` and `checkpoint/policy.json` hold the tagged config.
 pub fn train_policy_on<B: AutodiffBackend>(
@@ -323,7 +344,7 @@ pub fn stored_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
     } else {
         (dir.join("config.json"), true)
     };
-    let bytes = std::fs::read(&path).map_err(|e| super::runtime::io(&path, e))?;
+    let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
     let err = |e: serde_json::Error| PolicyError::Checkpoint {
         file: path.display().to_string(),
         message: e.to_string(),
@@ -340,6 +361,26 @@ pub fn stored_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
 /// Loads the EMA policy of a run directory (or its `checkpoint/`) on the CPU backend.
 pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, PolicyError> {
     load_policy_on::<Flex>(run_dir, Default::default(), seed)
+}
+
+/// Loads the EMA policy of a run directory (or its `checkpoint/`) on `device`.
+pub fn load_policy_with(
+    device: ComputeDevice,
+    run_dir: &Path,
+    seed: u64,
+) -> Result<Box<dyn Policy>, PolicyError> {
+    device.check()?;
+    match device {
+        #[cfg(feature = "cuda")]
+        ComputeDevice::Cuda => {
+            load_policy_on::<burn::backend::Cuda>(run_dir, Default::default(), seed)
+        }
+        #[cfg(feature = "wgpu")]
+        ComputeDevice::Wgpu => {
+            load_policy_on::<burn::backend::Wgpu>(run_dir, Default::default(), seed)
+        }
+        _ => load_policy(run_dir, seed),
+    }
 }
 
 /// Loads the EMA policy of a run directory on backend `B`, picking the model from the stored
@@ -368,93 +409,4 @@ where
         }
         PolicyConfig::Dp(_) => Box::new(DpPolicy::<B>::load(&dir, device, seed)?),
     })
-}
-
-/// Training data from loaded demonstrations with the cloud and image `inputs` name: the
-/// camera-frame cloud of the recorded view (`ego_cloud`, or `third_cloud` for third-person
-/// recordings), DP3's `world_cloud`, or the 224 x 224 `rgb`. A frame without what is needed is
-/// an error naming the episode file and frame.
-pub fn episode_data_from_dataset(
-    ds: &crate::record::Dataset,
-    inputs: &PolicyInputs,
-) -> Result<EpisodeData, PolicyError> {
-    let mut data = EpisodeData {
-        points: Vec::new(),
-        points_per_frame: 0,
-        state: Vec::new(),
-        action: Vec::new(),
-        episode_ends: ds.episode_ends(),
-        images: inputs.image.then(Vec::new),
-        image_size: 0,
-    };
-    let mut first_frame = true;
-    for ep in ds.episodes() {
-        let third = ep.meta.view == "third";
-        for (i, f) in ep.frames.iter().enumerate() {
-            let bad = |m: String| {
-                PolicyError::Config(format!(
-                    "demonstrations {} frame {i}: {m}",
-                    ep.path.display()
-                ))
-            };
-            data.state.extend_from_slice(&f.state);
-            data.action.extend_from_slice(&f.action);
-            if let Some(frame) = inputs.cloud {
-                let cloud = match frame {
-                    CloudFrame::Camera if third => f.third_cloud.as_ref(),
-                    CloudFrame::Camera => Some(&f.ego_cloud),
-                    CloudFrame::World => f.world_cloud.as_ref(),
-                }
-                .ok_or_else(|| {
-                    bad(match frame {
-                        CloudFrame::World => "no world_cloud (DP3 needs demonstrations recorded with the third-person view)".into(),
-                        CloudFrame::Camera => "no third_cloud for a third-person recording".into(),
-                    })
-                })?;
-                if first_frame {
-                    data.points_per_frame = cloud.len();
-                }
-                if cloud.len() != data.points_per_frame || cloud.is_empty() {
-                    return Err(bad(format!(
-                        "{} points where the first frame has {}",
-                        cloud.len(),
-                        data.points_per_frame
-                    )));
-                }
-                data.points
-                    .extend(cloud.iter().flat_map(|p| [p[0], p[1], p[2]]));
-            }
-            if let Some(images) = &mut data.images {
-                let img = f
-                    .rgb
-                    .as_ref()
-                    .ok_or_else(|| bad("no rgb image (the image policy needs it)".into()))?;
-                if first_frame {
-                    data.image_size = img.width as usize;
-                }
-                if img.width != img.height
-                    || img.width as usize != data.image_size
-                    || img.pixels.len() != (img.width * img.height) as usize
-                {
-                    return Err(bad(format!(
-                        "rgb {}x{} ({} pixels): square {}x{} expected",
-                        img.width,
-                        img.height,
-                        img.pixels.len(),
-                        data.image_size,
-                        data.image_size
-                    )));
-                }
-                images.extend(img.pixels.iter().flatten());
-            }
-            first_frame = false;
-        }
-    }
-    if data.state.is_empty() {
-        return Err(PolicyError::Config(format!(
-            "demonstrations {}: no frames",
-            ds.dir().display()
-        )));
-    }
-    Ok(data)
 }

@@ -75,6 +75,16 @@ impl Normalizer {
     }
 }
 
+/// Min-max normalisers of the observation (DP3 normalises state and cloud, DP the state; iDP3
+/// none), stored with the weights as `obs_normalizer.json`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObsNormalizer {
+    pub state: Normalizer,
+    /// Per xyz channel; `None` for image policies.
+    pub points: Option<Normalizer>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -21,15 +21,13 @@ use burn::module::{AutodiffModule, ModuleMapper, Param};
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, Optimizer};
 use burn::record::{BinFileRecorder, FullPrecisionSettings, Recorder};
 use burn::tensor::backend::AutodiffBackend;
-use burn::tensor::{ElementConversion, Tensor, TensorData};
+use burn::tensor::{ElementConversion, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::diffusion::{Idp3Config, Idp3Model};
+use super::checkpoint::{io, write_json};
 use super::ema::Ema;
-use super::normalizer::Normalizer;
-use super::runtime::{load_checkpoint, save_checkpoint, PolicyError};
-use super::sampler::{window_frames, windows, Window};
 use super::scheduler::cosine_with_warmup;
+use crate::policy::PolicyError;
 use crate::util::rng::Rng;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -92,98 +90,6 @@ impl Default for TrainConfig {
     }
 }
 
-/// Episodes in memory, in the training zarr's layout (`../shared/reference/idp3-reference.md` 3.2).
-#[derive(Clone, Debug)]
-pub struct EpisodeData {
-    /// [frames, points_per_frame, 3] camera-frame xyz.
-    pub points: Vec<f32>,
-    pub points_per_frame: usize,
-    /// [frames, state_dim].
-    pub state: Vec<f32>,
-    /// [frames, action_dim] absolute joint targets.
-    pub action: Vec<f32>,
-    /// Cumulative exclusive end index of each episode.
-    pub episode_ends: Vec<usize>,
-    /// [frames, image_size, image_size, 3] RGB bytes for image policies (DP); `None` otherwise.
-    pub images: Option<Vec<u8>>,
-    /// Side of the square images (0 without images).
-    pub image_size: usize,
-}
-
-impl EpisodeData {
-    pub fn frames(&self) -> usize {
-        self.episode_ends.last().copied().unwrap_or(0)
-    }
-
-    /// Checks every width against the policy config, naming what is wrong.
-    pub fn validate(&self, cfg: &Idp3Config) -> Result<(), PolicyError> {
-        self.validate_widths(cfg.state_dim, cfg.action_dim)?;
-        let t = self.frames();
-        if self.points.len() != t * self.points_per_frame * 3 || self.points_per_frame == 0 {
-            return Err(PolicyError::Config(format!(
-                "dataset: point_cloud has {} values for {t} frames of {} points",
-                self.points.len(),
-                self.points_per_frame
-            )));
-        }
-        Ok(())
-    }
-
-    /// Checks the images an image policy needs.
-    pub fn validate_images(&self) -> Result<(), PolicyError> {
-        let t = self.frames();
-        let s = self.image_size;
-        match &self.images {
-            None => Err(PolicyError::Config(
-                "dataset: no images (the image policy needs the demonstrations' rgb)".into(),
-            )),
-            Some(img) if s == 0 || img.len() != t * s * s * 3 => Err(PolicyError::Config(format!(
-                "dataset: images have {} bytes for {t} frames of {s}x{s}x3",
-                img.len()
-            ))),
-            Some(_) => Ok(()),
-        }
-    }
-
-    /// Checks frames, episode ends, state and action widths and finiteness.
-    pub fn validate_widths(&self, state_dim: usize, action_dim: usize) -> Result<(), PolicyError> {
-        let bad = |m: String| PolicyError::Config(format!("dataset: {m}"));
-        let t = self.frames();
-        if t == 0 {
-            return Err(bad("no frames".into()));
-        }
-        if self.episode_ends.windows(2).any(|w| w[0] >= w[1]) || self.episode_ends[0] == 0 {
-            return Err(bad(format!(
-                "episode_ends {:?} must strictly increase from above 0",
-                self.episode_ends
-            )));
-        }
-        if self.state.len() != t * state_dim {
-            return Err(bad(format!(
-                "state has {} values for {t} frames: width {state_dim} expected",
-                self.state.len(),
-            )));
-        }
-        if self.action.len() != t * action_dim {
-            return Err(bad(format!(
-                "action has {} values for {t} frames: width {action_dim} expected",
-                self.action.len(),
-            )));
-        }
-        if let Some(i) = self
-            .action
-            .iter()
-            .chain(&self.state)
-            .position(|v| !v.is_finite())
-        {
-            return Err(bad(format!(
-                "a non-finite action or state value (index {i})"
-            )));
-        }
-        Ok(())
-    }
-}
-
 /// What `train` reports at the end.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainSummary {
@@ -203,64 +109,6 @@ struct TrainState {
     /// Wall-clock seconds spent training so far, over every resume.
     #[serde(default)]
     wall_s: f64,
-}
-
-fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
-    PolicyError::Io {
-        file: path.display().to_string(),
-        message: e.to_string(),
-    }
-}
-
-/// One batch: points [b, n_obs, num_points, 3], state [b, n_obs, d], normalised actions [b, h, a];
-/// with `obs_norm` (DP3) points and state are min-max normalised too.
-#[allow(clippy::too_many_arguments)]
-fn batch<B: burn::tensor::backend::Backend>(
-    data: &EpisodeData,
-    wins: &[Window],
-    cfg: &Idp3Config,
-    norm: &Normalizer,
-    obs_norm: Option<&super::runtime::ObsNormalizer>,
-    size: usize,
-    rng: &mut Rng,
-    device: &B::Device,
-) -> (Tensor<B, 4>, Tensor<B, 3>, Tensor<B, 3>) {
-    let (n_obs, np, h) = (cfg.n_obs_steps, cfg.num_points, cfg.horizon);
-    let mut pts = Vec::with_capacity(size * n_obs * np * 3);
-    let mut st = Vec::with_capacity(size * n_obs * cfg.state_dim);
-    let mut act = Vec::with_capacity(size * h * cfg.action_dim);
-    for _ in 0..size {
-        let w = &wins[rng.below(wins.len())];
-        let frames = window_frames(w, h);
-        // One random subset of points per sample, shared by its frames (zero-padded when short).
-        let mut idx: Vec<usize> = (0..data.points_per_frame).collect();
-        crate::sensor::pointcloud::shuffle(&mut idx, rng);
-        for &f in &frames[..n_obs] {
-            let base = f * data.points_per_frame * 3;
-            for k in 0..np {
-                match idx.get(k) {
-                    Some(&i) => pts.extend_from_slice(&data.points[base + i * 3..base + i * 3 + 3]),
-                    None => pts.extend_from_slice(&[0.0; 3]),
-                }
-            }
-            st.extend_from_slice(&data.state[f * cfg.state_dim..(f + 1) * cfg.state_dim]);
-        }
-        for &f in &frames {
-            act.extend_from_slice(&data.action[f * cfg.action_dim..(f + 1) * cfg.action_dim]);
-        }
-    }
-    norm.normalize(&mut act);
-    if let Some(o) = obs_norm {
-        o.state.normalize(&mut st);
-        if let Some(p) = &o.points {
-            p.normalize(&mut pts);
-        }
-    }
-    (
-        Tensor::from_data(TensorData::new(pts, [size, n_obs, np, 3]), device),
-        Tensor::from_data(TensorData::new(st, [size, n_obs, cfg.state_dim]), device),
-        Tensor::from_data(TensorData::new(act, [size, h, cfg.action_dim]), device),
-    )
 }
 
 /// What the shared training loop needs from a method: its model, one batch's loss, and how its
@@ -297,134 +145,6 @@ pub trait TrainTask<B: AutodiffBackend>: Sync {
     ) -> Result<<Self::Model as AutodiffModule<B>>::InnerModule, PolicyError>;
     /// The resolved policy config, written to `policy_config.json`.
     fn config_json(&self) -> serde_json::Value;
-}
-
-/// The point-cloud methods (iDP3 and its ablations; DP3 with `obs_norm`): [`Idp3Model`] on
-/// windows of the episodes.
-pub(crate) struct PointTask<'a> {
-    pub cfg: &'a Idp3Config,
-    pub data: &'a EpisodeData,
-    pub wins: Vec<Window>,
-    pub normalizer: Normalizer,
-    /// DP3 min-max normalises state and cloud; iDP3 leaves them as they are.
-    pub obs_norm: Option<super::runtime::ObsNormalizer>,
-    pub sched: super::scheduler::DdimScheduler,
-    /// The tagged config (registry runs) written as `policy.json`; `None` for plain iDP3 runs.
-    pub tagged: Option<serde_json::Value>,
-}
-
-impl<'a> PointTask<'a> {
-    pub fn new(
-        cfg: &'a Idp3Config,
-        data: &'a EpisodeData,
-        normalize_obs: bool,
-        tagged: Option<serde_json::Value>,
-    ) -> Result<Self, PolicyError> {
-        cfg.validate().map_err(PolicyError::Config)?;
-        data.validate(cfg)?;
-        let normalizer = Normalizer::fit_limits(&data.action, cfg.action_dim)
-            .ok_or_else(|| PolicyError::Config("dataset: no actions".into()))?;
-        let obs_norm = if normalize_obs {
-            Some(super::runtime::ObsNormalizer {
-                state: Normalizer::fit_limits(&data.state, cfg.state_dim)
-                    .ok_or_else(|| PolicyError::Config("dataset: no state".into()))?,
-                points: Some(
-                    Normalizer::fit_limits(&data.points, 3)
-                        .ok_or_else(|| PolicyError::Config("dataset: no points".into()))?,
-                ),
-            })
-        } else {
-            None
-        };
-        Ok(Self {
-            cfg,
-            data,
-            wins: windows(
-                &data.episode_ends,
-                cfg.horizon,
-                cfg.n_obs_steps - 1,
-                cfg.n_action_steps - 1,
-            ),
-            normalizer,
-            obs_norm,
-            sched: cfg.scheduler(),
-            tagged,
-        })
-    }
-}
-
-impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
-    type Model = Idp3Model<B>;
-
-    fn init(&self, device: &B::Device, seed: u64) -> Result<Self::Model, PolicyError> {
-        Ok(Idp3Model::new_seeded(self.cfg, device, seed))
-    }
-
-    fn loss(
-        &self,
-        model: &Self::Model,
-        size: usize,
-        rng: &mut Rng,
-        device: &B::Device,
-    ) -> Tensor<B, 1> {
-        let (pts, st, act) = batch::<B>(
-            self.data,
-            &self.wins,
-            self.cfg,
-            &self.normalizer,
-            self.obs_norm.as_ref(),
-            size,
-            rng,
-            device,
-        );
-        let cond = model.global_cond(pts, st);
-        model.loss(&self.sched, cond, act, rng)
-    }
-
-    fn save(&self, ema: &Idp3Model<B::InnerBackend>, dir: &Path) -> Result<(), PolicyError> {
-        save_checkpoint(ema, self.cfg, &self.normalizer, dir)?;
-        super::runtime::save_obs_normalizer(self.obs_norm.as_ref(), dir)?;
-        if let Some(t) = &self.tagged {
-            write_json(&dir.join("policy.json"), t)?;
-        }
-        Ok(())
-    }
-
-    fn load(
-        &self,
-        dir: &Path,
-        device: &B::Device,
-    ) -> Result<Idp3Model<B::InnerBackend>, PolicyError> {
-        let (ema_model, saved_cfg, _) = load_checkpoint::<B::InnerBackend>(dir, device)?;
-        if &saved_cfg != self.cfg {
-            return Err(PolicyError::Checkpoint {
-                file: dir.join("config.json").display().to_string(),
-                message: "the run was started with another policy config".into(),
-            });
-        }
-        Ok(ema_model)
-    }
-
-    fn config_json(&self) -> serde_json::Value {
-        self.tagged
-            .clone()
-            .unwrap_or_else(|| serde_json::to_value(self.cfg).unwrap_or_default())
-    }
-}
-
-/// Trains (or, with `resume`, continues) an iDP3 policy in `run_dir`. `progress` sees (step, loss)
-/// after every step and returns false to stop early (as an interruption would; resume continues).
-pub fn train<B: AutodiffBackend>(
-    policy: &Idp3Config,
-    tc: &TrainConfig,
-    data: &EpisodeData,
-    run_dir: &Path,
-    resume: bool,
-    device: &B::Device,
-    progress: impl FnMut(usize, f32) -> bool,
-) -> Result<TrainSummary, PolicyError> {
-    let task = PointTask::new(policy, data, false, None)?;
-    run_training::<B, _>(&task, tc, run_dir, resume, device, progress)
 }
 
 /// The training loop every method shares (see [`TrainTask`]).
@@ -690,11 +410,6 @@ pub fn write_loss_curve(metrics: &Path, png: &Path) -> Result<(), PolicyError> {
     crate::sensor::output::write_rgb_png(png, 640, 400, &img).map_err(|e| io(png, e))
 }
 
-pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyError> {
-    let bytes = serde_json::to_vec_pretty(v).map_err(|e| io(path, e))?;
-    crate::util::write_atomic(path, &bytes).map_err(|e| io(path, e))
-}
-
 /// Drops metric lines past `step` (a resumed run rewrites them), atomically.
 fn truncate_metrics(path: &Path, step: usize) -> Result<(), PolicyError> {
     let Ok(text) = std::fs::read_to_string(path) else {
@@ -740,56 +455,4 @@ fn write_checkpoint<B: AutodiffBackend, T: TrainTask<B>, O: Optimizer<T::Model, 
     std::fs::rename(&tmp, dir).map_err(|e| io(dir, e))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use burn::backend::{Autodiff, Flex};
-    use burn::tensor::Distribution;
-
-    type B = Autodiff<Flex>;
-
-    /// The training step's promise (`TrainConfig::shards`): the result depends on the shard count,
-    /// never on the workers. One worker runs the shards in turn; two give each shard one worker;
-    /// four give each two (its GEMMs split). All three must produce the same weights, bit for bit.
-    #[test]
-    fn a_sharded_step_trains_the_same_on_one_two_and_four_workers() {
-        let cfg = Idp3Config::cpu();
-        let device = Default::default();
-        let model = Idp3Model::<B>::new(&cfg, &device);
-        let batch = 4;
-        let uniform = Distribution::Uniform(-0.5, 0.5);
-        let shape = [batch, cfg.n_obs_steps, cfg.num_points, 3];
-        let points = Tensor::<B, 4>::random(shape, uniform, &device);
-        let state =
-            Tensor::<B, 3>::random([batch, cfg.n_obs_steps, cfg.state_dim], uniform, &device);
-        let actions =
-            Tensor::<B, 3>::random([batch, cfg.horizon, cfg.action_dim], uniform, &device);
-        let sched = cfg.scheduler();
-        let step = |workers: usize| {
-            crate::util::with_threads(workers, || {
-                let mut rng = Rng::new(3);
-                let (loss, grads) = sharded_step(&model, batch, 2, &mut rng, |m, s, rng| {
-                    let n = s.len();
-                    let cond = m.global_cond(
-                        points.clone().narrow(0, s.start, n),
-                        state.clone().narrow(0, s.start, n),
-                    );
-                    m.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
-                });
-                let mut optim = TrainConfig::default().optimizer().init();
-                let stepped = optim.step(1e-3, model.clone(), grads).valid();
-                let cond = stepped.global_cond(points.clone().inner(), state.clone().inner());
-                let t = Tensor::from_floats([1.0, 7.0, 20.0, 40.0], &device);
-                let out = stepped.unet.forward(actions.clone().inner(), t, cond);
-                (loss, out.into_data().to_vec::<f32>().expect("f32 output"))
-            })
-            .expect("a worker pool")
-        };
-        let one = step(1);
-        assert!(one.0.is_finite());
-        assert_eq!(one, step(2), "two workers");
-        assert_eq!(one, step(4), "four workers");
-    }
 }

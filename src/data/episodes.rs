@@ -1,0 +1,226 @@
+//! Episodes in memory as training reads them (iDP3's zarr layout), and their construction from
+//! recorded demonstrations: the cloud, state, action and image of every frame, selected by what
+//! a policy reads ([`PolicyInputs`]).
+
+use serde::{Deserialize, Serialize};
+
+use std::path::PathBuf;
+
+use crate::record::Dataset;
+
+/// What is wrong with training data: the field, and for recorded data the file and frame.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("dataset: {0}")]
+    Invalid(String),
+    #[error("demonstrations {} frame {frame}: {message}", file.display())]
+    Frame {
+        file: PathBuf,
+        frame: usize,
+        message: String,
+    },
+    #[error("demonstrations {}: no frames", dir.display())]
+    Empty { dir: PathBuf },
+}
+
+/// Episodes in memory, in the training zarr's layout (`../shared/reference/idp3-reference.md` 3.2).
+#[derive(Clone, Debug)]
+pub struct EpisodeData {
+    /// [frames, points_per_frame, 3] camera-frame xyz.
+    pub points: Vec<f32>,
+    pub points_per_frame: usize,
+    /// [frames, state_dim].
+    pub state: Vec<f32>,
+    /// [frames, action_dim] absolute joint targets.
+    pub action: Vec<f32>,
+    /// Cumulative exclusive end index of each episode.
+    pub episode_ends: Vec<usize>,
+    /// [frames, image_size, image_size, 3] RGB bytes for image policies (DP); `None` otherwise.
+    pub images: Option<Vec<u8>>,
+    /// Side of the square images (0 without images).
+    pub image_size: usize,
+}
+
+impl EpisodeData {
+    pub fn frames(&self) -> usize {
+        self.episode_ends.last().copied().unwrap_or(0)
+    }
+
+    /// Checks the widths a point-cloud policy needs, naming what is wrong.
+    pub fn validate_points(&self, state_dim: usize, action_dim: usize) -> Result<(), DatasetError> {
+        self.validate_widths(state_dim, action_dim)?;
+        let t = self.frames();
+        if self.points.len() != t * self.points_per_frame * 3 || self.points_per_frame == 0 {
+            return Err(DatasetError::Invalid(format!(
+                "point_cloud has {} values for {t} frames of {} points",
+                self.points.len(),
+                self.points_per_frame
+            )));
+        }
+        Ok(())
+    }
+
+    /// Checks the images an image policy needs.
+    pub fn validate_images(&self) -> Result<(), DatasetError> {
+        let t = self.frames();
+        let s = self.image_size;
+        match &self.images {
+            None => Err(DatasetError::Invalid(
+                "no images (the image policy needs the demonstrations' rgb)".into(),
+            )),
+            Some(img) if s == 0 || img.len() != t * s * s * 3 => {
+                Err(DatasetError::Invalid(format!(
+                    "images have {} bytes for {t} frames of {s}x{s}x3",
+                    img.len()
+                )))
+            }
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// Checks frames, episode ends, state and action widths and finiteness.
+    pub fn validate_widths(&self, state_dim: usize, action_dim: usize) -> Result<(), DatasetError> {
+        let bad = DatasetError::Invalid;
+        let t = self.frames();
+        if t == 0 {
+            return Err(bad("no frames".into()));
+        }
+        if self.episode_ends.windows(2).any(|w| w[0] >= w[1]) || self.episode_ends[0] == 0 {
+            return Err(bad(format!(
+                "episode_ends {:?} must strictly increase from above 0",
+                self.episode_ends
+            )));
+        }
+        if self.state.len() != t * state_dim {
+            return Err(bad(format!(
+                "state has {} values for {t} frames: width {state_dim} expected",
+                self.state.len(),
+            )));
+        }
+        if self.action.len() != t * action_dim {
+            return Err(bad(format!(
+                "action has {} values for {t} frames: width {action_dim} expected",
+                self.action.len(),
+            )));
+        }
+        if let Some(i) = self
+            .action
+            .iter()
+            .chain(&self.state)
+            .position(|v| !v.is_finite())
+        {
+            return Err(bad(format!(
+                "a non-finite action or state value (index {i})"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The frame a policy's point cloud is expressed in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CloudFrame {
+    /// The camera's optical frame, depth-range cropped (iDP3's egocentric cloud).
+    Camera,
+    /// The world frame, workspace-cropped and farthest-point sampled (DP3).
+    World,
+}
+
+/// Which observation a policy reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PolicyInputs {
+    /// The point cloud and its frame; `None` for image policies.
+    pub cloud: Option<CloudFrame>,
+    /// Whether the RGB image is read.
+    pub image: bool,
+    /// Points per frame (0 without a cloud).
+    pub num_points: usize,
+}
+
+/// Training data from loaded demonstrations with the cloud and image `inputs` name: the
+/// camera-frame cloud of the recorded view (`ego_cloud`, or `third_cloud` for third-person
+/// recordings), DP3's `world_cloud`, or the 224 x 224 `rgb`. A frame without what is needed is
+/// an error naming the episode file and frame.
+pub fn episode_data_from_dataset(
+    ds: &Dataset,
+    inputs: &PolicyInputs,
+) -> Result<EpisodeData, DatasetError> {
+    let mut data = EpisodeData {
+        points: Vec::new(),
+        points_per_frame: 0,
+        state: Vec::new(),
+        action: Vec::new(),
+        episode_ends: ds.episode_ends(),
+        images: inputs.image.then(Vec::new),
+        image_size: 0,
+    };
+    let mut first_frame = true;
+    for ep in ds.episodes() {
+        let third = ep.meta.view == "third";
+        for (i, f) in ep.frames.iter().enumerate() {
+            let bad = |message: String| DatasetError::Frame {
+                file: ep.path.clone(),
+                frame: i,
+                message,
+            };
+            data.state.extend_from_slice(&f.state);
+            data.action.extend_from_slice(&f.action);
+            if let Some(frame) = inputs.cloud {
+                let cloud = match frame {
+                    CloudFrame::Camera if third => f.third_cloud.as_ref(),
+                    CloudFrame::Camera => Some(&f.ego_cloud),
+                    CloudFrame::World => f.world_cloud.as_ref(),
+                }
+                .ok_or_else(|| {
+                    bad(match frame {
+                        CloudFrame::World => "no world_cloud (DP3 needs demonstrations recorded with the third-person view)".into(),
+                        CloudFrame::Camera => "no third_cloud for a third-person recording".into(),
+                    })
+                })?;
+                if first_frame {
+                    data.points_per_frame = cloud.len();
+                }
+                if cloud.len() != data.points_per_frame || cloud.is_empty() {
+                    return Err(bad(format!(
+                        "{} points where the first frame has {}",
+                        cloud.len(),
+                        data.points_per_frame
+                    )));
+                }
+                data.points
+                    .extend(cloud.iter().flat_map(|p| [p[0], p[1], p[2]]));
+            }
+            if let Some(images) = &mut data.images {
+                let img = f
+                    .rgb
+                    .as_ref()
+                    .ok_or_else(|| bad("no rgb image (the image policy needs it)".into()))?;
+                if first_frame {
+                    data.image_size = img.width as usize;
+                }
+                if img.width != img.height
+                    || img.width as usize != data.image_size
+                    || img.pixels.len() != (img.width * img.height) as usize
+                {
+                    return Err(bad(format!(
+                        "rgb {}x{} ({} pixels): square {}x{} expected",
+                        img.width,
+                        img.height,
+                        img.pixels.len(),
+                        data.image_size,
+                        data.image_size
+                    )));
+                }
+                images.extend(img.pixels.iter().flatten());
+            }
+            first_frame = false;
+        }
+    }
+    if data.state.is_empty() {
+        return Err(DatasetError::Empty {
+            dir: ds.dir().to_path_buf(),
+        });
+    }
+    Ok(data)
+}

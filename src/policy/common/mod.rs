@@ -1,0 +1,23 @@
+//! What every policy method shares, knowing none of them.
+//!
+//! - `scheduler`: the noise schedule, DDIM steps (the reference's and the textbook one), LR and
+//!   EMA schedules. `diffusion`: the training noise, the loss and the one DDIM sampling loop on
+//!   the U-Net, seeded initialisation, the executed part of a chunk.
+//! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
+//!   path re-lays out the weights on every call).
+//! - `normalizer`: per-dimension min-max. `sampler`: training windows with padding. `history`:
+//!   the observation history a policy conditions on. `ema`: the weight average that is evaluated
+//!   and deployed.
+//! - `checkpoint`: weights, configs and normalisers on disk, each written atomically.
+//! - `trainer`: the training loop (AdamW, cosine warm-up, EMA, shards on every core, resume).
+
+pub mod checkpoint;
+pub mod conv;
+pub mod diffusion;
+pub mod ema;
+pub mod history;
+pub mod normalizer;
+pub mod sampler;
+pub mod scheduler;
+pub mod trainer;
+pub mod unet;
