@@ -2,6 +2,7 @@
 //! checkpoints round-trip, training is deterministic, config errors are named, DP augments as the
 //! reference does (or, for older runs, only in training), and pretrained ResNet18 weights load (frozen or fine-tuned) with named errors.
 
+use idp3::policy::common::diffusion::diffusion_loss;
 use std::path::{Path, PathBuf};
 
 use burn::backend::Flex;
@@ -832,7 +833,7 @@ fn dp_overfits_a_fixed_batch() {
         let w = f.dims()[1];
         let cond = f.reshape([b, 2 * w]);
         let a = Tensor::from_data(TensorData::new(act.clone(), [b, 8, 4]), &d);
-        let loss = model.loss(&sched, cond, a, &mut Rng::new(3));
+        let loss = diffusion_loss(&model.unet, &sched, cond, a, &mut Rng::new(3));
         losses.push(loss.clone().into_scalar());
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(1e-3, model, grads);

@@ -4,6 +4,7 @@
 use burn::backend::Flex;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::Tensor;
+use idp3::policy::common::diffusion::sample_chunk;
 use idp3::policy::common::ema::Ema;
 use idp3::policy::idp3::{load_checkpoint, Idp3Policy};
 use idp3::policy::idp3::{Idp3Config, Idp3Model};
@@ -104,7 +105,8 @@ fn the_frame_cache_matches_encoding_both_frames() {
     let cond = model.global_cond(pts, st);
     let mut rng = Rng::derive(4, "policy-sampling");
     // Skip the noise the first call drew.
-    let _ = model.sample(
+    let _ = sample_chunk(
+        &model.unet,
         &cfg.scheduler(),
         cfg.inference_steps,
         cond.clone(),
@@ -112,18 +114,18 @@ fn the_frame_cache_matches_encoding_both_frames() {
         cfg.action_dim,
         &mut rng,
     );
-    let direct = model
-        .sample(
-            &cfg.scheduler(),
-            cfg.inference_steps,
-            cond,
-            cfg.horizon,
-            cfg.action_dim,
-            &mut rng,
-        )
-        .into_data()
-        .to_vec::<f32>()
-        .unwrap();
+    let direct = sample_chunk(
+        &model.unet,
+        &cfg.scheduler(),
+        cfg.inference_steps,
+        cond,
+        cfg.horizon,
+        cfg.action_dim,
+        &mut rng,
+    )
+    .into_data()
+    .to_vec::<f32>()
+    .unwrap();
     let first = cfg.n_obs_steps - 1;
     for (k, a) in cached.iter().enumerate() {
         for (j, v) in a.iter().enumerate() {

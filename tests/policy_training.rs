@@ -5,6 +5,7 @@ use burn::module::AutodiffModule;
 use burn::optim::{GradientsParams, Optimizer};
 use burn::tensor::backend::Backend;
 use burn::tensor::{Distribution, Tensor, TensorData};
+use idp3::policy::common::diffusion::{diffusion_loss, sample_chunk};
 use idp3::policy::idp3::{Idp3Config, Idp3Model};
 use idp3::policy::TrainConfig;
 use idp3::util::rng::Rng;
@@ -65,13 +66,14 @@ fn train(steps: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
     let mut losses = Vec::new();
     for _ in 0..steps {
         let cond = model.global_cond(data.points.clone(), data.state.clone());
-        let loss = model.loss(&sched, cond, data.actions.clone(), &mut rng);
+        let loss = diffusion_loss(&model.unet, &sched, cond, data.actions.clone(), &mut rng);
         losses.push(loss.clone().into_scalar());
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(3e-3, model, grads);
     }
     let cond = model.global_cond(data.points.clone(), data.state.clone());
-    let sample = model.sample(
+    let sample = sample_chunk(
+        &model.unet,
         &sched,
         cfg.inference_steps,
         cond,
@@ -143,7 +145,13 @@ fn a_sharded_step_trains_the_same_on_one_two_and_four_workers() {
                         points.clone().narrow(0, s.start, n),
                         state.clone().narrow(0, s.start, n),
                     );
-                    m.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+                    diffusion_loss(
+                        &m.unet,
+                        &sched,
+                        cond,
+                        actions.clone().narrow(0, s.start, n),
+                        rng,
+                    )
                 },
             );
             let mut optim = TrainConfig::default().optimizer().init::<B, Idp3Model<B>>();

@@ -2,6 +2,7 @@
 //! Diffusion Policy on the CPU backend, and PyTorch (`bench/torch_peer.py`) on the same network
 //! and shapes in the same run.
 
+use crate::policy::common::diffusion::{diffusion_loss, sample_chunk};
 use std::path::Path;
 use std::time::Instant;
 
@@ -120,7 +121,13 @@ pub fn run(
                     points.clone().narrow(0, s.start, n),
                     state.clone().narrow(0, s.start, n),
                 );
-                model.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+                diffusion_loss(
+                    &model.unet,
+                    &sched,
+                    cond,
+                    actions.clone().narrow(0, s.start, n),
+                    rng,
+                )
             },
         )
     })?;
@@ -159,7 +166,8 @@ pub fn run(
             &device,
         );
         let cond = policy.model.global_cond(pts, st);
-        let x = policy.model.sample(
+        let x = sample_chunk(
+            &policy.model.unet,
             &sched,
             cfg.inference_steps,
             cond,
@@ -398,7 +406,13 @@ pub fn run_dp(
                     train_state.clone().narrow(0, s.start * obs, n * obs),
                 )
                 .reshape([n, cfg.global_cond_dim()]);
-            model.loss(&sched, cond, actions.clone().narrow(0, s.start, n), rng)
+            diffusion_loss(
+                &model.unet,
+                &sched,
+                cond,
+                actions.clone().narrow(0, s.start, n),
+                rng,
+            )
         })
     })?;
 
@@ -417,7 +431,8 @@ pub fn run_dp(
                 Tensor::from_data(frame_states, &device),
             )
             .reshape([1, cfg.global_cond_dim()]);
-        let x = infer_model.sample(
+        let x = sample_chunk(
+            &infer_model.unet,
             &sched,
             cfg.inference_steps,
             cond,

@@ -121,23 +121,28 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Polic
     })
 }
 
-/// Reads a tagged config file (`policy.json`: `{"type": ..., fields}`) as its `type` and the
-/// fields as `T`, without knowing the other methods' configs.
+/// Reads a tagged config file (`policy.json`: `{"type": ..., fields}`) of `method`: the fields as
+/// `T`, without knowing the other methods' configs; a file of another method is an error naming it.
 pub fn read_tagged<T: serde::de::DeserializeOwned>(
     path: &Path,
-) -> Result<(String, T), PolicyError> {
+    method: &str,
+) -> Result<T, PolicyError> {
     let mut value: serde_json::Value = read_json(path)?;
     let bad = |message: String| PolicyError::Checkpoint {
         file: path.display().to_string(),
         message,
     };
-    let tag = value
-        .as_object_mut()
-        .and_then(|o| o.remove("type"))
-        .and_then(|t| t.as_str().map(str::to_string))
-        .ok_or_else(|| bad("no `type` naming the method".into()))?;
-    let cfg = serde_json::from_value(value).map_err(|e| bad(format!("{tag}: {e}")))?;
-    Ok((tag, cfg))
+    let tag = value.as_object_mut().and_then(|o| o.remove("type"));
+    match tag.as_ref().and_then(|t| t.as_str()) {
+        Some(t) if t == method => {}
+        other => {
+            return Err(bad(format!(
+                "holds a {} policy, not {method}",
+                other.unwrap_or("untagged")
+            )))
+        }
+    }
+    serde_json::from_value(value).map_err(|e| bad(format!("{method}: {e}")))
 }
 
 /// The `type` of a checkpoint's tagged `policy.json`; `None` for a checkpoint without one (a

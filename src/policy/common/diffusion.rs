@@ -176,6 +176,55 @@ pub struct ChunkShape {
     pub inference_steps: usize,
 }
 
+impl ChunkShape {
+    /// Checks what every method's chunk and U-Net must satisfy: a horizon the U-Net's levels
+    /// can halve, observation and action steps that fit the horizon, channel counts divisible
+    /// by the GroupNorm groups, and inference steps within the training timesteps.
+    pub fn validate(
+        &self,
+        down_dims: &[usize],
+        n_groups: usize,
+        train_timesteps: usize,
+    ) -> Result<(), String> {
+        let levels = down_dims.len();
+        if levels == 0 {
+            return Err("down_dims must not be empty".into());
+        }
+        let factor = 1usize << (levels - 1);
+        if self.horizon % factor != 0 {
+            return Err(format!(
+                "horizon {} must be divisible by {factor} for {levels} U-Net levels",
+                self.horizon
+            ));
+        }
+        if self.n_obs_steps == 0
+            || self.n_obs_steps > self.horizon
+            || self.n_action_steps == 0
+            || self.n_action_steps + self.n_obs_steps - 1 > self.horizon
+        {
+            return Err(format!(
+                "n_obs_steps {} and n_action_steps {} do not fit horizon {}",
+                self.n_obs_steps, self.n_action_steps, self.horizon
+            ));
+        }
+        if let Some(d) = down_dims.iter().find(|d| **d % n_groups != 0) {
+            return Err(format!(
+                "channel count {d} is not divisible by n_groups {n_groups}"
+            ));
+        }
+        if train_timesteps == 0
+            || self.inference_steps == 0
+            || self.inference_steps > train_timesteps
+        {
+            return Err(format!(
+                "inference_steps {} must lie in 1..={train_timesteps}",
+                self.inference_steps
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The inference side every method shares: the scheduler, the action normaliser and the
 /// sampling noise's generator (derived from the policy's seed, restarted by [`Self::reset`], so
 /// every episode of a seed samples the same noise).

@@ -170,33 +170,8 @@ impl DpConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        let levels = self.down_dims.len();
-        if levels == 0 {
-            return Err("down_dims must not be empty".into());
-        }
-        let factor = 1usize << (levels - 1);
-        if self.horizon % factor != 0 {
-            return Err(format!(
-                "horizon {} must be divisible by {factor} for {levels} U-Net levels",
-                self.horizon
-            ));
-        }
-        if self.n_obs_steps == 0
-            || self.n_obs_steps > self.horizon
-            || self.n_action_steps == 0
-            || self.n_action_steps + self.n_obs_steps - 1 > self.horizon
-        {
-            return Err(format!(
-                "n_obs_steps {} and n_action_steps {} do not fit horizon {}",
-                self.n_obs_steps, self.n_action_steps, self.horizon
-            ));
-        }
-        if let Some(d) = self.down_dims.iter().find(|d| **d % self.n_groups != 0) {
-            return Err(format!(
-                "channel count {d} is not divisible by n_groups {}",
-                self.n_groups
-            ));
-        }
+        self.chunk()
+            .validate(&self.down_dims, self.n_groups, self.train_timesteps)?;
         if self.crop_size == 0 || self.crop_size > self.image_size {
             return Err(format!(
                 "crop_size {} must lie in 1..=image_size {}",
@@ -205,15 +180,6 @@ impl DpConfig {
         }
         if self.resnet_width == 0 {
             return Err("resnet_width must be positive".into());
-        }
-        if self.train_timesteps == 0
-            || self.inference_steps == 0
-            || self.inference_steps > self.train_timesteps
-        {
-            return Err(format!(
-                "inference_steps {} must lie in 1..={}",
-                self.inference_steps, self.train_timesteps
-            ));
         }
         let j = &self.color_jitter;
         if [j.brightness, j.contrast, j.saturation]

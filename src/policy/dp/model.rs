@@ -6,11 +6,9 @@ use burn::tensor::Tensor;
 
 use super::config::{DpConfig, PretrainedMode};
 use super::resnet::ResNetGn;
-use crate::policy::common::diffusion::{diffusion_loss, sample_chunk, seeded_init};
-use crate::policy::common::scheduler::DdimScheduler;
+use crate::policy::common::diffusion::seeded_init;
 use crate::policy::common::unet::ConditionalUnet1d;
 use crate::policy::PolicyError;
-use crate::util::rng::Rng;
 
 /// The DP network: image encoder and U-Net.
 #[derive(Module, Debug)]
@@ -39,39 +37,6 @@ impl<B: Backend> DpModel<B> {
     /// Per-frame features: images [frames, 3, crop, crop], normalised state [frames, d].
     pub fn encode_frames(&self, images: Tensor<B, 4>, state: Tensor<B, 2>) -> Tensor<B, 2> {
         Tensor::cat(vec![self.encoder.forward(images), state], 1)
-    }
-
-    /// The epsilon-prediction loss: the U-Net's output against the added noise (see
-    /// [`diffusion_loss`]).
-    pub fn loss(
-        &self,
-        sched: &DdimScheduler,
-        cond: Tensor<B, 2>,
-        actions: Tensor<B, 3>,
-        rng: &mut Rng,
-    ) -> Tensor<B, 1> {
-        diffusion_loss(&self.unet, sched, cond, actions, rng)
-    }
-
-    /// DDIM sampling with epsilon prediction (see [`sample_chunk`]).
-    pub fn sample(
-        &self,
-        sched: &DdimScheduler,
-        inference_steps: usize,
-        cond: Tensor<B, 2>,
-        horizon: usize,
-        action_dim: usize,
-        rng: &mut Rng,
-    ) -> Tensor<B, 3> {
-        sample_chunk(
-            &self.unet,
-            sched,
-            inference_steps,
-            cond,
-            horizon,
-            action_dim,
-            rng,
-        )
     }
 }
 

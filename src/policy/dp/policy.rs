@@ -12,7 +12,7 @@ use super::model::DpModel;
 use crate::data::PolicyInputs;
 use crate::policy::common::checkpoint::{
     load_obs_normalizer, load_weights, read_json, read_tagged, save_obs_normalizer, save_weights,
-    stored_type, write_json,
+    write_json,
 };
 use crate::policy::common::diffusion::ChunkSampler;
 use crate::policy::common::history::push_filled;
@@ -47,15 +47,8 @@ pub fn load_dp_checkpoint<B: Backend>(
     device: &B::Device,
 ) -> Result<(DpModel<B>, DpConfig, Normalizer, Normalizer), PolicyError> {
     let path = dir.join("policy.json");
-    let cfg: DpConfig = match stored_type(dir)?.as_deref() {
-        Some("dp") => read_tagged(&path)?.1,
-        other => {
-            return Err(PolicyError::Checkpoint {
-                file: path.display().to_string(),
-                message: format!("holds a {} policy, not dp", other.unwrap_or("untagged")),
-            })
-        }
-    };
+    let cfg: DpConfig = read_tagged(&path, "dp")?;
+
     cfg.validate().map_err(|m| PolicyError::Checkpoint {
         file: path.display().to_string(),
         message: m,

@@ -1,5 +1,6 @@
 //! Training the DP baseline through the shared loop: image windows of the episodes.
 
+use crate::policy::common::diffusion::diffusion_loss;
 use std::path::Path;
 
 use burn::module::Module;
@@ -153,7 +154,7 @@ impl<B: AutodiffBackend> TrainTask<B> for DpTask<'_> {
         let f = model.encode_frames(img, st);
         let w = f.dims()[1];
         let cond = f.reshape([size, self.cfg.n_obs_steps * w]);
-        model.loss(&self.sched, cond, act, rng)
+        diffusion_loss(&model.unet, &self.sched, cond, act, rng)
     }
 
     fn save(&self, ema: &DpModel<B::InnerBackend>, dir: &Path) -> Result<(), PolicyError> {

@@ -10,10 +10,8 @@ use burn::tensor::Tensor;
 
 use super::config::{EncoderKind, Idp3Config, DP3_ENCODER_DIMS};
 use super::encoder::{MlpPointEncoder, PointEncoder, PyramidPointEncoder, StateMlp};
-use crate::policy::common::diffusion::{diffusion_loss, sample_chunk, seeded_init};
-use crate::policy::common::scheduler::DdimScheduler;
+use crate::policy::common::diffusion::seeded_init;
 use crate::policy::common::unet::ConditionalUnet1d;
-use crate::util::rng::Rng;
 
 #[derive(Module, Debug)]
 pub struct Idp3Model<B: Backend> {
@@ -93,39 +91,5 @@ impl<B: Backend> Idp3Model<B> {
         let f = self.encode_frames(points.reshape([b * t, n, c]), state.reshape([b * t, d]));
         let w = f.dims()[1];
         f.reshape([b, t * w])
-    }
-
-    /// The training loss (sample prediction: the U-Net's x0 estimate against the clean
-    /// normalised actions; see [`diffusion_loss`]).
-    pub fn loss(
-        &self,
-        sched: &DdimScheduler,
-        cond: Tensor<B, 2>,
-        actions: Tensor<B, 3>,
-        rng: &mut Rng,
-    ) -> Tensor<B, 1> {
-        diffusion_loss(&self.unet, sched, cond, actions, rng)
-    }
-
-    /// DDIM sampling of a normalised action sequence [b, horizon, action_dim] (see
-    /// [`sample_chunk`]).
-    pub fn sample(
-        &self,
-        sched: &DdimScheduler,
-        inference_steps: usize,
-        cond: Tensor<B, 2>,
-        horizon: usize,
-        action_dim: usize,
-        rng: &mut Rng,
-    ) -> Tensor<B, 3> {
-        sample_chunk(
-            &self.unet,
-            sched,
-            inference_steps,
-            cond,
-            horizon,
-            action_dim,
-            rng,
-        )
     }
 }

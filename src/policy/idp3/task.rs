@@ -1,6 +1,7 @@
 //! Training the point-cloud methods through the shared loop: iDP3 (and its ablations) on
 //! camera-frame clouds as they are, DP3 with state and cloud min-max normalised.
 
+use crate::policy::common::diffusion::diffusion_loss;
 use std::path::Path;
 
 use burn::tensor::backend::AutodiffBackend;
@@ -148,7 +149,7 @@ impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
             device,
         );
         let cond = model.global_cond(pts, st);
-        model.loss(&self.sched, cond, act, rng)
+        diffusion_loss(&model.unet, &self.sched, cond, act, rng)
     }
 
     fn save(&self, ema: &Idp3Model<B::InnerBackend>, dir: &Path) -> Result<(), PolicyError> {
