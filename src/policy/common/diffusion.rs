@@ -41,7 +41,7 @@ pub fn seeded_init<B: Backend, M: Module<B>>(
 /// The forward process of a training step, shared by every diffusion policy: a timestep per
 /// sample and Gaussian noise drawn from `rng` (in that order), and the noised actions. Returns
 /// (noisy actions, the noise, the timesteps as floats).
-pub fn add_training_noise<B: Backend>(
+fn add_training_noise<B: Backend>(
     sched: &DdimScheduler,
     actions: Tensor<B, 3>,
     rng: &mut Rng,
@@ -63,7 +63,7 @@ pub fn add_training_noise<B: Backend>(
 }
 
 /// A tensor of standard normal numbers from the harness's generator.
-pub fn normal_tensor<B: Backend, const D: usize>(
+fn normal_tensor<B: Backend, const D: usize>(
     shape: [usize; D],
     rng: &mut Rng,
     device: &B::Device,
@@ -75,7 +75,7 @@ pub fn normal_tensor<B: Backend, const D: usize>(
 
 /// The executed part of a sampled chunk: unnormalised, from the last observed step on,
 /// `n_action_steps` actions of `action_dim` (the reference's action slicing).
-pub fn executed_actions<B: Backend>(
+fn executed_actions<B: Backend>(
     sampled: Tensor<B, 3>,
     normalizer: &Normalizer,
     action_dim: usize,

@@ -129,11 +129,6 @@ impl<B: Backend> DpPolicy<B> {
         })
     }
 
-    /// The action normaliser.
-    pub fn normalizer(&self) -> &Normalizer {
-        &self.sampler.normalizer
-    }
-
     pub fn load(dir: &Path, device: B::Device, seed: u64) -> Result<Self, PolicyError> {
         let (model, cfg, norm, state) = load_dp_checkpoint::<B>(dir, &device)?;
         Self::new(model, cfg, norm, state, device, seed)
