@@ -611,3 +611,67 @@ fn python_mcap_protobuf_decodes_the_foxglove_messages() {
     let data: Vec<u8> = rgb.pixels.iter().flatten().copied().collect();
     assert_eq!(img["data"], json!(data));
 }
+
+/// The replay-buffer export takes the named recorded cloud and image of every frame, and a frame
+/// without them is an error naming its file and frame; a policy's camera cloud is the recorded
+/// view's.
+#[test]
+fn export_and_training_data_take_the_named_cloud() {
+    use idp3::data::{
+        episode_data_from_dataset, replay_store_from_dataset, CloudFrame, PolicyInputs,
+        RecordedCloud,
+    };
+    let dir = scratch("export_clouds");
+    let full: Vec<FrameRecord> = (0..4).map(|t| frame(t, true)).collect();
+    let mut third = meta(1);
+    third.view = "third".into();
+    write_episode(&dir.join("episode_000.mcap"), &meta(0), &full[..3]);
+    write_episode(&dir.join("episode_001.mcap"), &third, &full[3..]);
+    let ds = Dataset::load(&dir).unwrap();
+
+    let store = replay_store_from_dataset(&ds, RecordedCloud::World, true).unwrap();
+    assert_eq!(store.episode_ends, vec![3, 4]);
+    assert_eq!(store.points_per_frame, 23);
+    assert_eq!(store.point_cloud.len(), 4 * 23 * 6);
+    assert_eq!(
+        &store.point_cloud[..6],
+        &full[0].world_cloud.as_ref().unwrap()[0]
+    );
+    let img = store.img.as_ref().unwrap();
+    assert_eq!((img.width, img.height, img.rgb.len()), (7, 5, 4 * 35 * 3));
+    assert_eq!(store.state.len(), 4 * 32);
+    assert!(replay_store_from_dataset(&ds, RecordedCloud::Ego, false)
+        .unwrap()
+        .img
+        .is_none());
+
+    // Ego episodes' camera cloud is the head camera's; a third-person episode's is its camera's,
+    // which has another size, so the training data names the frame where the size changes.
+    let inputs = PolicyInputs {
+        cloud: Some(CloudFrame::Camera),
+        image: false,
+        num_points: 40,
+    };
+    let e = episode_data_from_dataset(&ds, &inputs)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("episode_001.mcap") && e.contains("frame 0") && e.contains("17 points"),
+        "{e}"
+    );
+
+    let sparse = scratch("export_clouds_sparse");
+    write_episode(&sparse.join("episode_000.mcap"), &meta(0), &mixed_frames(3));
+    let ds = Dataset::load(&sparse).unwrap();
+    let e = replay_store_from_dataset(&ds, RecordedCloud::Third, false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("episode_000.mcap") && e.contains("frame 1") && e.contains("third_cloud"),
+        "{e}"
+    );
+    let e = replay_store_from_dataset(&ds, RecordedCloud::Ego, true)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frame 1") && e.contains("no rgb"), "{e}");
+}

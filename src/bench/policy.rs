@@ -2,7 +2,6 @@
 //! Diffusion Policy on the CPU backend, and PyTorch (`bench/torch_peer.py`) on the same network
 //! and shapes in the same run.
 
-use crate::policy::common::diffusion::{diffusion_loss, sample_chunk};
 use std::path::Path;
 use std::time::Instant;
 
@@ -12,6 +11,7 @@ use burn::optim::Optimizer;
 use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
 
+use crate::policy::common::diffusion::{diffusion_loss, sample_chunk};
 use crate::policy::dp::{DpConfig, DpModel, DpPolicy};
 use crate::policy::flops::{self, SampleFlops};
 use crate::policy::idp3::Idp3Policy;
@@ -22,6 +22,8 @@ use crate::policy::TrainConfig;
 use crate::policy::{Observation, Policy};
 use crate::util::machine::CpuPeak;
 use crate::util::rng::Rng;
+
+use super::{median, peer_f64, peer_unavailable, BenchError, PeerDir};
 
 /// The PyTorch peer, embedded so the benchmark works from any directory.
 pub const TORCH_PEER: &str = include_str!("../../bench/torch_peer.py");
@@ -59,11 +61,6 @@ pub struct PolicyBench {
     pub train_peak_fraction: f64,
     /// `train_gflops_1_thread` over one core's peak.
     pub train_peak_fraction_1_thread: f64,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
 }
 
 fn random(n: usize, lo: f64, hi: f64, rng: &mut Rng) -> Vec<f32> {
@@ -469,4 +466,57 @@ pub fn run_dp(
         },
         flops::dp(cfg),
     ))
+}
+
+/// `idp3 bench policy`: [`run`] (or [`run_dp`]) for `cfg` and, with `peer`, PyTorch on the same
+/// network and shapes: its rates, whether its parameter count equals ours, and the ratios
+/// (above 1: burn is faster). `profile` names the sizes in the report; `log` hears what runs.
+pub fn benchmark(
+    cfg: &PolicyConfig,
+    profile: &str,
+    train_batch: usize,
+    iters: usize,
+    peer: bool,
+    mut log: impl FnMut(&str),
+) -> Result<serde_json::Value, BenchError> {
+    let bench = match cfg {
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => run(profile, c, train_batch, iters),
+        PolicyConfig::Dp(c) => run_dp(profile, c, train_batch, iters),
+    }
+    .map_err(BenchError::Policy)?;
+    let mut out = serde_json::to_value(&bench)?;
+    out["benchmark"] = serde_json::json!("policy");
+    out["method"] = serde_json::json!(cfg.method().name());
+    if !peer {
+        return Ok(out);
+    }
+    log("running the PyTorch peer");
+    let dir = PeerDir::new("policy")?;
+    match run_torch_peer(cfg, train_batch, iters, dir.path()) {
+        Ok(Some(peer)) => {
+            let tt = peer_f64(&peer, "torch_train_samples_per_s");
+            let ti = peer_f64(&peer, "torch_infer_ms");
+            // The peer builds the same network: its parameter count must equal ours.
+            let peer_params: Option<u64> = ["params_encoder", "params_state_mlp", "params_unet"]
+                .iter()
+                .map(|k| peer.get(*k).and_then(|v| v.as_u64()))
+                .sum();
+            out["params_match_peer"] = serde_json::json!(peer_params == Some(bench.params as u64));
+            out["torch_train_samples_per_s"] = serde_json::json!(tt);
+            out["torch_infer_ms"] = serde_json::json!(ti);
+            out["train_ratio"] = serde_json::json!(bench.train_samples_per_s / tt);
+            out["infer_ratio"] = serde_json::json!(ti / bench.infer_ms);
+            // The peer's rate on the same counted FLOPs and the same peak.
+            let torch_gflops = tt * bench.flops.train_flops as f64 / 1e9;
+            out["torch_train_gflops"] = serde_json::json!(torch_gflops);
+            out["torch_train_peak_fraction"] =
+                serde_json::json!(torch_gflops / bench.cpu.peak_gflops(bench.threads));
+            out["torch"] = peer;
+        }
+        Ok(None) => {
+            out["torch"] = peer_unavailable("python3 with torch was not found (pip install torch)")
+        }
+        Err(e) => out["torch"] = peer_unavailable(&e),
+    }
+    Ok(out)
 }

@@ -14,6 +14,8 @@ use crate::sensor::{L515Mode, NoiseConfig, SceneGeometry, SimCamera};
 use crate::sim::{SimConfig, SimError, Simulator};
 use crate::util::rng::Rng;
 
+use super::{peer_f64, peer_unavailable, BenchError, PeerDir};
+
 /// The Embree peer, embedded so the benchmark works from any directory.
 pub const EMBREE_PEER: &str = include_str!("../../bench/embree_peer.py");
 
@@ -256,4 +258,36 @@ pub fn run_embree_peer(
         v["agreement_depth_within_2mm"] = serde_json::json!(within_2mm as f64 / both.max(1) as f64);
     }
     Ok(Some(v))
+}
+
+/// `idp3 bench render`: [`run`] on `scene` and, with `peer`, Embree on the same rays, with the
+/// per-core ratio (above 1: ours is faster).
+pub fn benchmark(
+    scene: &Scene,
+    model: RobotModel,
+    reps: usize,
+    peer: bool,
+) -> Result<serde_json::Value, BenchError> {
+    let (bench, sim) = run(scene, model, reps)?;
+    let mut out = serde_json::to_value(&bench)?;
+    out["benchmark"] = serde_json::json!("render");
+    if !peer {
+        return Ok(out);
+    }
+    let dir = PeerDir::new("render")?;
+    match run_embree_peer(&sim, dir.path(), reps) {
+        Ok(Some(peer)) => {
+            let theirs = peer_f64(&peer, "rays_per_s_per_core");
+            out["embree_rays_per_s_per_core"] = serde_json::json!(theirs);
+            out["embree_ratio"] = serde_json::json!(bench.rays_per_s_per_core / theirs);
+            out["embree"] = peer;
+        }
+        Ok(None) => {
+            out["embree"] = peer_unavailable(
+                "python3 with open3d or embreex was not found (pip install open3d embreex)",
+            )
+        }
+        Err(e) => out["embree"] = peer_unavailable(&e),
+    }
+    Ok(out)
 }

@@ -12,6 +12,8 @@ use crate::robot::{JointKind, RobotModel};
 use crate::scene::Scene;
 use crate::sim::{joint_targets_from_channels, SimConfig, SimError, Simulator};
 
+use super::{median, peer_f64, peer_unavailable, BenchError, PeerDir};
+
 /// The MuJoCo peer, embedded so the benchmark works from any directory.
 pub const MUJOCO_PEER: &str = include_str!("../../bench/mujoco_peer.py");
 
@@ -262,4 +264,119 @@ pub fn run_mujoco_peer(
 /// Whether a peer result shows a diverged simulation (non-finite or radian-scale tracking error).
 pub fn peer_diverged(v: &serde_json::Value) -> bool {
     !matches!(v.get("tracking_rms_rad").and_then(|x| x.as_f64()), Some(e) if e.is_finite() && e < 0.5)
+}
+
+/// `idp3 bench sim`: `reps` reaching runs of `seconds` on `scene` (the median speed is reported)
+/// and, with `peer`, MuJoCo on the same URDF, scene and joint targets: at the same step first,
+/// then at half the step while it diverges with these servo gains (three tries).
+/// `log` hears what is running.
+pub fn benchmark(
+    scene: &Scene,
+    model: &RobotModel,
+    config: &SimConfig,
+    reps: usize,
+    seconds: f64,
+    peer: bool,
+    mut log: impl FnMut(&str),
+) -> Result<serde_json::Value, BenchError> {
+    let reps = reps.max(1);
+    let mut reports = Vec::new();
+    let mut trace = None;
+    for rep in 0..reps {
+        log(&format!("rapier repetition {}/{reps}", rep + 1));
+        let (r, t) = reaching_run(scene, model.clone(), config.clone(), 0, seconds, |_, _| {})?;
+        reports.push(r);
+        trace = Some(t);
+    }
+    let (Some(trace), Some(last)) = (trace, reports.last().cloned()) else {
+        unreachable!("at least one repetition ran");
+    };
+    let steps_per_s = median(reports.iter().map(|r| r.steps_per_s).collect());
+    let mut out = serde_json::json!({
+        "benchmark": "sim",
+        "scene": scene.name,
+        "physics_step_s": last.physics_step_s,
+        "sim_seconds": last.sim_seconds,
+        "reps": reps,
+        "steps_per_s": steps_per_s,
+        "steps_per_s_all": reports.iter().map(|r| r.steps_per_s).collect::<Vec<_>>(),
+        "realtime_factor": steps_per_s * last.physics_step_s,
+        "tracking_rms_rad": last.tracking_rms_rad,
+        "tracking_worst_joint": last.tracking_worst_joint,
+        "hand_tracking_rms_rad": last.hand_tracking_rms_rad,
+        "mean_contacts": last.mean_contacts,
+        "mean_robot_contacts": last.mean_robot_contacts,
+    });
+    if !peer {
+        return Ok(out);
+    }
+    let dir = PeerDir::new("sim")?;
+    let urdf_path = match &scene.robot {
+        Some(p) => p.canonicalize().map_err(|source| BenchError::Io {
+            path: p.clone(),
+            source,
+        })?,
+        None => {
+            let p = dir.path().join("gr1t2_cart.urdf");
+            std::fs::write(&p, crate::robot::model::DEFAULT_URDF).map_err(|source| {
+                BenchError::Io {
+                    path: p.clone(),
+                    source,
+                }
+            })?;
+            p
+        }
+    };
+    log("running the MuJoCo peer");
+    let mut dt = config.dt();
+    let mut diverged_at = Vec::new();
+    let mut result = Err("MuJoCo diverged at every step tried".to_string());
+    for _ in 0..3 {
+        match run_mujoco_peer(scene, model, &urdf_path, &trace, config, dt, dir.path()) {
+            Ok(Some(v)) if peer_diverged(&v) => {
+                diverged_at.push(dt);
+                dt /= 2.0;
+            }
+            Ok(Some(v)) => {
+                result = Ok(v);
+                break;
+            }
+            Ok(None) => {
+                result = Err(
+                    "python3 with the mujoco package was not found (pip install mujoco)".into(),
+                );
+                break;
+            }
+            Err(e) => {
+                result = Err(e);
+                break;
+            }
+        }
+    }
+    out["mujoco_diverged_at_dt_s"] = serde_json::json!(diverged_at);
+    match result {
+        Ok(v) => {
+            let mj = peer_f64(&v, "mujoco_steps_per_s");
+            let mj_rtf = mj * dt;
+            out["mujoco_dt_s"] = serde_json::json!(dt);
+            out["mujoco_steps_per_s"] = serde_json::json!(mj);
+            out["mujoco_realtime_factor"] = serde_json::json!(mj_rtf);
+            // Steps per second compare only at the same step; real-time factors always.
+            out["mujoco_ratio"] = if diverged_at.is_empty() {
+                serde_json::json!(steps_per_s / mj)
+            } else {
+                serde_json::Value::Null
+            };
+            out["mujoco_realtime_ratio"] =
+                serde_json::json!(steps_per_s * last.physics_step_s / mj_rtf);
+            out["mujoco_tracking_rms_rad"] = v.get("tracking_rms_rad").cloned().unwrap_or_default();
+            out["mujoco"] = v;
+        }
+        Err(reason) if diverged_at.len() == 3 => {
+            out["mujoco"] =
+                serde_json::json!({"available": true, "diverged": true, "reason": reason})
+        }
+        Err(reason) => out["mujoco"] = peer_unavailable(&reason),
+    }
+    Ok(out)
 }

@@ -6,7 +6,8 @@ use serde::{Deserialize, Serialize};
 
 use std::path::PathBuf;
 
-use crate::record::Dataset;
+use crate::record::{Dataset, FrameRecord};
+use crate::sensor::pointcloud::Point;
 
 /// What is wrong with training data: the field, and for recorded data the file and frame.
 #[derive(Debug, thiserror::Error)]
@@ -127,6 +128,50 @@ pub enum CloudFrame {
     World,
 }
 
+/// One of the clouds a recorded frame can carry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RecordedCloud {
+    /// The head camera's cloud in its optical frame (iDP3's egocentric cloud).
+    Ego,
+    /// The third-person camera's cloud in its optical frame.
+    Third,
+    /// DP3's world-frame, workspace-cropped, farthest-point-sampled cloud.
+    World,
+}
+
+impl RecordedCloud {
+    /// The recorded cloud that holds a policy's `frame`: the camera-frame cloud of the view the
+    /// episode was recorded from, or the world-frame one.
+    pub fn for_policy(frame: CloudFrame, recorded_view: &str) -> Self {
+        match frame {
+            CloudFrame::Camera if recorded_view == "third" => Self::Third,
+            CloudFrame::Camera => Self::Ego,
+            CloudFrame::World => Self::World,
+        }
+    }
+
+    /// This cloud of a frame, `None` when the frame was recorded without it.
+    pub fn of(self, frame: &FrameRecord) -> Option<&[Point]> {
+        match self {
+            Self::Ego => Some(&frame.ego_cloud),
+            Self::Third => frame.third_cloud.as_deref(),
+            Self::World => frame.world_cloud.as_deref(),
+        }
+    }
+
+    /// Why a frame lacks this cloud, and how to record it.
+    pub fn missing(self) -> &'static str {
+        match self {
+            Self::Ego => "no egocentric cloud",
+            Self::Third => "no third_cloud (record with --view third)",
+            Self::World => {
+                "no world_cloud (DP3 needs demonstrations recorded with the third-person view)"
+            }
+        }
+    }
+}
+
 /// Which observation a policy reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct PolicyInputs {
@@ -157,7 +202,6 @@ pub fn episode_data_from_dataset(
     };
     let mut first_frame = true;
     for ep in ds.episodes() {
-        let third = ep.meta.view == "third";
         for (i, f) in ep.frames.iter().enumerate() {
             let bad = |message: String| DatasetError::Frame {
                 file: ep.path.clone(),
@@ -167,17 +211,8 @@ pub fn episode_data_from_dataset(
             data.state.extend_from_slice(&f.state);
             data.action.extend_from_slice(&f.action);
             if let Some(frame) = inputs.cloud {
-                let cloud = match frame {
-                    CloudFrame::Camera if third => f.third_cloud.as_ref(),
-                    CloudFrame::Camera => Some(&f.ego_cloud),
-                    CloudFrame::World => f.world_cloud.as_ref(),
-                }
-                .ok_or_else(|| {
-                    bad(match frame {
-                        CloudFrame::World => "no world_cloud (DP3 needs demonstrations recorded with the third-person view)".into(),
-                        CloudFrame::Camera => "no third_cloud for a third-person recording".into(),
-                    })
-                })?;
+                let source = RecordedCloud::for_policy(frame, &ep.meta.view);
+                let cloud = source.of(f).ok_or_else(|| bad(source.missing().into()))?;
                 if first_frame {
                     data.points_per_frame = cloud.len();
                 }

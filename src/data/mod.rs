@@ -2,6 +2,8 @@
 //!
 //! - `episodes`: [`EpisodeData`], episodes in memory as training reads them, built from recorded
 //!   demonstrations by what a policy reads ([`PolicyInputs`]: which cloud, whether the image).
+//! - `export`: recorded demonstrations to the reference's replay buffer
+//!   ([`replay_store_from_dataset`]), for `idp3 export zarr`.
 //! - `zarr`: Zarr v2 stores in iDP3's `ReplayBuffer` layout (`data/state`, `data/action`,
 //!   `data/point_cloud`, optional `data/img`, `meta/episode_ends`; reference section 2c).
 //!   [`write_episodes`]/[`read_episodes`] feed `idp3 train`; [`write_replay_store`]/
@@ -12,12 +14,14 @@
 
 pub mod blosc;
 pub mod episodes;
+pub mod export;
 pub mod zarr;
 
 pub use blosc::{BloscError, BloscOptions, Shuffle};
 pub use episodes::{
-    episode_data_from_dataset, CloudFrame, DatasetError, EpisodeData, PolicyInputs,
+    episode_data_from_dataset, CloudFrame, DatasetError, EpisodeData, PolicyInputs, RecordedCloud,
 };
+pub use export::replay_store_from_dataset;
 pub use zarr::{
     read_episodes, read_replay_store, write_episodes, write_replay_store, write_replay_store_with,
     Compression, ReplayImages, ReplayStore, ZarrError,

@@ -2,7 +2,7 @@
 //!
 //! This is the single source of truth for names, frames, limits, masses and collision shapes. The
 //! simulator builds its bodies from it, the safety layer takes its limits from it, and kinematics
-//! (camera pose, IK later) run on it without a physics engine.
+//! (camera poses, the teleoperation IK of `teleop::ik`) run on it without a physics engine.
 
 use std::collections::HashMap;
 use std::path::Path;

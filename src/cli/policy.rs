@@ -1,0 +1,135 @@
+//! `idp3 train` and `idp3 policy describe`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use idp3::policy::{ComputeDevice, Method};
+
+use super::{policy_config, ProfileArg};
+
+#[derive(Args)]
+pub(crate) struct TrainArgs {
+    /// Policy config (TOML, or JSON when it ends in `.json`): a tagged `PolicyConfig`
+    /// (`type = "idp3" | "dp3" | "dp"` and that method's fields) or a plain `Idp3Config`;
+    /// default: `--method` at `--profile`.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Method when no config is given.
+    #[arg(long, value_enum, default_value_t = Method::Idp3)]
+    method: Method,
+    #[arg(long, value_enum, default_value_t = ProfileArg::Cpu)]
+    profile: ProfileArg,
+    /// Training store in the iDP3 zarr layout (data/state, data/action, data/point_cloud,
+    /// meta/episode_ends; data/img for the image policy).
+    #[arg(long, required_unless_present = "demos", conflicts_with = "demos")]
+    data: Option<PathBuf>,
+    /// A directory of MCAP demonstrations instead of a zarr store (the method picks the cloud
+    /// or image it needs).
+    #[arg(long)]
+    demos: Option<PathBuf>,
+    /// Run directory (configs, metrics.jsonl, checkpoint/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimizer steps (default: the training config's).
+    #[arg(long)]
+    steps: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue from the run directory's last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Device: `cpu` (burn flex); `cuda` and `wgpu` need builds with those features.
+    #[arg(long = "device", alias = "backend", value_enum, default_value_t = ComputeDevice::Cpu)]
+    device: ComputeDevice,
+}
+
+#[derive(Subcommand)]
+pub(crate) enum PolicyCmd {
+    /// Parameter count of each module of a policy (any method).
+    Describe(DescribeArgs),
+}
+
+#[derive(Args)]
+pub(crate) struct DescribeArgs {
+    /// A policy config (tagged `PolicyConfig` or plain `Idp3Config`, TOML or JSON); default:
+    /// `--method` at `--profile`.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Method when no config is given.
+    #[arg(long, value_enum, default_value_t = Method::Idp3)]
+    method: Method,
+    /// Built-in profile when no config is given: the published sizes or the CPU profile.
+    #[arg(long, value_enum, default_value_t = ProfileArg::Paper)]
+    profile: ProfileArg,
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn cmd_train(a: TrainArgs) -> Result<()> {
+    use idp3::policy::TrainConfig;
+    let cfg = policy_config(a.config.as_deref(), a.method, a.profile)?;
+    a.device.check()?;
+    let data = match (&a.data, &a.demos) {
+        (Some(zarr), _) => idp3::data::read_episodes(zarr)?,
+        (None, Some(dir)) => {
+            let ds = idp3::record::Dataset::load(dir)?;
+            idp3::data::episode_data_from_dataset(&ds, &cfg.inputs())?
+        }
+        (None, None) => anyhow::bail!("give --data ZARR or --demos DIR"),
+    };
+    let mut tc = TrainConfig {
+        seed: a.seed,
+        ..TrainConfig::default()
+    };
+    if let Some(s) = a.steps {
+        tc.steps = s;
+    }
+    if let Some(b) = a.batch_size {
+        tc.batch_size = b;
+    }
+    let pb = ProgressBar::new(tc.steps as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {per_sec} {msg}",
+        )
+        .expect("valid template"),
+    );
+    let progress = |step: usize, loss: f32| {
+        pb.set_position(step as u64);
+        pb.set_message(format!("loss {loss:.4}"));
+        true
+    };
+    let summary =
+        idp3::policy::train_policy_with(a.device, &cfg, &tc, &data, &a.out, a.resume, progress)?;
+    pb.finish_and_clear();
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+pub(crate) fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
+    let cfg = policy_config(a.config.as_deref(), a.method, a.profile)?;
+    let out = cfg.describe();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("policy         {:>12}", cfg.method().name());
+        for (key, label) in [
+            ("point_encoder", "point encoder"),
+            ("state_mlp", "state MLP"),
+            ("image_encoder", "image encoder"),
+            ("encoder", "encoder"),
+            ("unet", "U-Net"),
+            ("total", "total"),
+        ] {
+            if let Some(n) = out.get(key).and_then(|v| v.as_u64()) {
+                println!("{label:<14} {n:>12}");
+            }
+        }
+    }
+    Ok(())
+}
