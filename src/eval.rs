@@ -8,6 +8,7 @@
 //! Inference time is measured and reported but never advances simulated time, so an evaluation
 //! is deterministic for a seed.
 
+use crate::run_dir::EvalDir;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -241,7 +242,7 @@ pub fn evaluate_controller(
         message: e.to_string(),
     };
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
-    let records = out.join("episodes.jsonl");
+    let records = EvalDir(out).episodes();
     let mut lines = String::new();
     let mut summary = EvalSummary {
         task: task_kind.name().into(),
@@ -320,7 +321,7 @@ pub fn evaluate_controller(
             .with_monitor(task);
         if config.record {
             rollout = rollout.with_recorder(EpisodeRecorder::create(
-                &out.join(format!("episode_{episode:03}.mcap")),
+                &EvalDir(out).recording(episode),
                 &EpisodeMeta {
                     task: task_kind.name().into(),
                     scene: scene.name.clone(),
@@ -395,7 +396,7 @@ pub fn evaluate_controller(
         .map(|r| r.policy_ms_mean * r.policy_calls as f64)
         .sum::<f64>()
         / calls.max(1) as f64;
-    let path: PathBuf = out.join("eval.json");
+    let path: PathBuf = EvalDir(out).summary();
     let bytes = serde_json::to_vec_pretty(&summary).map_err(EvalError::Encode)?;
     crate::util::write_atomic(&path, &bytes).map_err(|e| io(&path, e))?;
     Ok(summary)

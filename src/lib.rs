@@ -16,6 +16,7 @@ pub mod policy;
 pub mod record;
 pub mod robot;
 pub mod rollout;
+pub mod run_dir;
 pub mod scene;
 pub mod sensor;
 pub mod sim;

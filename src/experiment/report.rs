@@ -133,7 +133,7 @@ pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentErr
     let mut cells = Vec::new();
     let mut missing = Vec::new();
     for c in &plan.cells {
-        let path = dirs.cell(c).join("result.json");
+        let path = dirs.cell(c).join(SweepDirs::RESULT);
         match std::fs::read_to_string(&path) {
             Ok(text) => cells.push(
                 serde_json::from_str::<CellResult>(&text)
@@ -634,5 +634,5 @@ fn learning_curve_chart(plan: &Plan, c: &Collected, path: &Path) -> Result<(), E
 
 /// Whether `dir` looks like a sweep directory (has a plan).
 pub fn is_sweep_dir(dir: &Path) -> bool {
-    dir.join("plan.json").is_file()
+    dir.join(SweepDirs::PLAN).is_file()
 }

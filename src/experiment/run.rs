@@ -38,6 +38,21 @@ pub struct SweepDirs {
 }
 
 impl SweepDirs {
+    /// The plan the directory holds (a rerun with another plan is refused).
+    pub const PLAN: &'static str = "plan.json";
+    /// One line per planned cell, for a reader of the directory.
+    pub const CELLS_INDEX: &'static str = "cells.jsonl";
+    /// What a cell is (in its directory).
+    pub const CELL: &'static str = "cell.json";
+    /// What a finished cell measured (in its directory; [`CellResult`]).
+    pub const RESULT: &'static str = "result.json";
+    /// A cell's evaluation directory ([`crate::run_dir::EvalDir`]).
+    pub const CELL_EVAL: &'static str = "eval";
+    /// The marker of a finished cache stage, holding its summary.
+    pub const STAGE_DONE: &'static str = "DONE.json";
+    /// A demonstration stage's MCAP files.
+    pub const STAGE_DEMOS: &'static str = "demos";
+
     pub fn new(root: &Path, cache: Option<&Path>) -> Self {
         Self {
             root: root.to_path_buf(),
@@ -134,7 +149,7 @@ struct Trained {
 /// Writes `plan.json` and `cells.jsonl` into a new sweep directory, or checks that an existing one
 /// holds the same plan (so a rerun resumes and a different grid is never mixed in).
 pub fn prepare(dir: &Path, plan: &Plan) -> Result<(), ExperimentError> {
-    let path = dir.join("plan.json");
+    let path = dir.join(SweepDirs::PLAN);
     let json = serde_json::to_vec_pretty(plan).map_err(|e| ExperimentError::file(&path, e))?;
     if path.exists() {
         let old = read_plan(dir)?;
@@ -160,7 +175,7 @@ pub fn prepare(dir: &Path, plan: &Plan) -> Result<(), ExperimentError> {
         lines.push_str(&serde_json::to_string(c).map_err(|e| ExperimentError::file(&path, e))?);
         lines.push('\n');
     }
-    let cells = dir.join("cells.jsonl");
+    let cells = dir.join(SweepDirs::CELLS_INDEX);
     crate::util::write_atomic(&cells, lines.as_bytes())
         .map_err(|e| ExperimentError::file(&cells, e))?;
     crate::util::write_atomic(&path, &json).map_err(|e| ExperimentError::file(&path, e))
@@ -168,7 +183,7 @@ pub fn prepare(dir: &Path, plan: &Plan) -> Result<(), ExperimentError> {
 
 /// The plan of a sweep directory.
 pub fn read_plan(dir: &Path) -> Result<Plan, ExperimentError> {
-    let path = dir.join("plan.json");
+    let path = dir.join(SweepDirs::PLAN);
     let text = std::fs::read_to_string(&path).map_err(|e| ExperimentError::Sweep {
         dir: dir.display().to_string(),
         message: format!(
@@ -213,7 +228,7 @@ fn run_stage(
     status: Status<'_>,
     compute: impl FnOnce(&Path) -> Result<serde_json::Value, ExperimentError>,
 ) -> Result<serde_json::Value, ExperimentError> {
-    let done = dir.join("DONE.json");
+    let done = dir.join(SweepDirs::STAGE_DONE);
     let read_done = || -> Result<serde_json::Value, ExperimentError> {
         let text = std::fs::read_to_string(&done).map_err(|e| ExperimentError::file(&done, e))?;
         serde_json::from_str(&text).map_err(|e| ExperimentError::file(&done, e))
@@ -314,7 +329,7 @@ fn demos_stage(
             stage.demos + stage.heldout,
             stage.seed,
             &stage.config,
-            &dir.join("demos"),
+            &dir.join(SweepDirs::STAGE_DEMOS),
             |index, stats| {
                 ticks += 1;
                 if ticks % 30 == 0 {
@@ -335,7 +350,7 @@ fn demos_stage(
         })?;
         serde_json::to_value(&summary).map_err(|e| ExperimentError::file(dir, e))
     })?;
-    Ok(dir.join("demos"))
+    Ok(dir.join(SweepDirs::STAGE_DEMOS))
 }
 
 fn train_stage(
@@ -410,7 +425,7 @@ fn train_stage(
         } else {
             tc.keep_steps.clone()
         };
-        let metrics = dir.join("metrics.jsonl");
+        let metrics = crate::run_dir::RunDir(dir).metrics();
         let logged = read_metrics(&metrics);
         let mut checkpoints = Vec::new();
         let mut lines = Vec::new();
@@ -519,7 +534,7 @@ pub fn run_cell(
             ),
         })?;
     let dir = dirs.cell(cell);
-    let result_path = dir.join("result.json");
+    let result_path = dir.join(SweepDirs::RESULT);
     if let Ok(text) = std::fs::read_to_string(&result_path) {
         if let Ok(r) = serde_json::from_str::<CellResult>(&text) {
             return Ok(r);
@@ -527,7 +542,7 @@ pub fn run_cell(
     }
     std::fs::create_dir_all(&dir).map_err(|e| ExperimentError::file(&dir, e))?;
     let cell_json = serde_json::to_vec_pretty(cell).map_err(|e| ExperimentError::file(&dir, e))?;
-    crate::util::write_atomic(&dir.join("cell.json"), &cell_json)
+    crate::util::write_atomic(&dir.join(SweepDirs::CELL), &cell_json)
         .map_err(|e| ExperimentError::file(&dir, e))?;
     let mut result = CellResult {
         index,
@@ -651,7 +666,7 @@ pub fn run_cell(
             eval.view,
             eval.seed,
             &config,
-            &dir.join("eval"),
+            &dir.join(SweepDirs::CELL_EVAL),
             |episode, tick, stats| {
                 if tick % 50 == 0 {
                     tagged(&format!(

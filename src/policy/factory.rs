@@ -10,6 +10,7 @@
 //! `{"type": "dp3", "horizon": 4, ...}` or, in TOML, `type = "dp"` followed by the `DpConfig`
 //! fields. Unknown fields and unknown types are errors that name them.
 
+use crate::run_dir::{CheckpointDir, RunDir};
 use std::path::Path;
 
 use burn::backend::{Autodiff, Flex};
@@ -328,8 +329,9 @@ pub fn train_policy_on<B: AutodiffBackend>(
 
 /// The checkpoint directory of a run directory (or the directory itself).
 pub fn checkpoint_dir(dir: &Path) -> std::path::PathBuf {
-    if dir.join("checkpoint").is_dir() {
-        dir.join("checkpoint")
+    let checkpoint = RunDir(dir).checkpoint();
+    if checkpoint.is_dir() {
+        checkpoint
     } else {
         dir.to_path_buf()
     }
@@ -338,11 +340,11 @@ pub fn checkpoint_dir(dir: &Path) -> std::path::PathBuf {
 /// The tagged config of a run or checkpoint directory (plain iDP3 checkpoints read as iDP3).
 pub fn stored_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
     let dir = checkpoint_dir(dir);
-    let tagged = dir.join("policy.json");
+    let tagged = CheckpointDir(&dir).policy();
     let (path, legacy) = if tagged.exists() {
         (tagged, false)
     } else {
-        (dir.join("config.json"), true)
+        (CheckpointDir(&dir).config(), true)
     };
     let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
     let err = |e: serde_json::Error| PolicyError::Checkpoint {
@@ -401,7 +403,7 @@ where
             let p = Idp3Policy::<B>::load(&dir, device, seed)?;
             if p.config != c {
                 return Err(PolicyError::Checkpoint {
-                    file: dir.join("policy.json").display().to_string(),
+                    file: CheckpointDir(&dir).policy().display().to_string(),
                     message: "does not match config.json".into(),
                 });
             }

@@ -1,6 +1,7 @@
 //! Checkpoint files every method writes: weights in burn's named MessagePack record, configs and
 //! normalisers as JSON, each written atomically.
 
+use crate::run_dir::CheckpointDir;
 use std::path::Path;
 
 use burn::module::Module;
@@ -21,7 +22,7 @@ pub fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
 
 /// Writes `obs_normalizer.json` (or removes a stale one when there is none), atomically.
 pub fn save_obs_normalizer(norm: Option<&ObsNormalizer>, dir: &Path) -> Result<(), PolicyError> {
-    let path = dir.join("obs_normalizer.json");
+    let path = CheckpointDir(dir).obs_normalizer();
     match norm {
         Some(n) => {
             let bytes = serde_json::to_vec_pretty(n).map_err(|e| io(&path, e))?;
@@ -34,7 +35,7 @@ pub fn save_obs_normalizer(norm: Option<&ObsNormalizer>, dir: &Path) -> Result<(
 
 /// Reads `obs_normalizer.json` when the checkpoint has one (DP3, DP).
 pub fn load_obs_normalizer(dir: &Path) -> Result<Option<ObsNormalizer>, PolicyError> {
-    let path = dir.join("obs_normalizer.json");
+    let path = CheckpointDir(dir).obs_normalizer();
     if !path.exists() {
         return Ok(None);
     }
@@ -58,7 +59,7 @@ pub fn save_weights<B: Backend, M: Module<B>>(model: &M, dir: &Path) -> Result<(
         .save_file(&tmp, &recorder)
         .map_err(|e| io(&tmp, format!("{e:?}")))?;
     let written = tmp.with_extension("mpk");
-    std::fs::rename(&written, dir.join("model.mpk")).map_err(|e| io(&written, e))
+    std::fs::rename(&written, CheckpointDir(dir).weights()).map_err(|e| io(&written, e))
 }
 
 /// Loads `dir/model.mpk` into `fresh` (a model built from the checkpoint's config, named by
@@ -69,7 +70,7 @@ pub fn load_weights<B: Backend, M: Module<B>>(
     config_name: &str,
     device: &B::Device,
 ) -> Result<M, PolicyError> {
-    let weights = dir.join("model.mpk");
+    let weights = CheckpointDir(dir).weights();
     if !weights.exists() {
         return Err(io(&weights, "no such file"));
     }
@@ -148,7 +149,7 @@ pub fn read_tagged<T: serde::de::DeserializeOwned>(
 /// The `type` of a checkpoint's tagged `policy.json`; `None` for a checkpoint without one (a
 /// plain iDP3 checkpoint).
 pub fn stored_type(dir: &Path) -> Result<Option<String>, PolicyError> {
-    let path = dir.join("policy.json");
+    let path = CheckpointDir(dir).policy();
     if !path.exists() {
         return Ok(None);
     }

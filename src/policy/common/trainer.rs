@@ -14,6 +14,7 @@
 //!   `optimizer.mpk`, `state.json`) for `--resume`. A checkpoint is written into a fresh directory
 //!   and renamed into place, so an interrupted write leaves the previous one intact.
 
+use crate::run_dir::{CheckpointDir, RunDir};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -57,7 +58,7 @@ pub struct TrainConfig {
 impl TrainConfig {
     /// The directory of the policy kept at `step` (see [`TrainConfig::keep_steps`]).
     pub fn snapshot_dir(run_dir: &Path, step: usize) -> PathBuf {
-        run_dir.join("snapshots").join(format!("step_{step:06}"))
+        RunDir(run_dir).snapshots().join(format!("step_{step:06}"))
     }
 
     /// The reference's AdamW (eps 1e-8) with this config's betas and weight decay.
@@ -161,27 +162,37 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
             "train: steps and batch_size must be positive".into(),
         ));
     }
-    let ckpt = run_dir.join("checkpoint");
+    let ckpt = RunDir(run_dir).checkpoint();
     std::fs::create_dir_all(run_dir).map_err(|e| io(run_dir, e))?;
     let recorder = BinFileRecorder::<FullPrecisionSettings>::new();
     let mut optim = tc.optimizer().init::<B, T::Model>();
 
-    let (mut model, mut ema, mut state) = if resume && ckpt.join("state.json").exists() {
+    let (mut model, mut ema, mut state) = if resume && CheckpointDir(&ckpt).state().exists() {
         let st: TrainState = serde_json::from_slice(
-            &std::fs::read(ckpt.join("state.json")).map_err(|e| io(&ckpt, e))?,
+            &std::fs::read(CheckpointDir(&ckpt).state()).map_err(|e| io(&ckpt, e))?,
         )
-        .map_err(|e| io(&ckpt.join("state.json"), e))?;
+        .map_err(|e| io(&CheckpointDir(&ckpt).state(), e))?;
         let ema_model = task.load(&ckpt, device)?;
         let model = burn::module::Module::load_file(
             task.init(device, tc.seed)?,
-            ckpt.join("train_model"),
+            CheckpointDir(&ckpt).train_model(),
             &recorder,
             device,
         )
-        .map_err(|e| io(&ckpt.join("train_model.bin"), format!("{e:?}")))?;
+        .map_err(|e| {
+            io(
+                &CheckpointDir(&ckpt).train_model().with_extension("bin"),
+                format!("{e:?}"),
+            )
+        })?;
         let record = recorder
-            .load(ckpt.join("optimizer"), device)
-            .map_err(|e| io(&ckpt.join("optimizer.bin"), format!("{e:?}")))?;
+            .load(CheckpointDir(&ckpt).optimizer(), device)
+            .map_err(|e| {
+                io(
+                    &CheckpointDir(&ckpt).optimizer().with_extension("bin"),
+                    format!("{e:?}"),
+                )
+            })?;
         optim = optim.load_record(record);
         (task.prepare(model), Ema::new(ema_model), st)
     } else {
@@ -199,9 +210,9 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
         )
     };
     let resumed_from = state.step;
-    write_json(&run_dir.join("train_config.json"), tc)?;
-    write_json(&run_dir.join("policy_config.json"), &task.config_json())?;
-    let metrics_path = run_dir.join("metrics.jsonl");
+    write_json(&RunDir(run_dir).train_config(), tc)?;
+    write_json(&RunDir(run_dir).policy_config(), &task.config_json())?;
+    let metrics_path = RunDir(run_dir).metrics();
     truncate_metrics(&metrics_path, state.step)?;
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
@@ -250,7 +261,7 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
             let snap = TrainConfig::snapshot_dir(run_dir, state.step);
             let tmp = snap.with_extension("partial");
             let _ = std::fs::remove_dir_all(&tmp);
-            let parent = run_dir.join("snapshots");
+            let parent = RunDir(run_dir).snapshots();
             std::fs::create_dir_all(&parent).map_err(|e| io(&parent, e))?;
             task.save(&ema.model, &tmp)?;
             let _ = std::fs::remove_dir_all(&snap);
@@ -263,7 +274,7 @@ pub fn run_training<B: AutodiffBackend, T: TrainTask<B>>(
             break;
         }
     }
-    write_loss_curve(&metrics_path, &run_dir.join("loss_curve.png"))?;
+    write_loss_curve(&metrics_path, &RunDir(run_dir).loss_curve())?;
     Ok(TrainSummary {
         steps: state.step,
         resumed_from,
@@ -441,12 +452,12 @@ fn write_checkpoint<B: AutodiffBackend, T: TrainTask<B>, O: Optimizer<T::Model, 
     let tmp = parent.join(".checkpoint-partial");
     let _ = std::fs::remove_dir_all(&tmp);
     task.save(ema, &tmp)?;
-    burn::module::Module::save_file(model.clone(), tmp.join("train_model"), recorder)
+    burn::module::Module::save_file(model.clone(), CheckpointDir(&tmp).train_model(), recorder)
         .map_err(|e| io(&tmp, format!("{e:?}")))?;
     recorder
-        .record(optim.to_record(), tmp.join("optimizer"))
+        .record(optim.to_record(), CheckpointDir(&tmp).optimizer())
         .map_err(|e| io(&tmp, format!("{e:?}")))?;
-    write_json(&tmp.join("state.json"), state)?;
+    write_json(&CheckpointDir(&tmp).state(), state)?;
     let old = parent.join(".checkpoint-old");
     let _ = std::fs::remove_dir_all(&old);
     if dir.exists() {

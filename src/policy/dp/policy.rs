@@ -1,5 +1,6 @@
 //! The DP baseline at inference time, and its checkpoint files.
 
+use crate::run_dir::CheckpointDir;
 use std::collections::VecDeque;
 use std::path::Path;
 
@@ -30,8 +31,8 @@ pub fn save_dp_checkpoint<B: Backend>(
     dir: &Path,
 ) -> Result<(), PolicyError> {
     save_weights(model, dir)?;
-    write_json(&dir.join("policy.json"), tagged)?;
-    write_json(&dir.join("normalizer.json"), normalizer)?;
+    write_json(&CheckpointDir(dir).policy(), tagged)?;
+    write_json(&CheckpointDir(dir).normalizer(), normalizer)?;
     save_obs_normalizer(
         Some(&ObsNormalizer {
             state: state_norm.clone(),
@@ -46,16 +47,16 @@ pub fn load_dp_checkpoint<B: Backend>(
     dir: &Path,
     device: &B::Device,
 ) -> Result<(DpModel<B>, DpConfig, Normalizer, Normalizer), PolicyError> {
-    let path = dir.join("policy.json");
+    let path = CheckpointDir(dir).policy();
     let cfg: DpConfig = read_tagged(&path, "dp")?;
 
     cfg.validate().map_err(|m| PolicyError::Checkpoint {
         file: path.display().to_string(),
         message: m,
     })?;
-    let normalizer: Normalizer = read_json(&dir.join("normalizer.json"))?;
+    let normalizer: Normalizer = read_json(&CheckpointDir(dir).normalizer())?;
     let obs = load_obs_normalizer(dir)?.ok_or_else(|| PolicyError::Checkpoint {
-        file: dir.join("obs_normalizer.json").display().to_string(),
+        file: CheckpointDir(dir).obs_normalizer().display().to_string(),
         message: "missing (a dp checkpoint stores its state normaliser)".into(),
     })?;
     if normalizer.dim() != cfg.action_dim || obs.state.dim() != cfg.state_dim {
@@ -73,7 +74,7 @@ pub fn load_dp_checkpoint<B: Backend>(
     let model = load_weights(
         DpModel::<B>::new_seeded(&cfg, device, 0),
         dir,
-        "policy.json",
+        CheckpointDir::POLICY,
         device,
     )?;
     Ok((model, cfg, normalizer, obs.state))

@@ -1,6 +1,7 @@
 //! Training the DP baseline through the shared loop: image windows of the episodes.
 
 use crate::policy::common::diffusion::diffusion_loss;
+use crate::run_dir::CheckpointDir;
 use std::path::Path;
 
 use burn::module::Module;
@@ -169,7 +170,7 @@ impl<B: AutodiffBackend> TrainTask<B> for DpTask<'_> {
         let (model, cfg, _, _) = load_dp_checkpoint::<B::InnerBackend>(dir, device)?;
         if &cfg != self.cfg {
             return Err(PolicyError::Checkpoint {
-                file: dir.join("policy.json").display().to_string(),
+                file: CheckpointDir(dir).policy().display().to_string(),
                 message: "the run was started with another policy config".into(),
             });
         }

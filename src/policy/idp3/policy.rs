@@ -1,6 +1,7 @@
 //! iDP3 at inference time, and its checkpoint files (weights in burn's named MessagePack record,
 //! config and normaliser as JSON, each written atomically).
 
+use crate::run_dir::CheckpointDir;
 use std::collections::VecDeque;
 use std::path::Path;
 
@@ -185,11 +186,11 @@ pub fn save_checkpoint<B: Backend>(
 ) -> Result<(), PolicyError> {
     save_weights(model, dir)?;
     let cfg = serde_json::to_vec_pretty(config).map_err(|e| io(dir, e))?;
-    crate::util::write_atomic(&dir.join("config.json"), &cfg)
-        .map_err(|e| io(&dir.join("config.json"), e))?;
+    crate::util::write_atomic(&CheckpointDir(dir).config(), &cfg)
+        .map_err(|e| io(&CheckpointDir(dir).config(), e))?;
     let norm = serde_json::to_vec_pretty(normalizer).map_err(|e| io(dir, e))?;
-    crate::util::write_atomic(&dir.join("normalizer.json"), &norm)
-        .map_err(|e| io(&dir.join("normalizer.json"), e))
+    crate::util::write_atomic(&CheckpointDir(dir).normalizer(), &norm)
+        .map_err(|e| io(&CheckpointDir(dir).normalizer(), e))
 }
 
 /// Reads a checkpoint; a config that does not match the weights is an error naming the file.
@@ -198,26 +199,28 @@ pub fn load_checkpoint<B: Backend>(
     device: &B::Device,
 ) -> Result<(Idp3Model<B>, Idp3Config, Normalizer), PolicyError> {
     let read = |name: &str| std::fs::read(dir.join(name)).map_err(|e| io(&dir.join(name), e));
-    let cfg_path = dir.join("config.json");
+    let cfg_path = CheckpointDir(dir).config();
     let config: Idp3Config =
-        serde_json::from_slice(&read("config.json")?).map_err(|e| PolicyError::Checkpoint {
-            file: cfg_path.display().to_string(),
-            message: e.to_string(),
+        serde_json::from_slice(&read(CheckpointDir::CONFIG)?).map_err(|e| {
+            PolicyError::Checkpoint {
+                file: cfg_path.display().to_string(),
+                message: e.to_string(),
+            }
         })?;
     config.validate().map_err(|m| PolicyError::Checkpoint {
         file: cfg_path.display().to_string(),
         message: m,
     })?;
-    let norm_path = dir.join("normalizer.json");
-    let normalizer: Normalizer =
-        serde_json::from_slice(&read("normalizer.json")?).map_err(|e| PolicyError::Checkpoint {
+    let norm_path = CheckpointDir(dir).normalizer();
+    let normalizer: Normalizer = serde_json::from_slice(&read(CheckpointDir::NORMALIZER)?)
+        .map_err(|e| PolicyError::Checkpoint {
             file: norm_path.display().to_string(),
             message: e.to_string(),
         })?;
     let model = load_weights(
         Idp3Model::<B>::new(&config, device),
         dir,
-        "config.json",
+        CheckpointDir::CONFIG,
         device,
     )?;
     Ok((model, config, normalizer))

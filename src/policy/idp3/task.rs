@@ -2,6 +2,7 @@
 //! camera-frame clouds as they are, DP3 with state and cloud min-max normalised.
 
 use crate::policy::common::diffusion::diffusion_loss;
+use crate::run_dir::CheckpointDir;
 use std::path::Path;
 
 use burn::tensor::backend::AutodiffBackend;
@@ -156,7 +157,7 @@ impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
         save_checkpoint(ema, self.cfg, &self.normalizer, dir)?;
         save_obs_normalizer(self.obs_norm.as_ref(), dir)?;
         if let Some(t) = &self.tagged {
-            write_json(&dir.join("policy.json"), t)?;
+            write_json(&CheckpointDir(dir).policy(), t)?;
         }
         Ok(())
     }
@@ -169,7 +170,7 @@ impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
         let (ema_model, saved_cfg, _) = load_checkpoint::<B::InnerBackend>(dir, device)?;
         if &saved_cfg != self.cfg {
             return Err(PolicyError::Checkpoint {
-                file: dir.join("config.json").display().to_string(),
+                file: CheckpointDir(dir).config().display().to_string(),
                 message: "the run was started with another policy config".into(),
             });
         }
