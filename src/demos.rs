@@ -127,8 +127,12 @@ pub enum DemoError {
     Robot(#[from] crate::robot::RobotError),
     #[error(transparent)]
     Rollout(#[from] crate::rollout::RolloutError),
-    #[error("cannot create output directory {dir}: {message}")]
-    Io { dir: String, message: String },
+    #[error("cannot create output directory {}: {source}", dir.display())]
+    Io {
+        dir: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("demonstration {index} reached {rounds}/{wanted} successful rounds in the {seconds} s limit")]
     TooSlow {
         index: usize,
@@ -179,9 +183,9 @@ pub fn generate(
     out: &Path,
     mut progress: impl FnMut(usize, &TaskStats),
 ) -> Result<DemoSummary, DemoError> {
-    std::fs::create_dir_all(out).map_err(|e| DemoError::Io {
-        dir: out.display().to_string(),
-        message: e.to_string(),
+    std::fs::create_dir_all(out).map_err(|source| DemoError::Io {
+        dir: out.to_path_buf(),
+        source,
     })?;
     let mut summary = DemoSummary::default();
     let start = Instant::now();

@@ -19,13 +19,14 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::control::{PolicyController, Uncommanded};
-use crate::hardware::decorators::DryRun;
+use crate::hardware::decorators::{DryRun, WithCamera};
 use crate::hardware::gr1::{self, Gr1Config, HandsConfig};
-use crate::hardware::realsense::{self, RealSenseConfig, WithCamera};
+use crate::hardware::realsense::{self, RealSenseConfig};
 use crate::hardware::watchdog::{TripReason, WatchdogEvent};
 use crate::hardware::{
-    ControlLoop, Controller, DepthCamera, GroundTruth, HalError, JointState, MotorPower,
-    RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog, WatchdogConfig,
+    ControlLoop, Controller, ControllerError, DepthCamera, GroundTruth, HalError, JointState,
+    MotorPower, RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog,
+    WatchdogConfig,
 };
 use crate::policy::Policy;
 use crate::record::EpisodeMeta;
@@ -35,6 +36,7 @@ use crate::scene::Scene;
 use crate::sensor::{L515Mode, NoiseConfig, SimCamera, View};
 use crate::sim::{SimConfig, Simulator};
 use crate::util::rng::Rng;
+use crate::util::InvalidConfig;
 
 /// The embedded default configuration (`idp3 deploy` without `--config`), documented field by
 /// field; a `--config` file overrides any subset.
@@ -157,6 +159,12 @@ impl Default for DeployConfig {
 pub enum DeployError {
     #[error("deploy config {file}: {message}")]
     Config { file: String, message: String },
+    #[error("deploy config {file}: {source}")]
+    Invalid {
+        file: String,
+        #[source]
+        source: InvalidConfig,
+    },
     #[error("cannot load the policy from {dir}: {message}")]
     Policy { dir: String, message: String },
     #[error(transparent)]
@@ -178,9 +186,9 @@ impl DeployConfig {
             file: file.into(),
             message: e.to_string().trim_end().to_string(),
         })?;
-        c.validate().map_err(|message| DeployError::Config {
+        c.validate().map_err(|source| DeployError::Invalid {
             file: file.into(),
-            message,
+            source,
         })?;
         Ok(c)
     }
@@ -194,23 +202,26 @@ impl DeployConfig {
         Self::parse(&text, &file)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         if !(self.control_period > 0.0 && self.control_period.is_finite()) {
-            return Err(format!(
-                "`control_period` = {}: must be positive",
-                self.control_period
+            return Err(InvalidConfig::new(
+                "control_period",
+                self.control_period,
+                "must be positive",
             ));
         }
         if !(self.startup_seconds >= 0.0 && self.startup_seconds.is_finite()) {
-            return Err(format!(
-                "`startup_seconds` = {}: must be >= 0",
-                self.startup_seconds
+            return Err(InvalidConfig::new(
+                "startup_seconds",
+                self.startup_seconds,
+                "must be >= 0",
             ));
         }
         if self.robot.ip.parse::<std::net::IpAddr>().is_err() {
-            return Err(format!(
-                "`robot.ip` = \"{}\": not an IP address",
-                self.robot.ip
+            return Err(InvalidConfig::new(
+                "robot.ip",
+                format!("\"{}\"", self.robot.ip),
+                "not an IP address",
             ));
         }
         for (field, v) in [
@@ -219,7 +230,11 @@ impl DeployConfig {
         ] {
             if let Some(a) = v {
                 if a.parse::<std::net::SocketAddr>().is_err() {
-                    return Err(format!("`{field}` = \"{a}\": not an ip:port address"));
+                    return Err(InvalidConfig::new(
+                        field,
+                        format!("\"{a}\""),
+                        "not an ip:port address",
+                    ));
                 }
             }
         }
@@ -229,27 +244,30 @@ impl DeployConfig {
                 ("pd_control_kd", &g.pd_control_kd),
             ] {
                 if v.len() != 32 {
-                    return Err(format!(
-                        "`robot.gains.{field}` has {} values; the robot has 32 joints",
-                        v.len()
+                    return Err(InvalidConfig::new(
+                        format!("robot.gains.{field}"),
+                        format!("{v:?}"),
+                        format!("has {} values; the robot has 32 joints", v.len()),
                     ));
                 }
                 if let Some(i) = v.iter().position(|x| !(*x >= 0.0 && x.is_finite())) {
-                    return Err(format!(
-                        "`robot.gains.{field}[{i}]` = {}: gains are finite and >= 0",
-                        v[i]
+                    return Err(InvalidConfig::new(
+                        format!("robot.gains.{field}[{i}]"),
+                        v[i],
+                        "gains are finite and >= 0",
                     ));
                 }
             }
         }
-        self.watchdog
-            .validate()
-            .map_err(|e| format!("[watchdog] {e}"))?;
-        let model = RobotModel::default_gr1().map_err(|e| e.to_string())?;
-        let layout = JointLayout::state32(&model).map_err(|e| e.to_string())?;
+        self.watchdog.validate().map_err(|e| e.within("watchdog"))?;
+        let limits = |e: &dyn std::fmt::Display| {
+            InvalidConfig::new("limits", "the GR1's joint limits", e.to_string())
+        };
+        let model = RobotModel::default_gr1().map_err(|e| limits(&e))?;
+        let layout = JointLayout::state32(&model).map_err(|e| limits(&e))?;
         crate::hardware::safety::resolve_limits(&layout, &self.safety(), "deploy")
             .map(|_| ())
-            .map_err(|e| format!("[limits] {e}"))
+            .map_err(|e| limits(&e))
     }
 
     /// The safety-layer configuration these limits give.
@@ -339,7 +357,12 @@ impl Controller for StartupRamp {
         self.from = state.positions.clone();
     }
 
-    fn act(&mut self, tick: u64, _time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        tick: u64,
+        _time: f64,
+        _state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         let s = ((tick + 1) as f32 / self.ticks.max(1) as f32).min(1.0);
         Ok(self
             .from

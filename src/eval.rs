@@ -119,8 +119,12 @@ pub enum EvalError {
     Sensor(#[from] crate::sensor::SensorError),
     #[error(transparent)]
     Robot(#[from] crate::robot::RobotError),
-    #[error("cannot write {file}: {message}")]
-    Io { file: String, message: String },
+    #[error("cannot write {}: {source}", file.display())]
+    Io {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error(transparent)]
     Record(#[from] crate::record::RecordError),
     #[error(transparent)]
@@ -237,9 +241,9 @@ pub fn evaluate_controller(
     out: &Path,
     mut progress: impl FnMut(usize, u64, &TaskStats),
 ) -> Result<EvalSummary, EvalError> {
-    let io = |p: &Path, e: std::io::Error| EvalError::Io {
-        file: p.display().to_string(),
-        message: e.to_string(),
+    let io = |p: &Path, source: std::io::Error| EvalError::Io {
+        file: p.to_path_buf(),
+        source,
     };
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let records = EvalDir(out).episodes();

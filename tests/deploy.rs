@@ -79,7 +79,7 @@ fn config_errors_name_file_and_field() {
     .unwrap_err();
     assert!(
         e.to_string()
-            .contains("`robot.gains.pd_control_kp` has 1 values"),
+            .contains("`robot.gains.pd_control_kp` = [0.2]: has 1 values"),
         "{e}"
     );
     let e = DeployConfig::parse(

@@ -6,8 +6,9 @@
 use std::io::Cursor;
 
 use idp3::deploy::{self, DeployConfig};
+use idp3::hardware::decorators::WithCamera;
 use idp3::hardware::realsense::{
-    self, pick_l515, read_frame, CameraError, RawFrame, StreamCamera, WithCamera, L515_DEPTH_SCALE,
+    self, pick_l515, read_frame, CameraError, RawFrame, StreamCamera, L515_DEPTH_SCALE,
 };
 use idp3::hardware::{Clock, DepthCamera};
 use idp3::sensor::pointcloud::egocentric_cloud;

@@ -12,11 +12,12 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use idp3::deploy::{self, BackendKind, DeployConfig, DeployOptions};
+use idp3::hardware::decorators::WithCamera;
+use idp3::hardware::gr1::inspire::{self, HandLink, UdpHand};
+use idp3::hardware::gr1::msgpack::{self, Value};
+use idp3::hardware::gr1::protocol::{Gains, Topics};
 use idp3::hardware::gr1::{Gr1Backend, Gr1Config, Gr1Transport, TransportError};
-use idp3::hardware::gr1_protocol::{Gains, Topics};
-use idp3::hardware::inspire::{self, HandLink, UdpHand};
-use idp3::hardware::msgpack::{self, Value};
-use idp3::hardware::realsense::{self, RawFrame, StreamCamera, WithCamera};
+use idp3::hardware::realsense::{self, RawFrame, StreamCamera};
 use idp3::hardware::{
     HalError, JointCommander, JointStateReader, ManualClock, MotorPower, PowerState,
 };
@@ -479,7 +480,7 @@ fn topics_follow_the_namespace() {
 #[cfg(feature = "gr1")]
 #[test]
 fn zenoh_loopback_stand_in_server() {
-    use idp3::hardware::gr1_zenoh::{StandInServer, ZenohTransport};
+    use idp3::hardware::gr1::zenoh_transport::{StandInServer, ZenohTransport};
     use idp3::hardware::WallClock;
 
     let port = {

@@ -4,11 +4,11 @@
 //! ndarray map, the Inspire frame layout of reference section 3.7); a cross-check against Python's
 //! `msgpack` + `msgpack_numpy` runs where those are installed and says it skipped otherwise.
 
-use idp3::hardware::gr1_protocol::{
+use idp3::hardware::gr1::inspire::{self, InspireError};
+use idp3::hardware::gr1::msgpack::{self, MsgpackError, Value};
+use idp3::hardware::gr1::protocol::{
     self, CommandUnits, ControlMode, Gains, Gr1Command, Topics, UpperBody,
 };
-use idp3::hardware::inspire::{self, InspireError};
-use idp3::hardware::msgpack::{self, MsgpackError, Value};
 use idp3::robot::layout::STATE_CHANNELS;
 
 fn hex(s: &str) -> Vec<u8> {
@@ -140,7 +140,7 @@ fn a_32_joint_command_is_an_ndarray_with_bin16_data() {
     let mut state = legs_deg.clone();
     state.extend((0..20).map(|i| -(i as f64)));
     let payload = msgpack::encode(&msgpack::ndarray_f64(&state));
-    let decoded = gr1_protocol::decode_joint_state("gr/joint/position", &payload).unwrap();
+    let decoded = protocol::decode_joint_state("gr/joint/position", &payload).unwrap();
     assert_eq!(decoded.legs.degrees().to_vec(), legs_deg);
     assert!((decoded.upper_rad[1] - (-1.0f64).to_radians()).abs() < 1e-15);
 
@@ -170,7 +170,7 @@ fn a_32_joint_command_is_an_ndarray_with_bin16_data() {
 #[test]
 fn state_payload_errors_name_topic_and_joint() {
     let short = msgpack::encode(&msgpack::f64_array(&[0.0; 31]));
-    let e = gr1_protocol::decode_joint_state("gr/joint/position", &short).unwrap_err();
+    let e = protocol::decode_joint_state("gr/joint/position", &short).unwrap_err();
     assert_eq!(
         e.to_string(),
         "topic gr/joint/position: 31 values, the robot has 32 joints"
@@ -178,7 +178,7 @@ fn state_payload_errors_name_topic_and_joint() {
     let mut v = vec![0.0; 32];
     v[21] = f64::NAN;
     let nan = msgpack::encode(&msgpack::ndarray_f64(&v));
-    let e = gr1_protocol::decode_joint_state("gr/joint/position", &nan).unwrap_err();
+    let e = protocol::decode_joint_state("gr/joint/position", &nan).unwrap_err();
     assert!(
         e.to_string().contains("joint 21 ('left_elbow_pitch')"),
         "{e}"
@@ -188,14 +188,14 @@ fn state_payload_errors_name_topic_and_joint() {
 #[test]
 fn the_robot_joint_mapping_matches_our_state_channels() {
     for (i, name) in STATE_CHANNELS.iter().enumerate().take(20) {
-        assert_eq!(gr1_protocol::robot_index(name), Some(12 + i), "{name}");
+        assert_eq!(protocol::robot_index(name), Some(12 + i), "{name}");
     }
     for name in &STATE_CHANNELS[20..] {
-        assert_eq!(gr1_protocol::robot_index(name), None, "{name}");
+        assert_eq!(protocol::robot_index(name), None, "{name}");
     }
-    assert_eq!(gr1_protocol::robot_index("left_knee_pitch"), None);
-    assert!((0..12).all(gr1_protocol::is_leg));
-    assert!(!(12..32).any(gr1_protocol::is_leg));
+    assert_eq!(protocol::robot_index("left_knee_pitch"), None);
+    assert!((0..12).all(protocol::is_leg));
+    assert!(!(12..32).any(protocol::is_leg));
 }
 
 #[test]
@@ -208,10 +208,10 @@ fn topics_and_services() {
     assert_eq!(t.gains(), "gr/control/gains");
     assert_eq!(t.modes(), "gr/control/modes");
     assert_eq!(t.info(), "gr/robot/info");
-    assert_eq!(gr1_protocol::encode_enable(true), hex("a2 4f4e"));
-    assert_eq!(gr1_protocol::encode_enable(false), hex("a3 4f4646"));
+    assert_eq!(protocol::encode_enable(true), hex("a2 4f4e"));
+    assert_eq!(protocol::encode_enable(false), hex("a3 4f4646"));
     // 12 legs at NONE (0), 20 upper joints at POSITION (4): array16 is not needed for 32 elements.
-    let modes = gr1_protocol::encode_modes(ControlMode::Position);
+    let modes = protocol::encode_modes(ControlMode::Position);
     let mut golden = hex("dc 0020");
     golden.extend([0u8; 12]);
     golden.extend([4u8; 20]);
@@ -372,5 +372,5 @@ print(msgpack.packb("OFF").hex())
         msgpack::encode(&msgpack::decode(&hex(lines[1])).unwrap()),
         hex(lines[1])
     );
-    assert_eq!(gr1_protocol::encode_enable(false), hex(lines[2]));
+    assert_eq!(protocol::encode_enable(false), hex(lines[2]));
 }

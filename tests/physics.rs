@@ -2,7 +2,8 @@
 
 use idp3::bench::sim::reaching_run;
 use idp3::hardware::{
-    ControlLoop, Controller, JointState, SafetyConfig, SafetyEvent, SafetyLayer, SimBackend,
+    ControlLoop, Controller, ControllerError, JointState, SafetyConfig, SafetyEvent, SafetyLayer,
+    SimBackend,
 };
 use idp3::robot::{JointLayout, RobotModel};
 use idp3::scene::Scene;
@@ -76,7 +77,12 @@ struct Hold {
 
 impl Controller for Hold {
     fn reset(&mut self, _state: &JointState) {}
-    fn act(&mut self, _tick: u64, _time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        _tick: u64,
+        _time: f64,
+        _state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         Ok(self.target.clone())
     }
 }

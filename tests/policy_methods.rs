@@ -309,7 +309,10 @@ fn configs_are_tagged_and_their_errors_named() {
     let e = PolicyConfig::parse(&v.to_string(), true, "crop.json")
         .unwrap_err()
         .to_string();
-    assert!(e.contains("crop_size 500"), "{e}");
+    assert!(
+        e.contains("crop.json") && e.contains("`dp.crop_size` = 500"),
+        "{e}"
+    );
     // A dataset without the images DP needs.
     let mut d = data();
     d.images = None;

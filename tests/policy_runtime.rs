@@ -177,7 +177,9 @@ fn bad_observations_are_named() {
     .is_err());
     let mut bad = cfg.clone();
     bad.horizon = 14;
-    assert!(bad.validate().unwrap_err().contains("divisible by 4"));
+    let e = bad.validate().unwrap_err();
+    assert_eq!((e.field.as_str(), e.value.as_str()), ("horizon", "14"));
+    assert!(e.reason.contains("divisible by 4"), "{e}");
 }
 
 struct First(Option<f32>);

@@ -73,7 +73,7 @@ pub fn run(
     train_batch: usize,
     iters: usize,
 ) -> Result<PolicyBench, String> {
-    cfg.validate()?;
+    cfg.validate().map_err(|e| e.to_string())?;
     type B = Autodiff<Flex>;
     let device = Default::default();
     let mut rng = Rng::new(0);
@@ -364,7 +364,7 @@ pub fn run_dp(
     train_batch: usize,
     iters: usize,
 ) -> Result<PolicyBench, String> {
-    cfg.validate()?;
+    cfg.validate().map_err(|e| e.to_string())?;
     type B = Autodiff<Flex>;
     let device = Default::default();
     let mut rng = Rng::new(0);

@@ -3,7 +3,7 @@
 //! vision (the negative control of every table: a policy that ignores where the cup is).
 
 use super::Agent;
-use crate::hardware::{Controller, JointState};
+use crate::hardware::{Controller, ControllerError, JointState};
 use crate::policy::PolicyInputs;
 use crate::record::RgbImage;
 use crate::sim::task::Task;
@@ -30,7 +30,12 @@ impl<A: Agent> Controller for Blind<A> {
         self.inner.reset(state);
     }
 
-    fn act(&mut self, tick: u64, time: f64, state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        tick: u64,
+        time: f64,
+        state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         // The frozen frame stands in for every later one the inner agent asks for.
         if let (Some(_), Some((points, image))) = (self.inner.wants(), &self.first) {
             self.inner.see(points.clone(), image.clone());
@@ -57,7 +62,11 @@ impl<A: Agent> Agent for Blind<A> {
         self.inner.wants_ground_truth()
     }
 
-    fn perceive(&mut self, sim: &Simulator, task: Option<&dyn Task>) -> Result<(), String> {
+    fn perceive(
+        &mut self,
+        sim: &Simulator,
+        task: Option<&dyn Task>,
+    ) -> Result<(), ControllerError> {
         self.inner.perceive(sim, task)
     }
 }

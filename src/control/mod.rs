@@ -16,7 +16,7 @@ pub use policy::{PolicyController, Uncommanded};
 pub use reaching::ReachingTrajectory;
 pub use replay::{ReplayController, ReplayError};
 
-use crate::hardware::Controller;
+use crate::hardware::{Controller, ControllerError};
 use crate::policy::PolicyInputs;
 use crate::record::RgbImage;
 use crate::sim::task::Task;
@@ -42,7 +42,11 @@ pub trait Agent: Controller {
     }
 
     /// The simulator's ground truth (and the task monitor, when there is one) before this tick.
-    fn perceive(&mut self, _sim: &Simulator, _task: Option<&dyn Task>) -> Result<(), String> {
+    fn perceive(
+        &mut self,
+        _sim: &Simulator,
+        _task: Option<&dyn Task>,
+    ) -> Result<(), ControllerError> {
         Ok(())
     }
 }

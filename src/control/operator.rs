@@ -7,7 +7,7 @@
 use rapier3d::math::{Pose, Vector};
 
 use super::Agent;
-use crate::hardware::{Controller, JointState};
+use crate::hardware::{Controller, ControllerError, JointState};
 use crate::robot::{JointLayout, LinkId, RobotModel, Side};
 use crate::sim::task::{self, Task, TaskKind};
 use crate::sim::Simulator;
@@ -86,16 +86,21 @@ impl Controller for OperatorController {
         self.retarget.reset();
     }
 
-    fn act(&mut self, _tick: u64, time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        _tick: u64,
+        time: f64,
+        _state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         let p = self
             .perception
             .take()
-            .ok_or("no perception for this tick")?;
+            .ok_or(ControllerError::Missing("no perception for this tick"))?;
         let human = self.operator.act(p);
         let out = self
             .retarget
             .step(time, &human, &self.q_full, self.root)
-            .map_err(|e| e.to_string())?;
+            .map_err(ControllerError::failed)?;
         let mut action = out.action;
         let (side, twist) = self.operator.twist();
         if twist != 0.0 {
@@ -125,8 +130,14 @@ impl Agent for OperatorController {
         true
     }
 
-    fn perceive(&mut self, sim: &Simulator, task: Option<&dyn Task>) -> Result<(), String> {
-        let task = task.ok_or("the scripted operator needs a task monitor")?;
+    fn perceive(
+        &mut self,
+        sim: &Simulator,
+        task: Option<&dyn Task>,
+    ) -> Result<(), ControllerError> {
+        let task = task.ok_or(ControllerError::Missing(
+            "the scripted operator needs a task monitor",
+        ))?;
         let scene = task.scene(sim);
         let object = scene.object;
         let holder = task::holder(sim, object);

@@ -6,7 +6,7 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use crate::hardware::{Controller, JointState};
+use crate::hardware::{Controller, ControllerError, JointState};
 use crate::policy::{Observation, Policy};
 use crate::record::RgbImage;
 use crate::robot::JointLayout;
@@ -96,30 +96,39 @@ impl Controller for PolicyController<'_> {
         };
     }
 
-    fn act(&mut self, _tick: u64, _time: f64, state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        _tick: u64,
+        _time: f64,
+        state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         let frame = self.frame.take();
         if self.queue.is_empty() {
-            let (points, image) = frame.ok_or("no camera frame for a policy call")?;
+            let (points, image) = frame.ok_or(ControllerError::Missing(
+                "no camera frame for a policy call",
+            ))?;
             let obs = Observation {
                 points,
                 state: state.positions.clone(),
                 image,
             };
             let t0 = Instant::now();
-            let chunk = self.policy.act(&obs).map_err(|e| e.to_string())?;
+            let chunk = self.policy.act(&obs).map_err(ControllerError::failed)?;
             let ms = t0.elapsed().as_secs_f64() * 1e3;
             self.calls += 1;
             self.ms_sum += ms;
             self.ms_max = self.ms_max.max(ms);
             if chunk.is_empty() {
-                return Err("the policy returned an empty action chunk".into());
+                return Err(ControllerError::Output(
+                    "the policy returned an empty action chunk".into(),
+                ));
             }
             if let Some(a) = chunk.iter().find(|a| a.len() != self.action_layout.len()) {
-                return Err(format!(
+                return Err(ControllerError::Output(format!(
                     "the policy emits {}-d actions; the action layout has {}",
                     a.len(),
                     self.action_layout.len()
-                ));
+                )));
             }
             self.queue.extend(chunk);
         } else if let Some((points, image)) = frame {
@@ -129,9 +138,12 @@ impl Controller for PolicyController<'_> {
                     state: state.positions.clone(),
                     image,
                 })
-                .map_err(|e| e.to_string())?;
+                .map_err(ControllerError::failed)?;
         }
-        let action = self.queue.pop_front().ok_or("empty action queue")?;
+        let action = self
+            .queue
+            .pop_front()
+            .ok_or(ControllerError::Missing("empty action queue"))?;
         let mut targets = self.rest.clone();
         self.action_layout
             .scatter_into(&action, &self.state_layout, &mut targets);

@@ -2,7 +2,7 @@
 //! with both hands well above the table, the head looking around and the hands opening and closing.
 //! `idp3 sim` and `idp3 bench sim` use it to measure speed and servo tracking without contact.
 
-use crate::hardware::{Controller, JointState};
+use crate::hardware::{Controller, ControllerError, JointState};
 use crate::robot::JointLayout;
 use crate::util::rng::Rng;
 
@@ -97,7 +97,12 @@ impl Controller for ReachingTrajectory {
         self.waypoints.clear();
     }
 
-    fn act(&mut self, tick: u64, _time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        tick: u64,
+        _time: f64,
+        _state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         // Targets for the end of this tick: the servo ramps towards them over the period.
         Ok(self.at((tick + 1) as f64 * self.period))
     }

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use super::Agent;
-use crate::hardware::{Controller, JointState};
+use crate::hardware::{Controller, ControllerError, JointState};
 use crate::record::RecordError;
 use crate::robot::JointLayout;
 
@@ -79,9 +79,17 @@ impl Controller for ReplayController {
         self.next = 0;
     }
 
-    fn act(&mut self, _tick: u64, _time: f64, _state: &JointState) -> Result<Vec<f32>, String> {
+    fn act(
+        &mut self,
+        _tick: u64,
+        _time: f64,
+        _state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError> {
         let i = self.next.min(self.actions.len().saturating_sub(1));
-        let action = self.actions.get(i).ok_or("nothing to replay")?;
+        let action = self
+            .actions
+            .get(i)
+            .ok_or(ControllerError::Missing("nothing to replay"))?;
         self.next += 1;
         let mut targets = vec![0.0f32; self.state_layout.len()];
         self.action_layout

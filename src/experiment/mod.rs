@@ -36,8 +36,12 @@ pub const QUICK_EXPERIMENT_NAME: &str = "experiments/quick.toml (embedded)";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
-    #[error("cannot read experiment file {file}: {message}")]
-    Io { file: String, message: String },
+    #[error("cannot read experiment file {}: {source}", file.display())]
+    Io {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("malformed experiment file {file}: {message}")]
     Parse { file: String, message: String },
     #[error("invalid experiment file {file}: `{field}` = {value}: {reason}")]
@@ -256,9 +260,9 @@ pub struct Experiment {
 impl Experiment {
     /// Reads and validates an experiment file; scene paths resolve against its directory.
     pub fn load(path: &Path) -> Result<(Self, PathBuf), ExperimentError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ExperimentError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
+        let text = std::fs::read_to_string(path).map_err(|source| ExperimentError::Io {
+            file: path.to_path_buf(),
+            source,
         })?;
         let base = path
             .parent()

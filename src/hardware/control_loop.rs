@@ -11,7 +11,35 @@ pub trait Controller {
     /// Called once before the first tick with the measured state.
     fn reset(&mut self, state: &JointState);
     /// Joint targets (the backend's layout) for tick `tick` at backend time `time`.
-    fn act(&mut self, tick: u64, time: f64, state: &JointState) -> Result<Vec<f32>, String>;
+    fn act(
+        &mut self,
+        tick: u64,
+        time: f64,
+        state: &JointState,
+    ) -> Result<Vec<f32>, ControllerError>;
+}
+
+/// Why a controller gave no targets this tick. The HAL knows no policy or teleoperation types,
+/// so their errors travel boxed, with their cause chain intact.
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    /// Something the controller needs before this tick was not given (a camera frame, the
+    /// ground truth the scripted operator perceives, a task monitor).
+    #[error("{0}")]
+    Missing(&'static str),
+    /// What the controller produced does not fit the robot (an empty chunk, another width).
+    #[error("{0}")]
+    Output(String),
+    /// The controller's own machinery failed (the policy, the IK, the retargeting).
+    #[error(transparent)]
+    Failed(Box<dyn std::error::Error + Send + Sync>),
+}
+
+impl ControllerError {
+    /// A failure of the controller's machinery, cause kept.
+    pub fn failed(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self::Failed(Box::new(e))
+    }
 }
 
 /// What happened in one tick, handed to the loop's observer (recorders, monitors).
@@ -97,7 +125,7 @@ impl ControlLoop {
         let time = backend.now();
         let requested = controller
             .act(tick, time, &state)
-            .map_err(|message| HalError::Controller { tick, message })?;
+            .map_err(|source| HalError::Controller { tick, source })?;
         backend.command_positions(&requested)?;
         let sent = backend
             .last_target()

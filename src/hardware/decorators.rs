@@ -1,6 +1,7 @@
 //! Small backend decorators: [`Recording`] logs everything that reaches the backend it wraps (the
-//! tests assert on it; a deployment can keep it as an audit trail), and [`DryRun`] reads from the
-//! backend but prints the commands it would send instead of sending them.
+//! tests assert on it; a deployment can keep it as an audit trail), [`DryRun`] reads from the
+//! backend but prints the commands it would send instead of sending them, and [`WithCamera`] adds
+//! a streamed camera to a body backend (the GR1 and its head L515 are separate devices).
 
 use std::io::Write;
 use std::sync::{Arc, Mutex};
@@ -248,6 +249,99 @@ impl<B: super::GroundTruth> super::GroundTruth for Recording<B> {
 }
 
 impl<B: super::GroundTruth> super::GroundTruth for DryRun<B> {
+    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
+        self.inner.ground_truth()
+    }
+    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
+        self.inner.ground_truth_mut()
+    }
+}
+
+/// A camera that streams on its own: its latest frame whenever asked. The RealSense helper
+/// process is one ([`super::realsense::StreamCamera`]).
+pub trait StreamingCamera {
+    fn name(&self) -> &str;
+    /// The latest frame, stamped on the caller's clock: `now` is that clock's time, and the
+    /// frame's stamp is `now` less the frame's age.
+    fn latest_frame(&mut self, now: f64) -> Result<DepthFrame, String>;
+}
+
+/// A body backend plus a streamed camera: one backend for the control loop. Frames are stamped
+/// on the body's clock by their arrival time.
+pub struct WithCamera<B, C> {
+    pub inner: B,
+    pub camera: C,
+}
+
+impl<B: RobotBackend, C> JointStateReader for WithCamera<B, C> {
+    fn read_joint_state(&mut self) -> Result<JointState, HalError> {
+        self.inner.read_joint_state()
+    }
+}
+
+impl<B: RobotBackend, C> JointCommander for WithCamera<B, C> {
+    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
+        self.inner.command_positions(targets)
+    }
+}
+
+impl<B: RobotBackend, C> Clock for WithCamera<B, C> {
+    fn now(&self) -> f64 {
+        self.inner.now()
+    }
+    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
+        self.inner.wait_until(t)
+    }
+}
+
+impl<B: RobotBackend, C> RobotBackend for WithCamera<B, C> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn layout(&self) -> &JointLayout {
+        self.inner.layout()
+    }
+}
+
+impl<B: RobotBackend + MotorPower, C> MotorPower for WithCamera<B, C> {
+    fn enable(&mut self) -> Result<(), HalError> {
+        self.inner.enable()
+    }
+    fn hold(&mut self) -> Result<(), HalError> {
+        self.inner.hold()
+    }
+    fn disable(&mut self) -> Result<(), HalError> {
+        self.inner.disable()
+    }
+    fn power(&self) -> PowerState {
+        self.inner.power()
+    }
+}
+
+impl<B: RobotBackend, C: StreamingCamera> DepthCamera for WithCamera<B, C> {
+    fn camera_names(&self) -> Vec<String> {
+        vec![self.camera.name().to_string()]
+    }
+
+    fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
+        if camera != self.camera.name() {
+            return Err(HalError::NoSuchCamera {
+                backend: self.inner.name().into(),
+                camera: camera.into(),
+                available: self.camera.name().to_string(),
+            });
+        }
+        let now = self.inner.now();
+        self.camera
+            .latest_frame(now)
+            .map_err(|e| HalError::Backend {
+                backend: self.inner.name().into(),
+                message: format!("camera '{camera}': {e}"),
+            })
+    }
+}
+
+impl<B: super::GroundTruth, C> super::GroundTruth for WithCamera<B, C> {
     fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
         self.inner.ground_truth()
     }

@@ -20,19 +20,16 @@
 //! command, [`watchdog::Watchdog`] stops on stale inputs, [`decorators::Recording`] logs what
 //! reaches the backend and [`decorators::DryRun`] prints commands instead of sending them.
 //!
-//! Backends: [`SimBackend`] and [`gr1::Gr1Backend`] (the Fourier robot server over a
-//! [`gr1::Gr1Transport`], zenoh behind the `gr1` feature, plus the Inspire hands over UDP).
-//! Protocol codecs ([`msgpack`], [`gr1_protocol`], [`inspire`], [`realsense`]'s frame stream) are
-//! always compiled so CI tests them byte for byte.
+//! Backends: [`SimBackend`] here, and one folder per device: [`gr1`] (the Fourier robot server
+//! over a [`gr1::Gr1Transport`], zenoh behind the `gr1` feature, its [`gr1::msgpack`] and
+//! [`gr1::protocol`] codecs, the Inspire hands over UDP in [`gr1::inspire`]) and [`realsense`]
+//! (the L515 frame stream from a helper process). [`decorators::WithCamera`] joins a body and a
+//! streamed camera into one backend. The protocol codecs are always compiled so CI tests them
+//! byte for byte.
 
 pub mod control_loop;
 pub mod decorators;
 pub mod gr1;
-pub mod gr1_protocol;
-#[cfg(feature = "gr1")]
-pub mod gr1_zenoh;
-pub mod inspire;
-pub mod msgpack;
 pub mod realsense;
 pub mod safety;
 pub mod sim_backend;
@@ -40,7 +37,7 @@ pub mod watchdog;
 
 use crate::robot::JointLayout;
 
-pub use control_loop::{ControlLoop, Controller, LoopSummary, TickRecord};
+pub use control_loop::{ControlLoop, Controller, ControllerError, LoopSummary, TickRecord};
 pub use safety::{SafetyConfig, SafetyEvent, SafetyLayer};
 pub use sim_backend::SimBackend;
 pub use watchdog::{Watchdog, WatchdogConfig};
@@ -54,8 +51,12 @@ pub enum HalError {
     NonFiniteTarget { channel: String, value: f32 },
     #[error("command has {got} values; the backend's layout has {expected}")]
     WidthMismatch { expected: usize, got: usize },
-    #[error("controller failed at tick {tick}: {message}")]
-    Controller { tick: u64, message: String },
+    #[error("controller failed at tick {tick}: {source}")]
+    Controller {
+        tick: u64,
+        #[source]
+        source: ControllerError,
+    },
     #[error("backend '{backend}': connection lost: {message}")]
     Disconnected { backend: String, message: String },
     #[error("backend '{backend}': the motors are disabled")]

@@ -8,6 +8,7 @@
 //! velocity limits Fourier's own GR1T2 teleoperation uses (reference section 1.7) on top of the
 //! URDF ones, and half the URDF speed per tick.
 
+use crate::util::InvalidConfig;
 use serde::{Deserialize, Serialize};
 
 use super::{Clock, HalError, JointCommander, JointState, JointStateReader, RobotBackend};
@@ -91,20 +92,27 @@ impl SafetyConfig {
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         if !(self.period > 0.0 && self.period.is_finite()) {
-            return Err(format!("`period` = {}: must be positive", self.period));
+            return Err(InvalidConfig::new(
+                "period",
+                self.period,
+                "must be positive",
+            ));
         }
         if !(self.speed_fraction > 0.0 && self.speed_fraction <= 1.0) {
-            return Err(format!(
-                "`speed_fraction` = {}: must be in (0, 1]",
-                self.speed_fraction
+            return Err(InvalidConfig::new(
+                "speed_fraction",
+                self.speed_fraction,
+                "must lie in (0, 1]",
             ));
         }
         for (name, v) in &self.velocity_overrides {
             if !(*v > 0.0 && v.is_finite()) {
-                return Err(format!(
-                    "`velocity_overrides` for '{name}' = {v}: must be positive"
+                return Err(InvalidConfig::new(
+                    format!("velocity_overrides.{name}"),
+                    v,
+                    "must be positive",
                 ));
             }
         }

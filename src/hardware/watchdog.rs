@@ -13,6 +13,7 @@
 //!
 //! [`safe_stop`] is the same hold-then-disable for Ctrl-C and a lost connection.
 
+use crate::util::InvalidConfig;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
@@ -52,21 +53,24 @@ impl Default for WatchdogConfig {
 }
 
 impl WatchdogConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         for (name, v) in [
             ("state_max_age", self.state_max_age),
             ("frame_max_age", self.frame_max_age),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!(
-                    "`{name}` = {v}: must be a positive number of seconds"
+                return Err(InvalidConfig::new(
+                    name,
+                    v,
+                    "must be a positive number of seconds",
                 ));
             }
         }
         if !(self.clock_tolerance >= 0.0) {
-            return Err(format!(
-                "`clock_tolerance` = {}: must be >= 0",
-                self.clock_tolerance
+            return Err(InvalidConfig::new(
+                "clock_tolerance",
+                self.clock_tolerance,
+                "must be >= 0",
             ));
         }
         Ok(())

@@ -11,6 +11,7 @@
 //! fields. Unknown fields and unknown types are errors that name them.
 
 use crate::run_dir::{CheckpointDir, RunDir};
+use crate::util::InvalidConfig;
 use std::path::Path;
 
 use burn::backend::{Autodiff, Flex};
@@ -123,12 +124,13 @@ impl PolicyConfig {
         }
     }
 
-    pub fn validate(&self) -> Result<(), PolicyError> {
+    /// The method's checks; the field is named under the method (`dp.crop_size`).
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         match self {
             PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => c.validate(),
             PolicyConfig::Dp(c) => c.validate(),
         }
-        .map_err(|m| PolicyError::Config(format!("{}: {m}", self.method().name())))
+        .map_err(|e| e.within(self.method().name()))
     }
 
     /// (horizon, n_obs_steps, n_action_steps, action_dim, state_dim).
@@ -165,8 +167,10 @@ impl PolicyConfig {
         } else {
             PolicyConfig::Idp3(serde_json::from_value(value).map_err(|e| bad_file(file, e))?)
         };
-        cfg.validate()
-            .map_err(|e| PolicyError::Config(format!("{file}: {e}")))?;
+        cfg.validate().map_err(|source| PolicyError::ConfigFile {
+            file: file.to_string(),
+            source,
+        })?;
         Ok(cfg)
     }
 

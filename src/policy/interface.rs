@@ -43,6 +43,20 @@ pub enum PolicyError {
     Observation(String),
     #[error("invalid policy config: {0}")]
     Config(String),
+    #[error("invalid policy config: {0}")]
+    Invalid(#[from] crate::util::InvalidConfig),
+    #[error("invalid policy config {file}: {source}")]
+    ConfigFile {
+        file: String,
+        #[source]
+        source: crate::util::InvalidConfig,
+    },
+    #[error("checkpoint {}: {source}", file.display())]
+    CheckpointConfig {
+        file: std::path::PathBuf,
+        #[source]
+        source: crate::util::InvalidConfig,
+    },
     #[error(transparent)]
     Pretrained(#[from] PretrainedError),
     #[error(transparent)]

@@ -37,8 +37,12 @@ impl Side {
 /// Errors from reading or querying a robot description.
 #[derive(Debug, thiserror::Error)]
 pub enum RobotError {
-    #[error("cannot read robot description {file}: {message}")]
-    Io { file: String, message: String },
+    #[error("cannot read robot description {}: {source}", file.display())]
+    Io {
+        file: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("malformed URDF {file}: {message}")]
     Urdf { file: String, message: String },
     #[error("invalid URDF {file}: {item}: {message}")]

@@ -160,9 +160,9 @@ impl RobotModel {
     }
 
     pub fn from_file(path: &Path) -> Result<Self, RobotError> {
-        let text = std::fs::read_to_string(path).map_err(|e| RobotError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
+        let text = std::fs::read_to_string(path).map_err(|source| RobotError::Io {
+            file: path.to_path_buf(),
+            source,
         })?;
         Self::from_urdf_str(&text, &path.display().to_string())
     }

@@ -21,7 +21,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::control::Agent;
 use crate::hardware::{
-    Clock, ControlLoop, DepthCamera, GroundTruth, HalError, RobotBackend, SafetyLayer,
+    Clock, ControlLoop, ControllerError, DepthCamera, GroundTruth, HalError, RobotBackend,
+    SafetyLayer,
 };
 use crate::policy::{CloudFrame, PolicyInputs};
 use crate::record::{FrameRecord, RecordError, RgbImage};
@@ -294,8 +295,9 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             (Some(_), None) => {
                 return Err(HalError::Controller {
                     tick,
-                    message: "the controller asked for a camera frame; this rollout has no camera"
-                        .into(),
+                    source: ControllerError::Missing(
+                        "the controller asked for a camera frame; this rollout has no camera",
+                    ),
                 }
                 .into())
             }
@@ -402,7 +404,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             if agent.wants_ground_truth() {
                 agent
                     .perceive(sim, self.monitor.as_deref())
-                    .map_err(|message| HalError::Controller { tick, message })?;
+                    .map_err(|source| HalError::Controller { tick, source })?;
             }
         }
         let mut sent: Option<(Vec<f32>, Vec<f32>)> = None;

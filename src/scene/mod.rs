@@ -49,8 +49,12 @@ pub const BUILTIN_SCENES: &[(&str, &str)] = &[
 
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
-    #[error("cannot read scene file {file}: {message}")]
-    Io { file: String, message: String },
+    #[error("cannot read scene file {}: {source}", file.display())]
+    Io {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("malformed scene file {file}: {message}")]
     Parse { file: String, message: String },
     #[error("invalid scene file {file}: field `{field}` = {value}: {reason}")]
@@ -355,9 +359,9 @@ impl Scene {
 
     /// Reads and validates a scene file.
     pub fn load(path: &Path) -> Result<Self, SceneError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SceneError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            file: path.to_path_buf(),
+            source,
         })?;
         let mut scene = Self::parse(&text, &path.display().to_string())?;
         if let Some(robot) = &scene.robot {

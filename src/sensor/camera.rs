@@ -1,6 +1,7 @@
 //! Camera models: the L515 depth modes, pinhole intrinsics (from the field of view by default, or a
 //! calibration file), and camera poses in the RealSense optical convention (x right, y down, z forward).
 
+use crate::util::InvalidConfig;
 use std::path::Path;
 
 use rapier3d::math::{Pose, Rotation, Vector};
@@ -47,25 +48,24 @@ impl Intrinsics {
             message: e.to_string().trim_end().to_string(),
         })?;
         i.validate()
-            .map_err(|message| SensorError::Config { file, message })?;
+            .map_err(|source| SensorError::Invalid { file, source })?;
         Ok(i)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        if self.width == 0 || self.height == 0 {
-            return Err(format!(
-                "width and height must be positive, got {}x{}",
-                self.width, self.height
-            ));
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
+        for (n, v) in [("width", self.width), ("height", self.height)] {
+            if v == 0 {
+                return Err(InvalidConfig::new(n, v, "must be positive"));
+            }
         }
         for (n, v) in [("fx", self.fx), ("fy", self.fy)] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("`{n}` = {v}: must be positive"));
+                return Err(InvalidConfig::new(n, v, "must be positive"));
             }
         }
         for (n, v) in [("cx", self.cx), ("cy", self.cy)] {
             if !v.is_finite() {
-                return Err(format!("`{n}` = {v}: must be finite"));
+                return Err(InvalidConfig::new(n, v, "must be finite"));
             }
         }
         Ok(())

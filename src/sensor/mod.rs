@@ -36,6 +36,18 @@ pub enum SensorError {
     Io { file: String, message: String },
     #[error("invalid camera configuration {file}: {message}")]
     Config { file: String, message: String },
+    #[error("invalid camera configuration {file}: {source}")]
+    Invalid {
+        file: String,
+        #[source]
+        source: crate::util::InvalidConfig,
+    },
+    #[error("camera '{camera}': {source}")]
+    InvalidCamera {
+        camera: String,
+        #[source]
+        source: crate::util::InvalidConfig,
+    },
     #[error("camera '{camera}': {message}")]
     Camera { camera: String, message: String },
     #[error(transparent)]
@@ -99,9 +111,9 @@ impl SimCamera {
         noise: NoiseConfig,
         seed: u64,
     ) -> Result<Self, SensorError> {
-        let bad = |message: String| SensorError::Camera {
+        let bad = |source| SensorError::InvalidCamera {
             camera: name.to_string(),
-            message,
+            source,
         };
         intrinsics.validate().map_err(bad)?;
         noise.validate().map_err(bad)?;

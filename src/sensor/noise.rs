@@ -14,6 +14,7 @@
 //! - Quantisation to the L515's fixed 0.25 mm depth unit; returns outside [min_distance, max_distance]
 //!   read 0 (iDP3 lowered min_distance to 0.05 m).
 
+use crate::util::InvalidConfig;
 use serde::{Deserialize, Serialize};
 
 use super::render::{RenderOutput, NO_HIT};
@@ -81,7 +82,7 @@ impl NoiseConfig {
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         let nonneg = [
             ("sigma_1m", self.sigma_1m),
             ("sigma_exponent", self.sigma_exponent),
@@ -93,20 +94,22 @@ impl NoiseConfig {
         ];
         for (n, v) in nonneg {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("noise `{n}` = {v}: must be zero or positive"));
+                return Err(InvalidConfig::new(n, v, "must be zero or positive").within("noise"));
             }
         }
         if !(0.0..=1.0).contains(&self.flying_prob) {
-            return Err(format!(
-                "noise `flying_prob` = {}: must lie in [0, 1]",
-                self.flying_prob
-            ));
+            return Err(
+                InvalidConfig::new("flying_prob", self.flying_prob, "must lie in [0, 1]")
+                    .within("noise"),
+            );
         }
         if !(self.max_distance > self.min_distance) {
-            return Err(format!(
-                "noise `max_distance` = {} must exceed `min_distance` = {}",
-                self.max_distance, self.min_distance
-            ));
+            return Err(InvalidConfig::new(
+                "max_distance",
+                self.max_distance,
+                format!("must exceed `min_distance` = {}", self.min_distance),
+            )
+            .within("noise"));
         }
         Ok(())
     }

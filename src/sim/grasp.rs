@@ -27,6 +27,7 @@
 //! and friction (the friction-only mode). The rules are deterministic. Task monitors read grasps
 //! from here.
 
+use crate::util::InvalidConfig;
 use rapier3d::math::{Pose, Vector};
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -108,30 +109,34 @@ impl Default for GraspConfig {
 }
 
 impl GraspConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
+        let bad = |field, value: f32, reason: String| {
+            Err(InvalidConfig::new(field, value, reason).within("grasp"))
+        };
         if !(self.close_at > 0.0 && self.close_at <= 1.0) {
-            return Err(format!(
-                "grasp.close_at = {} is not in (0, 1]",
-                self.close_at
-            ));
+            return bad("close_at", self.close_at, "must lie in (0, 1]".into());
         }
         if !(self.release_at >= 0.0 && self.release_at < self.close_at) {
-            return Err(format!(
-                "grasp.release_at = {} is not in [0, close_at = {})",
-                self.release_at, self.close_at
-            ));
+            return bad(
+                "release_at",
+                self.release_at,
+                format!("must lie in [0, close_at = {})", self.close_at),
+            );
         }
         if !(self.capture_distance >= 0.0 && self.capture_distance < 0.2) {
-            return Err(format!(
-                "grasp.capture_distance = {} m is not in [0, 0.2)",
-                self.capture_distance
-            ));
+            return bad(
+                "capture_distance",
+                self.capture_distance,
+                "must lie in [0, 0.2) m".into(),
+            );
         }
         if !(self.close_window > 0.0 && self.close_window.is_finite()) {
-            return Err(format!(
-                "grasp.close_window = {} s is not a positive time",
-                self.close_window
-            ));
+            return Err(InvalidConfig::new(
+                "close_window",
+                self.close_window,
+                "must be a positive time (s)",
+            )
+            .within("grasp"));
         }
         for (name, v) in [
             ("hold_force", self.hold_force),
@@ -140,7 +145,7 @@ impl GraspConfig {
             ("slip_angle", self.slip_angle),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("grasp.{name} = {v} is not a positive number"));
+                return bad(name, v, "must be a positive number".into());
             }
         }
         Ok(())

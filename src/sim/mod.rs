@@ -39,6 +39,8 @@ pub enum SimError {
         value: String,
         reason: &'static str,
     },
+    #[error("invalid simulator configuration: {0}")]
+    Invalid(#[from] crate::util::InvalidConfig),
     #[error("command has {got} values, the layout has {expected}")]
     CommandWidth { expected: usize, got: usize },
     #[error("command channel '{channel}' is {value}: not a finite number")]
@@ -124,9 +126,7 @@ impl SimConfig {
                 return bad(f, v.to_string(), "must be positive");
             }
         }
-        if let Err(reason) = self.grasp.validate() {
-            return Err(SimError::Model(reason));
-        }
+        self.grasp.validate()?;
         Ok(())
     }
 }

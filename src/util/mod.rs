@@ -8,6 +8,37 @@ pub mod stats;
 use std::io::Write;
 use std::path::Path;
 
+/// A configuration value the code cannot run with: the field (its dotted path within the
+/// config), the value as written, and the rule it breaks. Every config's `validate` returns it,
+/// so a caller can name the file too and a test can check the field.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("`{field}` = {value}: {reason}")]
+pub struct InvalidConfig {
+    pub field: String,
+    pub value: String,
+    pub reason: String,
+}
+
+impl InvalidConfig {
+    pub fn new(
+        field: impl Into<String>,
+        value: impl std::fmt::Display,
+        reason: impl Into<String>,
+    ) -> Self {
+        Self {
+            field: field.into(),
+            value: value.to_string(),
+            reason: reason.into(),
+        }
+    }
+
+    /// The same error for a config nested under `section` (`grasp.close_at`).
+    pub fn within(mut self, section: &str) -> Self {
+        self.field = format!("{section}.{}", self.field);
+        self
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so a reader
 /// never sees a half-written file and an interrupted write leaves the previous version intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {

@@ -5,15 +5,21 @@
 //! a dropped connection) is compiled and tested everywhere against an in-process stand-in; the
 //! zenoh 0.11 implementation is behind the `gr1` cargo feature ([`open_zenoh`]).
 
+pub mod inspire;
+pub mod msgpack;
+pub mod protocol;
+#[cfg(feature = "gr1")]
+pub mod zenoh_transport;
+
 use std::net::SocketAddr;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::gr1_protocol::{
-    self, CommandUnits, ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS,
+use self::inspire::{HandLink, UdpHand, DOF};
+use self::protocol::{
+    CommandUnits, ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS,
 };
-use super::inspire::{self, HandLink, UdpHand, DOF};
 use super::{
     Clock, HalError, JointCommander, JointState, JointStateReader, MotorPower, PowerState,
     RobotBackend,
@@ -134,7 +140,7 @@ fn hal(e: TransportError) -> HalError {
     }
 }
 
-fn protocol(e: gr1_protocol::Gr1ProtocolError) -> HalError {
+fn protocol_err(e: protocol::Gr1ProtocolError) -> HalError {
     HalError::Backend {
         backend: "gr1".into(),
         message: e.to_string(),
@@ -231,14 +237,14 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
     fn poll(&mut self) -> Result<(), HalError> {
         let pos_key = self.topics.joint_position();
         if let Some(p) = self.transport.take_latest(&pos_key).map_err(hal)? {
-            self.state = Some(gr1_protocol::decode_joint_state(&pos_key, &p).map_err(protocol)?);
+            self.state = Some(protocol::decode_joint_state(&pos_key, &p).map_err(protocol_err)?);
             self.stamp = self.clock.now();
         }
         let vel_key = self.topics.joint_velocity();
         if let Some(p) = self.transport.take_latest(&vel_key).map_err(hal)? {
-            let deg = gr1_protocol::decode_joint_vector(&vel_key, &p).map_err(protocol)?;
+            let deg = protocol::decode_joint_vector(&vel_key, &p).map_err(protocol_err)?;
             for (i, v) in self.velocity_rad.iter_mut().enumerate() {
-                *v = deg[gr1_protocol::UPPER_START + i].to_radians();
+                *v = deg[protocol::UPPER_START + i].to_radians();
             }
         }
         for (side, link) in self.hands.iter_mut().enumerate() {
@@ -362,14 +368,14 @@ impl<T: Gr1Transport, C: Clock> MotorPower for Gr1Backend<T, C> {
     /// ON`; the first published target is the measured pose, so enabling moves nothing.
     fn enable(&mut self) -> Result<(), HalError> {
         let modes = self.topics.modes();
-        self.query(modes, &gr1_protocol::encode_modes(ControlMode::Position))?;
+        self.query(modes, &protocol::encode_modes(ControlMode::Position))?;
         if let Some(g) = self.config.gains.clone() {
             let key = self.topics.gains();
             self.query(key, &g.encode())?;
         }
         self.publish_measured()?;
         let key = self.topics.enable();
-        self.query(key, &gr1_protocol::encode_enable(true))?;
+        self.query(key, &protocol::encode_enable(true))?;
         self.power = PowerState::Enabled;
         Ok(())
     }
@@ -382,7 +388,7 @@ impl<T: Gr1Transport, C: Clock> MotorPower for Gr1Backend<T, C> {
 
     fn disable(&mut self) -> Result<(), HalError> {
         let key = self.topics.enable();
-        let r = self.query(key, &gr1_protocol::encode_enable(false));
+        let r = self.query(key, &protocol::encode_enable(false));
         self.power = PowerState::Disabled;
         r.map(|_| ())
     }
@@ -403,7 +409,7 @@ pub fn open_zenoh(_config: &Gr1Config) -> Result<Box<dyn Gr1Transport>, HalError
 
 #[cfg(feature = "gr1")]
 pub fn open_zenoh(config: &Gr1Config) -> Result<Box<dyn Gr1Transport>, HalError> {
-    super::gr1_zenoh::ZenohTransport::open(config).map(|t| Box::new(t) as Box<dyn Gr1Transport>)
+    zenoh_transport::ZenohTransport::open(config).map(|t| Box::new(t) as Box<dyn Gr1Transport>)
 }
 
 impl Gr1Transport for Box<dyn Gr1Transport> {

@@ -11,12 +11,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use zenoh::prelude::sync::*;
+use ::zenoh::prelude::sync::*;
 
-use super::gr1::{Gr1Config, Gr1Transport, TransportError};
-use super::gr1_protocol::{self, Topics};
 use super::msgpack::{self, Value as Msg};
-use super::HalError;
+use super::protocol::{self, Topics};
+use super::{Gr1Config, Gr1Transport, TransportError};
+use crate::hardware::HalError;
 
 fn zerr(key: &str, e: impl std::fmt::Display) -> TransportError {
     TransportError::Other {
@@ -216,7 +216,7 @@ impl StandInServer {
                 }
                 if let (Ok(mut l), Ok(mut j)) = (log2.lock(), joints2.lock()) {
                     if l.enabled {
-                        for i in gr1_protocol::UPPER_START..32 {
+                        for i in protocol::UPPER_START..32 {
                             j[i] = values[i].to_degrees();
                         }
                     }

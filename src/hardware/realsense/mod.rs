@@ -23,18 +23,15 @@ use std::time::Instant;
 use rapier3d::math::Pose;
 use serde::{Deserialize, Serialize};
 
-use super::{
-    Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
-    PowerState, RobotBackend,
-};
-use crate::robot::JointLayout;
+use super::decorators::StreamingCamera;
+use super::HalError;
 use crate::sensor::{DepthFrame, Intrinsics};
 
 pub const MAGIC: [u8; 4] = *b"RSF1";
 /// The L515's fixed depth unit (m).
 pub const L515_DEPTH_SCALE: f32 = 0.00025;
 /// The helper script, written next to a temp file at start-up.
-pub const HELPER_SCRIPT: &str = include_str!("realsense_helper.py");
+pub const HELPER_SCRIPT: &str = include_str!("helper.py");
 /// The install line printed when pyrealsense2 is missing.
 pub const INSTALL_HINT: &str =
     "pip install pyrealsense2==2.54.2.5684 (the last librealsense with L515 support)";
@@ -422,84 +419,13 @@ pub fn open_l515(_name: &str, _config: &RealSenseConfig) -> Result<StreamCamera,
     })
 }
 
-/// A body backend plus a streamed camera: one backend for the control loop. Frames are stamped
-/// on the body's clock by their arrival time.
-pub struct WithCamera<B> {
-    pub inner: B,
-    pub camera: StreamCamera,
-}
-
-impl<B: RobotBackend> JointStateReader for WithCamera<B> {
-    fn read_joint_state(&mut self) -> Result<JointState, HalError> {
-        self.inner.read_joint_state()
-    }
-}
-
-impl<B: RobotBackend> JointCommander for WithCamera<B> {
-    fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
-        self.inner.command_positions(targets)
-    }
-}
-
-impl<B: RobotBackend> Clock for WithCamera<B> {
-    fn now(&self) -> f64 {
-        self.inner.now()
-    }
-    fn wait_until(&mut self, t: f64) -> Result<(), HalError> {
-        self.inner.wait_until(t)
-    }
-}
-
-impl<B: RobotBackend> RobotBackend for WithCamera<B> {
+impl StreamingCamera for StreamCamera {
     fn name(&self) -> &str {
-        self.inner.name()
-    }
-    fn layout(&self) -> &JointLayout {
-        self.inner.layout()
-    }
-}
-
-impl<B: RobotBackend + MotorPower> MotorPower for WithCamera<B> {
-    fn enable(&mut self) -> Result<(), HalError> {
-        self.inner.enable()
-    }
-    fn hold(&mut self) -> Result<(), HalError> {
-        self.inner.hold()
-    }
-    fn disable(&mut self) -> Result<(), HalError> {
-        self.inner.disable()
-    }
-    fn power(&self) -> PowerState {
-        self.inner.power()
-    }
-}
-
-impl<B: RobotBackend> DepthCamera for WithCamera<B> {
-    fn camera_names(&self) -> Vec<String> {
-        vec![self.camera.name.clone()]
+        &self.name
     }
 
-    fn capture(&mut self, camera: &str) -> Result<DepthFrame, HalError> {
-        if camera != self.camera.name {
-            return Err(HalError::NoSuchCamera {
-                backend: self.inner.name().into(),
-                camera: camera.into(),
-                available: self.camera.name.clone(),
-            });
-        }
-        let (f, age) = self.camera.latest().map_err(|e| HalError::Backend {
-            backend: self.inner.name().into(),
-            message: format!("camera '{camera}': {e}"),
-        })?;
-        Ok(f.to_depth_frame(self.inner.now() - age))
-    }
-}
-
-impl<B: super::GroundTruth> super::GroundTruth for WithCamera<B> {
-    fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
-        self.inner.ground_truth()
-    }
-    fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
-        self.inner.ground_truth_mut()
+    fn latest_frame(&mut self, now: f64) -> Result<DepthFrame, String> {
+        let (f, age) = self.latest().map_err(|e| e.to_string())?;
+        Ok(f.to_depth_frame(now - age))
     }
 }

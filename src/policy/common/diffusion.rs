@@ -5,6 +5,7 @@
 //! Noise and timesteps come from the harness's seeded generator on the CPU and are uploaded, so
 //! training and sampling are deterministic for a seed on every backend.
 
+use crate::util::InvalidConfig;
 use burn::module::Module;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
@@ -185,40 +186,51 @@ impl ChunkShape {
         down_dims: &[usize],
         n_groups: usize,
         train_timesteps: usize,
-    ) -> Result<(), String> {
+    ) -> Result<(), InvalidConfig> {
         let levels = down_dims.len();
         if levels == 0 {
-            return Err("down_dims must not be empty".into());
+            return Err(InvalidConfig::new("down_dims", "[]", "must not be empty"));
         }
         let factor = 1usize << (levels - 1);
         if self.horizon % factor != 0 {
-            return Err(format!(
-                "horizon {} must be divisible by {factor} for {levels} U-Net levels",
-                self.horizon
+            return Err(InvalidConfig::new(
+                "horizon",
+                self.horizon,
+                format!("must be divisible by {factor} for {levels} U-Net levels"),
             ));
         }
-        if self.n_obs_steps == 0
-            || self.n_obs_steps > self.horizon
-            || self.n_action_steps == 0
-            || self.n_action_steps + self.n_obs_steps - 1 > self.horizon
-        {
-            return Err(format!(
-                "n_obs_steps {} and n_action_steps {} do not fit horizon {}",
-                self.n_obs_steps, self.n_action_steps, self.horizon
+        if self.n_obs_steps == 0 || self.n_obs_steps > self.horizon {
+            return Err(InvalidConfig::new(
+                "n_obs_steps",
+                self.n_obs_steps,
+                format!("must lie in 1..=horizon {}", self.horizon),
+            ));
+        }
+        if self.n_action_steps == 0 || self.n_action_steps + self.n_obs_steps - 1 > self.horizon {
+            return Err(InvalidConfig::new(
+                "n_action_steps",
+                self.n_action_steps,
+                format!(
+                    "with n_obs_steps {} does not fit horizon {}",
+                    self.n_obs_steps, self.horizon
+                ),
             ));
         }
         if let Some(d) = down_dims.iter().find(|d| **d % n_groups != 0) {
-            return Err(format!(
-                "channel count {d} is not divisible by n_groups {n_groups}"
+            return Err(InvalidConfig::new(
+                "down_dims",
+                format!("{down_dims:?}"),
+                format!("channel count {d} is not divisible by n_groups {n_groups}"),
             ));
         }
-        if train_timesteps == 0
-            || self.inference_steps == 0
-            || self.inference_steps > train_timesteps
-        {
-            return Err(format!(
-                "inference_steps {} must lie in 1..={train_timesteps}",
-                self.inference_steps
+        if train_timesteps == 0 {
+            return Err(InvalidConfig::new("train_timesteps", 0, "must be positive"));
+        }
+        if self.inference_steps == 0 || self.inference_steps > train_timesteps {
+            return Err(InvalidConfig::new(
+                "inference_steps",
+                self.inference_steps,
+                format!("must lie in 1..={train_timesteps} (train_timesteps)"),
             ));
         }
         Ok(())

@@ -1,5 +1,6 @@
 //! The DP baseline's sizes and settings: augmentation, colour jitter, a pretrained encoder.
 
+use crate::util::InvalidConfig;
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
@@ -169,17 +170,18 @@ impl DpConfig {
         self.feature_dim() * self.n_obs_steps
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         self.chunk()
             .validate(&self.down_dims, self.n_groups, self.train_timesteps)?;
         if self.crop_size == 0 || self.crop_size > self.image_size {
-            return Err(format!(
-                "crop_size {} must lie in 1..=image_size {}",
-                self.crop_size, self.image_size
+            return Err(InvalidConfig::new(
+                "crop_size",
+                self.crop_size,
+                format!("must lie in 1..=image_size {}", self.image_size),
             ));
         }
         if self.resnet_width == 0 {
-            return Err("resnet_width must be positive".into());
+            return Err(InvalidConfig::new("resnet_width", 0, "must be positive"));
         }
         let j = &self.color_jitter;
         if [j.brightness, j.contrast, j.saturation]
@@ -187,8 +189,10 @@ impl DpConfig {
             .any(|v| !(0.0..=1.0).contains(v))
             || !(0.0..=0.5).contains(&j.hue)
         {
-            return Err(format!(
-                "color_jitter {j:?}: brightness, contrast, saturation in [0, 1], hue in [0, 0.5]"
+            return Err(InvalidConfig::new(
+                "color_jitter",
+                format!("{j:?}"),
+                "brightness, contrast and saturation lie in [0, 1], hue in [0, 0.5]",
             ));
         }
         Ok(())

@@ -50,10 +50,11 @@ pub fn load_dp_checkpoint<B: Backend>(
     let path = CheckpointDir(dir).policy();
     let cfg: DpConfig = read_tagged(&path, "dp")?;
 
-    cfg.validate().map_err(|m| PolicyError::Checkpoint {
-        file: path.display().to_string(),
-        message: m,
-    })?;
+    cfg.validate()
+        .map_err(|source| PolicyError::CheckpointConfig {
+            file: path.clone(),
+            source,
+        })?;
     let normalizer: Normalizer = read_json(&CheckpointDir(dir).normalizer())?;
     let obs = load_obs_normalizer(dir)?.ok_or_else(|| PolicyError::Checkpoint {
         file: CheckpointDir(dir).obs_normalizer().display().to_string(),
@@ -108,7 +109,7 @@ impl<B: Backend> DpPolicy<B> {
         device: B::Device,
         seed: u64,
     ) -> Result<Self, PolicyError> {
-        config.validate().map_err(PolicyError::Config)?;
+        config.validate()?;
         if state_norm.dim() != config.state_dim {
             return Err(PolicyError::Config(format!(
                 "the state normaliser has {} dimensions, the state {}",

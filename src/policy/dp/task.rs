@@ -40,7 +40,7 @@ impl<'a> DpTask<'a> {
         data: &'a EpisodeData,
         tagged: serde_json::Value,
     ) -> Result<Self, PolicyError> {
-        cfg.validate().map_err(PolicyError::Config)?;
+        cfg.validate()?;
         data.validate_widths(cfg.state_dim, cfg.action_dim)?;
         data.validate_images()?;
         let (from, to) = (data.image_size, cfg.image_size);

@@ -1,5 +1,6 @@
 //! Sizes of the iDP3 network family: the paper's, the two-core profile, and DP3's network.
 
+use crate::util::InvalidConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::common::diffusion::ChunkShape;
@@ -113,13 +114,14 @@ impl Idp3Config {
         (self.encoder_out + self.state_out) * self.n_obs_steps
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
         self.chunk()
             .validate(&self.down_dims, self.n_groups, self.train_timesteps)?;
         if self.encoder_hidden % self.n_groups != 0 {
-            return Err(format!(
-                "channel count {} is not divisible by n_groups {}",
-                self.encoder_hidden, self.n_groups
+            return Err(InvalidConfig::new(
+                "encoder_hidden",
+                self.encoder_hidden,
+                format!("is not divisible by n_groups {}", self.n_groups),
             ));
         }
         Ok(())

@@ -39,7 +39,7 @@ impl<B: Backend> Idp3Policy<B> {
         device: B::Device,
         seed: u64,
     ) -> Result<Self, PolicyError> {
-        config.validate().map_err(PolicyError::Config)?;
+        config.validate()?;
         let sampler = ChunkSampler::new(config.scheduler(), normalizer, config.chunk(), seed)?;
         Ok(Self {
             model,
@@ -207,10 +207,12 @@ pub fn load_checkpoint<B: Backend>(
                 message: e.to_string(),
             }
         })?;
-    config.validate().map_err(|m| PolicyError::Checkpoint {
-        file: cfg_path.display().to_string(),
-        message: m,
-    })?;
+    config
+        .validate()
+        .map_err(|source| PolicyError::CheckpointConfig {
+            file: cfg_path.clone(),
+            source,
+        })?;
     let norm_path = CheckpointDir(dir).normalizer();
     let normalizer: Normalizer = serde_json::from_slice(&read(CheckpointDir::NORMALIZER)?)
         .map_err(|e| PolicyError::Checkpoint {

@@ -92,7 +92,7 @@ impl<'a> PointTask<'a> {
         normalize_obs: bool,
         tagged: Option<serde_json::Value>,
     ) -> Result<Self, PolicyError> {
-        cfg.validate().map_err(PolicyError::Config)?;
+        cfg.validate()?;
         data.validate_points(cfg.state_dim, cfg.action_dim)?;
         let normalizer = Normalizer::fit_limits(&data.action, cfg.action_dim)
             .ok_or_else(|| PolicyError::Config("dataset: no actions".into()))?;
