@@ -18,7 +18,11 @@ pub enum BenchError {
     #[error(transparent)]
     Sim(#[from] SimError),
     #[error("benchmark policy: {0}")]
-    Policy(String),
+    Policy(#[from] crate::policy::PolicyError),
+    #[error("benchmark policy config: {0}")]
+    Config(#[from] crate::util::InvalidConfig),
+    #[error(transparent)]
+    Threads(#[from] crate::util::ThreadPoolError),
     #[error("{}: {source}", path.display())]
     Io {
         path: PathBuf,

@@ -72,8 +72,8 @@ pub fn run(
     cfg: &Idp3Config,
     train_batch: usize,
     iters: usize,
-) -> Result<PolicyBench, String> {
-    cfg.validate().map_err(|e| e.to_string())?;
+) -> Result<PolicyBench, BenchError> {
+    cfg.validate()?;
     type B = Autodiff<Flex>;
     let device = Default::default();
     let mut rng = Rng::new(0);
@@ -136,8 +136,7 @@ pub fn run(
         Normalizer::identity(cfg.action_dim),
         device,
         0,
-    )
-    .map_err(|e| e.to_string())?;
+    )?;
     let frames: Vec<Observation> = (0..iters.max(1) + 2)
         .map(|_| Observation::random(cfg.num_points, cfg.state_dim, &mut rng))
         .collect();
@@ -194,7 +193,7 @@ pub fn run(
 fn train_step_s_by_threads(
     rng: &mut Rng,
     measure: impl Fn(&mut Rng) -> f64 + Sync,
-) -> Result<TrainSeconds, String> {
+) -> Result<TrainSeconds, crate::util::ThreadPoolError> {
     let threads = rayon::current_num_threads();
     let mut one_rng = rng.clone();
     let one = if threads == 1 {
@@ -257,15 +256,15 @@ fn cached_chunk_ms(
     policy: &mut dyn Policy,
     frames: &[Observation],
     n_obs_steps: usize,
-) -> Result<Vec<f64>, String> {
+) -> Result<Vec<f64>, crate::policy::PolicyError> {
     let mut ms = Vec::new();
     for (i, f) in frames.iter().enumerate() {
         policy.reset();
         for _ in 1..n_obs_steps {
-            std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
+            std::hint::black_box(policy.act(f)?);
         }
         let t = Instant::now();
-        std::hint::black_box(policy.act(f).map_err(|e| e.to_string())?);
+        std::hint::black_box(policy.act(f)?);
         if i > 0 {
             ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
@@ -363,8 +362,8 @@ pub fn run_dp(
     cfg: &DpConfig,
     train_batch: usize,
     iters: usize,
-) -> Result<PolicyBench, String> {
-    cfg.validate().map_err(|e| e.to_string())?;
+) -> Result<PolicyBench, BenchError> {
+    cfg.validate()?;
     type B = Autodiff<Flex>;
     let device = Default::default();
     let mut rng = Rng::new(0);
@@ -448,8 +447,7 @@ pub fn run_dp(
         Normalizer::identity(cfg.state_dim),
         device,
         0,
-    )
-    .map_err(|e| e.to_string())?;
+    )?;
     let frames: Vec<Observation> = (0..iters.max(1) + 1)
         .map(|_| Observation::random_image(cfg.image_size as u32, cfg.state_dim, &mut rng))
         .collect();
@@ -482,8 +480,7 @@ pub fn benchmark(
     let bench = match cfg {
         PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => run(profile, c, train_batch, iters),
         PolicyConfig::Dp(c) => run_dp(profile, c, train_batch, iters),
-    }
-    .map_err(BenchError::Policy)?;
+    }?;
     let mut out = serde_json::to_value(&bench)?;
     out["benchmark"] = serde_json::json!("policy");
     out["method"] = serde_json::json!(cfg.method().name());

@@ -154,7 +154,7 @@ pub fn main() -> Result<()> {
         .init();
     let cli = Cli::parse();
     idp3::util::keep_freed_memory();
-    idp3::util::init_threads(cli.threads).map_err(|e| anyhow::anyhow!(e))?;
+    idp3::util::init_threads(cli.threads)?;
     match cli.command {
         Cmd::Sim(a) => sim::cmd_sim(a),
         Cmd::Render(a) => sim::cmd_render(a),

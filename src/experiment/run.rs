@@ -731,9 +731,9 @@ pub fn run_all(
                 }
                 let r =
                     crate::util::with_threads(per_job, || run_cell(plan, dirs, device, i, status))
-                        .map_err(|message| ExperimentError::Sweep {
+                        .map_err(|e| ExperimentError::Sweep {
                             dir: dirs.root.display().to_string(),
-                            message,
+                            message: e.to_string(),
                         })
                         .and_then(|r| r);
                 match &r {

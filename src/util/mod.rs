@@ -104,26 +104,42 @@ pub fn available_cores() -> usize {
 /// Sizes the process-wide rayon pool that the CPU backend's GEMMs, the batched matmuls and the
 /// sweep workers share: `threads` workers, or one per available core when `None`. Called once,
 /// before any parallel work; returns the number of workers.
-pub fn init_threads(threads: Option<usize>) -> Result<usize, String> {
+pub fn init_threads(threads: Option<usize>) -> Result<usize, ThreadPoolError> {
     let n = match threads {
-        Some(0) => return Err("--threads 0: give at least one thread".into()),
+        Some(0) => return Err(ThreadPoolError::Zero),
         Some(n) => n,
         None => available_cores(),
     };
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .build_global()
-        .map_err(|e| format!("cannot start {n} worker threads: {e}"))?;
+        .map_err(|source| ThreadPoolError::Start { threads: n, source })?;
     Ok(n)
+}
+
+/// Why a worker pool did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ThreadPoolError {
+    #[error("--threads 0: give at least one thread")]
+    Zero,
+    #[error("cannot start {threads} worker threads: {source}")]
+    Start {
+        threads: usize,
+        #[source]
+        source: rayon::ThreadPoolBuildError,
+    },
 }
 
 /// Runs `work` on a private pool of `threads` workers: what the work's parallel kernels see as
 /// `rayon::current_num_threads()`. Used to split the cores between concurrent jobs without
 /// oversubscribing, and by the benchmarks to measure one thread against all of them.
-pub fn with_threads<R: Send>(threads: usize, work: impl FnOnce() -> R + Send) -> Result<R, String> {
+pub fn with_threads<R: Send>(
+    threads: usize,
+    work: impl FnOnce() -> R + Send,
+) -> Result<R, ThreadPoolError> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.max(1))
         .build()
-        .map_err(|e| format!("cannot start {threads} worker threads: {e}"))?;
+        .map_err(|source| ThreadPoolError::Start { threads, source })?;
     Ok(pool.install(work))
 }
