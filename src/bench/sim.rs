@@ -330,8 +330,9 @@ pub fn benchmark(
     log("running the MuJoCo peer");
     let mut dt = config.dt();
     let mut diverged_at = Vec::new();
+    const TRIES: usize = 3;
     let mut result = Err("MuJoCo diverged at every step tried".to_string());
-    for _ in 0..3 {
+    for _ in 0..TRIES {
         match run_mujoco_peer(scene, model, &urdf_path, &trace, config, dt, dir.path()) {
             Ok(Some(v)) if peer_diverged(&v) => {
                 diverged_at.push(dt);
@@ -372,7 +373,7 @@ pub fn benchmark(
             out["mujoco_tracking_rms_rad"] = v.get("tracking_rms_rad").cloned().unwrap_or_default();
             out["mujoco"] = v;
         }
-        Err(reason) if diverged_at.len() == 3 => {
+        Err(reason) if diverged_at.len() == TRIES => {
             out["mujoco"] =
                 serde_json::json!({"available": true, "diverged": true, "reason": reason})
         }

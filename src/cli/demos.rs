@@ -4,13 +4,12 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use idp3::scene::Scene;
 use idp3::sensor::View;
 use idp3::sim::task::TaskKind;
 
-use super::OperatorPresetArg;
+use super::{progress_bar, OperatorPresetArg};
 
 #[derive(Args)]
 pub(crate) struct DemosArgs {
@@ -63,16 +62,7 @@ pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
     if let Some(p) = a.operator {
         config.operator = idp3::teleop::operator::OperatorConfig::preset(p.into());
     }
-    let pb = ProgressBar::new(a.demos as u64);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} demo {pos}/{len} {msg}",
-        )
-        .expect("valid template"),
-    );
-    if a.json {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
+    let pb = progress_bar(a.demos as u64, "{bar:30} demo {pos}/{len} {msg}", a.json);
     let mut ticks = 0u64;
     let summary = idp3::demos::generate(
         &scene,

@@ -4,14 +4,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use idp3::policy::ComputeDevice;
 use idp3::scene::Scene;
 use idp3::sensor::View;
 use idp3::sim::task::TaskKind;
 
-use super::OperatorPresetArg;
+use super::{progress_bar, OperatorPresetArg};
 
 #[derive(Args)]
 pub(crate) struct EvalArgs {
@@ -142,16 +141,11 @@ pub(crate) fn cmd_eval(a: EvalArgs) -> Result<()> {
         record: a.record || base_config.record,
         ..base_config
     };
-    let pb = ProgressBar::new(a.episodes as u64 * a.steps);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg}",
-        )
-        .expect("valid template"),
+    let pb = progress_bar(
+        a.episodes as u64 * a.steps,
+        "{bar:30} {pos}/{len} steps {msg}",
+        a.json,
     );
-    if a.json {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
     let steps = a.steps;
     let controller = match (&a.controller, policy.as_mut()) {
         (EvalControllerArg::Blind, Some(p)) => idp3::eval::EvalController::Blind(p.as_mut()),

@@ -131,18 +131,17 @@ pub(crate) fn sim_config(substeps: Option<u32>) -> SimConfig {
     c
 }
 
-/// A bar over control ticks, hidden when the output is JSON.
-pub(crate) fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
-    if quiet {
-        return ProgressBar::hidden();
-    }
+/// A bar of `total` steps drawn as `layout` (an indicatif template after the spinner and the
+/// elapsed time), hidden when the output is JSON (`quiet`).
+pub(crate) fn progress_bar(total: u64, layout: &str, quiet: bool) -> ProgressBar {
     let pb = ProgressBar::new(total);
     pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} ticks {msg}",
-        )
-        .expect("valid template"),
+        ProgressStyle::with_template(&format!("{{spinner}} [{{elapsed_precise}}] {layout}"))
+            .expect("valid template"),
     );
+    if quiet {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
     pb
 }
 

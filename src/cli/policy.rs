@@ -4,11 +4,10 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use idp3::policy::{ComputeDevice, Method};
 
-use super::{policy_config, ProfileArg};
+use super::{policy_config, progress_bar, ProfileArg};
 
 #[derive(Args)]
 pub(crate) struct TrainArgs {
@@ -92,12 +91,10 @@ pub(crate) fn cmd_train(a: TrainArgs) -> Result<()> {
     if let Some(b) = a.batch_size {
         tc.batch_size = b;
     }
-    let pb = ProgressBar::new(tc.steps as u64);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {per_sec} {msg}",
-        )
-        .expect("valid template"),
+    let pb = progress_bar(
+        tc.steps as u64,
+        "{bar:40} {pos}/{len} steps {per_sec} {msg}",
+        false,
     );
     let progress = |step: usize, loss: f32| {
         pb.set_position(step as u64);

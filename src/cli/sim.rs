@@ -121,7 +121,7 @@ pub(crate) fn cmd_sim(a: SimArgs) -> Result<()> {
     }
     let config = sim_config(a.substeps);
     let ticks = (a.seconds / config.control_period).round() as u64;
-    let pb = progress_bar(ticks, a.json);
+    let pb = progress_bar(ticks, "{bar:40} {pos}/{len} ticks {msg}", a.json);
     let (report, _) = reaching_run(&scene, model, config, a.seed, a.seconds, |i, _| {
         pb.set_position(i)
     })?;

@@ -10,7 +10,7 @@ use idp3::experiment::run::{self, SweepDirs};
 use idp3::experiment::slurm::{script, SlurmOptions};
 use idp3::experiment::{Experiment, Profile, QUICK_EXPERIMENT_NAME};
 use idp3::policy::ComputeDevice;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true)]
@@ -125,14 +125,7 @@ fn load(file: Option<&Path>, profile: Profile) -> Result<Plan> {
 }
 
 fn bar(len: u64) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:25} {pos}/{len} cells {msg}",
-        )
-        .expect("valid template"),
-    );
-    pb
+    super::progress_bar(len, "{bar:25} {pos}/{len} cells {msg}", false)
 }
 
 fn print_summary(dirs: &SweepDirs, p: &Plan, json: bool) -> Result<usize> {

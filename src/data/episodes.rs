@@ -160,6 +160,28 @@ impl RecordedCloud {
         }
     }
 
+    /// This cloud of a frame, which must be non-empty and as large as the first frame's:
+    /// `points_per_frame` is that size, set by the first call (while it is 0). The error says
+    /// what is wrong with the frame.
+    pub(super) fn checked<'a>(
+        self,
+        frame: &'a FrameRecord,
+        points_per_frame: &mut usize,
+    ) -> Result<&'a [Point], String> {
+        let cloud = self.of(frame).ok_or_else(|| self.missing().to_string())?;
+        if *points_per_frame == 0 {
+            *points_per_frame = cloud.len();
+        }
+        if cloud.is_empty() || cloud.len() != *points_per_frame {
+            return Err(format!(
+                "{} points where the first frame has {}",
+                cloud.len(),
+                *points_per_frame
+            ));
+        }
+        Ok(cloud)
+    }
+
     /// Why a frame lacks this cloud, and how to record it.
     pub fn missing(self) -> &'static str {
         match self {
@@ -211,18 +233,9 @@ pub fn episode_data_from_dataset(
             data.state.extend_from_slice(&f.state);
             data.action.extend_from_slice(&f.action);
             if let Some(frame) = inputs.cloud {
-                let source = RecordedCloud::for_policy(frame, &ep.meta.view);
-                let cloud = source.of(f).ok_or_else(|| bad(source.missing().into()))?;
-                if first_frame {
-                    data.points_per_frame = cloud.len();
-                }
-                if cloud.len() != data.points_per_frame || cloud.is_empty() {
-                    return Err(bad(format!(
-                        "{} points where the first frame has {}",
-                        cloud.len(),
-                        data.points_per_frame
-                    )));
-                }
+                let cloud = RecordedCloud::for_policy(frame, &ep.meta.view)
+                    .checked(f, &mut data.points_per_frame)
+                    .map_err(bad)?;
                 data.points
                     .extend(cloud.iter().flat_map(|p| [p[0], p[1], p[2]]));
             }

@@ -26,17 +26,7 @@ pub fn replay_store_from_dataset(
                 frame: i,
                 message,
             };
-            let points = cloud.of(f).ok_or_else(|| bad(cloud.missing().into()))?;
-            if store.points_per_frame == 0 {
-                store.points_per_frame = points.len();
-            }
-            if points.is_empty() || points.len() != store.points_per_frame {
-                return Err(bad(format!(
-                    "{} points where the first frame has {}",
-                    points.len(),
-                    store.points_per_frame
-                )));
-            }
+            let points = cloud.checked(f, &mut store.points_per_frame).map_err(bad)?;
             store.state.extend_from_slice(&f.state);
             store.action.extend_from_slice(&f.action);
             store.point_cloud.extend(points.iter().flatten());
