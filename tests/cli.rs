@@ -159,3 +159,34 @@ fn bench_policy_measures_each_method_on_the_network_describe_counts() {
         );
     }
 }
+
+#[test]
+fn eval_runs_the_operator_controls_without_a_checkpoint() {
+    let dir = std::env::temp_dir().join(format!("idp3-cli-controls-{}", std::process::id()));
+    for controller in ["operator", "blind-operator"] {
+        let out = dir.join(controller);
+        let v = run_json(&[
+            "eval",
+            "--controller",
+            controller,
+            "--episodes",
+            "1",
+            "--steps",
+            "300",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(v["rounds"].is_number() && v["attempts"].is_number(), "{v}");
+        assert!(out.join("eval.json").exists(), "{controller}");
+    }
+    // A misspelt controller is refused, naming the choices.
+    let o = idp3()
+        .args(["eval", "--controller", "blindop"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("blind-operator"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

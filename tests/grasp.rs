@@ -1,7 +1,7 @@
 //! The grasp model's capture rules (see `sim::grasp`), one test each: no capture without the
 //! thumb and a finger touching the object, none by a hand that closed before it arrived, never a
-//! pour particle, a held cup pressed onto the table does not pass through it, and successes never
-//! exceed attempts.
+//! pour particle, a held cup pressed onto the table does not pass through it, successes never
+//! exceed attempts, and a held object slips out only under a load beyond the grip.
 
 use idp3::robot::{JointLayout, RobotModel, Side};
 use idp3::scene::Scene;
@@ -205,5 +205,30 @@ fn every_capture_is_an_attempt() {
         t.update(&mut sim);
         assert!(sim.held(Side::Right).is_some(), "round {round}");
         assert_eq!(t.stats().attempts, round + 1, "round {round}");
+    }
+}
+
+/// Slip under load: the grasp holds what the Inspire RH56's grip holds (`hold_force`, 25 N) and
+/// no more. The 80 g cup and a 2 kg one (20 N) stay in the hand; a 3 kg one (29 N) slides down
+/// through the fingers and out.
+#[test]
+fn a_held_object_slips_out_only_under_a_load_beyond_the_grip() {
+    for (mass, stays) in [(0.08, true), (2.0, true), (3.0, false)] {
+        let mut scene = Scene::lab();
+        scene.objects[0].mass = mass;
+        let mut sim = sim_in(&scene, with_grasp(|g| g.require_contact = false));
+        sim.advance(0.2).unwrap();
+        set_right_hand(&mut sim, true, 0.0);
+        let p = cup_in_hand(&sim);
+        sim.place_object(0, p, 0.0);
+        sim.step().unwrap();
+        assert!(sim.held(Side::Right).is_some(), "{mass} kg not taken");
+        sim.advance(1.5).unwrap();
+        let held = sim.held(Side::Right).map(|h| h.object) == Some(0);
+        assert_eq!(held, stays, "{mass} kg held: {held}");
+        if !stays {
+            let drop = p[2] as f32 - sim.object_pose(0).translation.z;
+            assert!(drop > 0.05, "{mass} kg fell only {drop} m");
+        }
     }
 }

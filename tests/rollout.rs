@@ -87,7 +87,8 @@ fn eval_on(
 fn the_operator_places_the_object_in_nine_of_ten_rounds_in_new_object_view_and_scene_settings() {
     // The human operator (the demonstrations' default) through the evaluation path, one
     // 1000-tick episode per setting (same seed, same result). `lab_bottle` is left out: the
-    // operator sets the tall bottle down in about two rounds of three (#15 stays open for it).
+    // rigid grasp throws the tall bottle flat in the hand in about two rounds of five (see
+    // `GraspConfig::hold_response` for the measured trade-off; #15 stays open for it).
     let mut pooled = (0, 0);
     for file in [
         "lab_mug.toml",
@@ -116,22 +117,23 @@ fn the_operator_places_the_object_in_nine_of_ten_rounds_in_new_object_view_and_s
 fn the_operator_with_frozen_sight_places_at_most_a_quarter_of_what_it_places_seeing() {
     // The negative control measured on the operator itself: the object's pose and the goal as
     // first seen, its hands and touch live. It gets the first round (the object is where it was
-    // seen) and then grasps where the object no longer is.
+    // seen) and then grasps where the object no longer is. Two episodes each: it gets each
+    // episode's first round.
     let seeing = eval_on(
         EvalController::operator(),
         None,
         TaskKind::PickPlace,
-        1,
+        2,
         "seeing",
     );
     let blind = eval_on(
         EvalController::blind_operator(),
         None,
         TaskKind::PickPlace,
-        1,
+        2,
         "blind",
     );
-    assert!(seeing.successes >= 4, "{seeing:?}");
+    assert!(seeing.successes >= 6, "{seeing:?}");
     assert!(
         4 * blind.successes <= seeing.successes,
         "blind {blind:?} vs seeing {seeing:?}"
@@ -159,11 +161,36 @@ fn pour_can_be_scored_in_evaluation() {
         |_, _, _| {},
     )
     .unwrap();
-    // The human operator misses a grasp now and then, so one 1000-tick episode holds two rounds;
-    // the bug scored exactly 0 in every round (its Pour mean is about 0.8 over 3 episodes).
+    // One 1000-tick episode holds two rounds; the bug scored exactly 0 in every round.
     assert!(s.rounds >= 2, "{s:?}");
-    assert!(s.mean_score >= 0.4, "{s:?}");
+    assert!(s.mean_score >= 0.7, "{s:?}");
     std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn the_operator_pours_in_new_object_view_and_scene_settings() {
+    // Regression (`lab_pour_new_view` scored 0.17): the operator rolled the forearm by a fixed
+    // 1.9 rad, which from the moved cart tipped the cup to about 80 degrees, short of pouring; it
+    // now rolls until it sees the cup pour.
+    let mut pooled = 0.0;
+    let files = [
+        "lab_pour_mug.toml",
+        "lab_pour_new_view.toml",
+        "kitchen_pour.toml",
+    ];
+    for file in files {
+        let s = eval_on(
+            EvalController::operator(),
+            Some(file),
+            TaskKind::Pour,
+            1,
+            file,
+        );
+        assert!(s.rounds >= 2, "{file}: {s:?}");
+        assert!(s.mean_score >= 0.5, "{file}: {s:?}");
+        pooled += s.mean_score / files.len() as f64;
+    }
+    assert!(pooled >= 0.7, "mean Pour score {pooled}");
 }
 
 /// Commands the 25 action channels to zero, whatever it sees: the robot never reaches the cup.

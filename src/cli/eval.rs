@@ -21,7 +21,9 @@ pub(crate) struct EvalArgs {
     /// What drives the robot: `policy` (the trained one), `operator` (the scripted operator: the
     /// positive control, with the same scene sampling, safety layer, monitors and episode
     /// length), `blind` (the policy with its camera frozen at each episode's first frame: the
-    /// negative control), or `replay=FILE.mcap` (open-loop replay of a recording's actions).
+    /// negative control), `blind-operator` (the scripted operator with its sight frozen at each
+    /// episode's first frame: a negative control that needs no training), or `replay=FILE.mcap`
+    /// (open-loop replay of a recording's actions).
     #[arg(long, default_value = "policy", value_parser = parse_eval_controller)]
     controller: EvalControllerArg,
     #[arg(long, value_enum, default_value_t = TaskKind::PickPlace)]
@@ -66,6 +68,7 @@ pub(crate) enum EvalControllerArg {
     Policy,
     Operator,
     Blind,
+    BlindOperator,
     Replay(PathBuf),
 }
 
@@ -74,10 +77,11 @@ pub(crate) fn parse_eval_controller(s: &str) -> Result<EvalControllerArg, String
         "policy" => Ok(EvalControllerArg::Policy),
         "operator" => Ok(EvalControllerArg::Operator),
         "blind" => Ok(EvalControllerArg::Blind),
+        "blind-operator" => Ok(EvalControllerArg::BlindOperator),
         _ => match s.strip_prefix("replay=") {
             Some(f) if !f.is_empty() => Ok(EvalControllerArg::Replay(PathBuf::from(f))),
             _ => Err(format!(
-                "`{s}`: expected policy, operator, blind or replay=FILE.mcap"
+                "`{s}`: expected policy, operator, blind, blind-operator or replay=FILE.mcap"
             )),
         },
     }
@@ -116,6 +120,7 @@ pub(crate) fn cmd_eval(a: EvalArgs) -> Result<()> {
         EvalControllerArg::Policy => "",
         EvalControllerArg::Operator => "operator-",
         EvalControllerArg::Blind => "blind-",
+        EvalControllerArg::BlindOperator => "blind-operator-",
         EvalControllerArg::Replay(_) => "replay-",
     };
     let out = a.out.clone().unwrap_or_else(|| {
@@ -163,7 +168,7 @@ pub(crate) fn cmd_eval(a: EvalArgs) -> Result<()> {
                 a.operator.unwrap_or(OperatorPresetArg::Human).into(),
             ),
             retarget: idp3::demos::demo_retarget(),
-            blind: false,
+            blind: a.controller == EvalControllerArg::BlindOperator,
         },
     };
     let s = idp3::eval::evaluate_controller(

@@ -14,14 +14,16 @@
 //! - **Holding** is a force-limited attachment, not a weld: the object stays a dynamic body
 //!   driven each step toward its pose in the hand (taken at the moment of capture, so it turns
 //!   with the wrist in every task) by at most [`GraspConfig::hold_force`] and
-//!   [`GraspConfig::hold_torque`], the Inspire RH56's grip. It still collides with the world:
+//!   [`GraspConfig::hold_torque`], the Inspire RH56's grip (pulled back within one step, or over
+//!   [`GraspConfig::hold_response`]). It still collides with the world:
 //!   pressed into the table it stops there. When contact or load holds it back by more than
 //!   [`GraspConfig::slip_distance`], it slides in the fingers (its place in the hand is taken
 //!   anew), and when the grasp point has slid off it by more than the capture distance it slips
 //!   out; when it is twisted by more than [`GraspConfig::slip_angle`] it pivots in the grasp, so
 //!   a tilted cup pressed onto the table rights itself as it would between real fingers.
 //! - **Letting go**: the commanded closure falls below [`GraspConfig::release_at`]. A released
-//!   object touches the robot again once it is clear of the hand.
+//!   object keeps the motion it shared with the hand (not the attachment's corrections) and
+//!   touches the robot again once it is clear of the hand.
 //!
 //! With `enabled = false` there is no assist at all: objects move only by the fingers' contact
 //! and friction (the friction-only mode). The rules are deterministic. Task monitors read grasps
@@ -84,6 +86,15 @@ pub struct GraspConfig {
     /// lever of the contacts, enough to carry a 0.3 kg bottle tilted by 20 degrees, not enough to
     /// keep a cup tilted that is pressed onto the table by its rim.
     pub hold_torque: f32,
+    /// Time (s) over which the grasp pulls a displaced object back to its place in the hand (the
+    /// fingers' compliance); 0, the default: within one physics step, a rigid pull. Measured
+    /// trade-off (operator through evaluation, 9 episodes x 1000 ticks, seed 0): at 0.05 s the
+    /// tall `lab_bottle` is placed in 30 of 30 rounds instead of 18 of 29 (the rigid pull fights
+    /// the table's contact while the bottle is taken or set down and throws it flat in the hand),
+    /// but the operator with frozen sight then places 6 of 8 lab rounds instead of 2 of 8: a
+    /// compliant grasp forgives the centimetres a blind grasp misses by, and the negative control
+    /// stops calibrating the table. Kept rigid until grasps need precision another way.
+    pub hold_response: f32,
     /// The object slides in the fingers when held back from its place in the hand by more than
     /// this (m).
     pub slip_distance: f32,
@@ -102,6 +113,7 @@ impl Default for GraspConfig {
             require_contact: true,
             hold_force: 25.0,
             hold_torque: 0.3,
+            hold_response: 0.0,
             slip_distance: 0.01,
             slip_angle: 0.5,
         }
@@ -147,6 +159,13 @@ impl GraspConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(name, v, "must be a positive number".into());
             }
+        }
+        if !(self.hold_response >= 0.0 && self.hold_response.is_finite()) {
+            return bad(
+                "hold_response",
+                self.hold_response,
+                "must be a time >= 0 (s)".into(),
+            );
         }
         Ok(())
     }

@@ -575,6 +575,25 @@ impl Simulator {
         self.grasp.releasing.push((object, side));
     }
 
+    /// Opening fingers leave an object with the motion it shares with the hand: the hand's
+    /// velocity at its centre of mass and the hand's spin. The attachment's corrections (toward
+    /// the pose in the hand, against the table a held object is pressed onto) are not motion the
+    /// object had; kept, they tip a tall bottle over the moment it is set down.
+    fn move_with_hand(&mut self, object: usize, link: LinkId) {
+        let hand_body = self.robot.link_bodies[link]
+            .expect("every link has a body")
+            .handle;
+        let body = self.env.objects[object].body;
+        let center = self.world.bodies[body].center_of_mass();
+        let (v, w) = {
+            let hb = &self.world.bodies[hand_body];
+            (hb.velocity_at_point(center), hb.angvel())
+        };
+        let b = &mut self.world.bodies[body];
+        b.set_linvel(v, true);
+        b.set_angvel(w, true);
+    }
+
     /// Released objects clear of the hand that let them go collide with the robot again.
     fn restore_released(&mut self) {
         const CLEAR: f32 = 0.06;
@@ -642,6 +661,7 @@ impl Simulator {
             match slot.held {
                 Some(h) if closure < cfg.release_at => {
                     self.grasp.hands[k].held = None;
+                    self.move_with_hand(h.object, self.grasp.hands[k].link);
                     self.let_go(h.object, side);
                 }
                 Some(h) => {
@@ -682,7 +702,9 @@ impl Simulator {
                     let m = b.mass().max(1e-4);
                     let (v, w) = (b.linvel(), b.angvel());
                     let gravity = self.world.gravity;
-                    let dv = (lag / dt + v_ff - v - gravity * dt)
+                    // Back toward its place in the hand within one step, or over `hold_response`.
+                    let response = cfg.hold_response.max(dt);
+                    let dv = (lag / response + v_ff - v - gravity * dt)
                         .clamp_length_max(cfg.hold_force * dt / m);
                     b.set_linvel(v + dv, true);
                     let twist = target.rotation * pose.rotation.inverse();
@@ -737,7 +759,17 @@ impl Simulator {
                         self.world.colliders[obj.collider]
                             .set_collision_groups(world::held_groups());
                         self.grasp.releasing.retain(|&(r, _)| r != o);
-                        tracing::debug!(time = t, object = o, ?side, "grasp: taken");
+                        tracing::debug!(
+                            time = t,
+                            object = o,
+                            ?side,
+                            // Where the grasp point is in the object: off its axis, up it.
+                            off_axis = {
+                                let l = relative.inverse_transform_point(grasp::grasp_offset(side));
+                                (l.x * l.x + l.y * l.y).sqrt()
+                            },
+                            "grasp: taken"
+                        );
                         let slot = &mut self.grasp.hands[k];
                         slot.captures += 1;
                         slot.held = Some(grasp::Held {

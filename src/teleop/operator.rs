@@ -364,9 +364,15 @@ enum Phase {
 const ARRIVED: f32 = 0.012;
 /// Longest wait (s) for the hand to arrive before going on anyway.
 const SETTLE_PATIENCE: f64 = 3.0;
-/// Pouring: the forearm roll (rad), the tipping segment (s, the last 40% of it held at full
-/// roll) and the largest correction of the hand toward the bowl (m).
-const MAX_TIP: f32 = 1.9;
+/// Pouring: the person rolls the forearm at [`TIP_RATE`] (rad/s) until they see the cup's axis
+/// [`POURING_TILT`] (rad) from upright, past horizontal so the contents run out, and holds the roll
+/// there; never more than [`MAX_TIP`] (rad). How far the roll must go depends on the arm's pose
+/// (the forearm is not horizontal, so a roll tilts the cup by less than its angle), which is why
+/// it is steered by sight and not fixed. Then the tipping segment's length (s) and the largest
+/// correction of the hand toward the bowl (m).
+const TIP_RATE: f32 = 0.7;
+const POURING_TILT: f32 = 1.75;
+const MAX_TIP: f32 = 2.6;
 const POUR_SECONDS: f64 = 4.5;
 const MAX_POUR_OFFSET: f32 = 0.25;
 /// A carried object counts as set down (as the operator sees it) when its base is this close to
@@ -415,8 +421,10 @@ pub struct ScriptedOperator {
     /// Grasp height above the object's base and the wipe sweep plan.
     grasp_height: f32,
     sweep: Vec<Vector>,
-    /// Rotation of the wrist about the forearm added for pouring (rad).
+    /// Rotation of the wrist about the forearm added for pouring (rad), and where it stood when
+    /// the cup was turned back.
     tip: f32,
+    tip_peak: f32,
     /// World rotation added to the commanded wrist to keep a carried object upright: the person
     /// sees (late) that the cup leans in the hand and turns the wrist against it, because the
     /// arm's five joints meet the wrist orientation only loosely and the lean changes with the
@@ -490,6 +498,7 @@ impl ScriptedOperator {
             grasp_height: 0.0,
             sweep: Vec::new(),
             tip: 0.0,
+            tip_peak: 0.0,
             upright: Rotation::IDENTITY,
             last_time: 0.0,
             config,
@@ -679,6 +688,7 @@ impl ScriptedOperator {
                 }
                 TaskKind::Pour => {
                     let hold = self.segment.to;
+                    self.tip_peak = self.tip;
                     self.go(Phase::Untip, t, hold, 2.5, (1.0, 1.0));
                 }
                 _ => {
@@ -799,9 +809,13 @@ impl ScriptedOperator {
         if self.task == TaskKind::Pour {
             let s = self.segment.progress(t);
             self.tip = match self.phase {
-                // Roll in over the first 60% of the segment, then hold while it pours.
-                Phase::Work => MAX_TIP * (s / 0.6).min(1.0),
-                Phase::Untip => MAX_TIP * (1.0 - s),
+                // Roll in until the cup is seen pouring, then hold while it pours.
+                Phase::Work => {
+                    let pouring = lean(&self.perceived(t).object).length() >= POURING_TILT;
+                    let limit = if pouring { self.tip } else { MAX_TIP };
+                    (self.tip + TIP_RATE * dt).min(limit)
+                }
+                Phase::Untip => self.tip_peak * (1.0 - s),
                 _ => 0.0,
             };
         }
