@@ -73,6 +73,8 @@ state_max_age = 0.2
 frame_max_age = 0.5
 hold_ticks = 8
 clock_tolerance = 1e-6
+frozen_state_reads = 6
+frozen_command_change = 0.01
 
 [limits]
 # Fourier's narrower GR1T2 teleoperation limits on top of the URDF (reference 1.7).

@@ -1,7 +1,7 @@
 //! The safety stack under injected faults in the simulator, driven through the deployment loop
 //! (`deploy::drive`: SafetyLayer -> Watchdog -> backend) by a scripted policy that asks for far
-//! more than the limits allow. Each fault ends as documented (stale state, stale frames, a frozen
-//! clock: hold, then disable after `hold_ticks`; a dropped connection or Ctrl-C: hold, then
+//! more than the limits allow. Each fault ends as documented (stale state, frozen state, stale
+//! frames, a frozen clock: hold, then disable after `hold_ticks`; a dropped connection or Ctrl-C: hold, then
 //! disable; a NaN action: rejected, never sent, then hold and disable), and a recording decorator
 //! in front of the simulator checks that nothing it ever received was beyond the position limits
 //! or further than one tick's step from the previous command.
@@ -28,6 +28,7 @@ use idp3::sensor::DepthFrame;
 enum Fault {
     None,
     StaleState,
+    FrozenState,
     StaleFrames,
     FrozenClock,
     Dropped,
@@ -60,6 +61,12 @@ impl JointStateReader for FaultySim {
             }),
             Fault::StaleState if self.active() && self.state.is_some() => {
                 Ok(self.state.clone().unwrap())
+            }
+            // A server that keeps publishing the values it last had: stamped as received now.
+            Fault::FrozenState if self.active() && self.state.is_some() => {
+                let mut s = self.state.clone().unwrap();
+                s.stamp = self.sim.now();
+                Ok(s)
             }
             _ => {
                 let s = self.sim.read_joint_state()?;
@@ -320,6 +327,15 @@ fn stale_state_holds_then_disables() {
     hold_then_disable(&report, &sent, "joint state");
     held_after_trip(&sent);
     assert!(report.policy_ticks < 40);
+}
+
+#[test]
+fn a_frozen_state_holds_then_disables() {
+    // Fresh stamps on frozen values: the age check cannot see it; the frozen-state check does.
+    let (report, sent) = run(Fault::FrozenState, 6, None, 60);
+    hold_then_disable(&report, &sent, "frozen joint state");
+    held_after_trip(&sent);
+    assert!(report.policy_ticks < 60);
 }
 
 #[test]

@@ -5,7 +5,11 @@
 //! It trips when the joint state is older than [`WatchdogConfig::state_max_age`], when a camera
 //! frame is older than [`WatchdogConfig::frame_max_age`] on arrival, or when the backend clock did
 //! not reach the time the loop waited for (a frozen clock makes every age look fresh, so it is a
-//! fault of its own). A trip is final for the run: the watchdog holds position, replacing every
+//! fault of its own), or when the joint state is frozen: bit-identical positions in
+//! [`WatchdogConfig::frozen_state_reads`] reads in a row while the commands moved by more than
+//! [`WatchdogConfig::frozen_command_change`]. The state's stamp is the time it was received, so a
+//! server that keeps publishing stale values looks fresh; real encoders are never bit-identical
+//! from one read to the next while the arm is commanded to move. A trip is final for the run: the watchdog holds position, replacing every
 //! command with the last target it let through (already within the limits, so holding never
 //! commands anything new), and after [`WatchdogConfig::hold_ticks`] control ticks of holding it
 //! disables the motors and fails the next command with [`HalError::SafetyStop`]. Ticks, not
@@ -37,6 +41,12 @@ pub struct WatchdogConfig {
     pub hold_ticks: u32,
     /// Slack (s) when checking that the clock reached the awaited time.
     pub clock_tolerance: f64,
+    /// Reads in a row with bit-identical joint positions after which the state counts as frozen
+    /// (if the commands moved meanwhile); 0 turns the check off. Six reads are 0.4 s at 15 Hz.
+    pub frozen_state_reads: u32,
+    /// Largest change (rad, any channel) of the commanded targets since the positions froze that
+    /// still counts as standing still.
+    pub frozen_command_change: f32,
 }
 
 impl Default for WatchdogConfig {
@@ -48,6 +58,8 @@ impl Default for WatchdogConfig {
             frame_max_age: 0.5,
             hold_ticks: 8,
             clock_tolerance: 1e-6,
+            frozen_state_reads: 6,
+            frozen_command_change: 0.01,
         }
     }
 }
@@ -65,6 +77,13 @@ impl WatchdogConfig {
                     "must be a positive number of seconds",
                 ));
             }
+        }
+        if !(self.frozen_command_change >= 0.0 && self.frozen_command_change.is_finite()) {
+            return Err(InvalidConfig::new(
+                "frozen_command_change",
+                self.frozen_command_change,
+                "must be >= 0 rad",
+            ));
         }
         if !(self.clock_tolerance >= 0.0) {
             return Err(InvalidConfig::new(
@@ -94,6 +113,12 @@ pub enum TripReason {
         now: f64,
         awaited: f64,
     },
+    /// The same joint positions, to the bit, `reads` times in a row while the commands moved by
+    /// `commanded` (rad, the largest channel).
+    FrozenState {
+        reads: u32,
+        commanded: f32,
+    },
     ConnectionLost {
         message: String,
     },
@@ -119,6 +144,10 @@ impl std::fmt::Display for TripReason {
                 f,
                 "the backend clock stands at {now:.3} s after waiting for {awaited:.3} s"
             ),
+            TripReason::FrozenState { reads, commanded } => write!(
+                f,
+                "frozen joint state: the same positions in {reads} reads while the commands moved by {commanded:.3} rad"
+            ),
             TripReason::ConnectionLost { message } => write!(f, "connection lost: {message}"),
             TripReason::Interrupted => write!(f, "interrupted (Ctrl-C)"),
             TripReason::Error { message } => write!(f, "error: {message}"),
@@ -141,11 +170,63 @@ enum Mode {
     Disabled { reason: TripReason },
 }
 
+/// What the frozen-state check remembers between reads.
+#[derive(Debug, Default)]
+struct FrozenWatch {
+    /// The positions of the last read.
+    positions: Vec<f32>,
+    /// Reads in a row that repeated them exactly.
+    repeats: u32,
+    /// The commanded targets when they froze.
+    target_then: Option<Vec<f32>>,
+}
+
+impl FrozenWatch {
+    /// Takes one read; returns the trip reason once the positions stood still for `reads` reads
+    /// while the commands moved by more than `change`.
+    fn observe(
+        &mut self,
+        positions: &[f32],
+        target: Option<&Vec<f32>>,
+        reads: u32,
+        change: f32,
+    ) -> Option<TripReason> {
+        let same = positions.len() == self.positions.len()
+            && positions
+                .iter()
+                .zip(&self.positions)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+        if !same {
+            self.positions = positions.to_vec();
+            self.repeats = 0;
+            self.target_then = target.cloned();
+            return None;
+        }
+        self.repeats += 1;
+        let (Some(then), Some(now)) = (&self.target_then, target) else {
+            self.target_then = target.cloned();
+            return None;
+        };
+        let commanded = then
+            .iter()
+            .zip(now)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        (reads > 0 && self.repeats + 1 >= reads && commanded > change).then_some(
+            TripReason::FrozenState {
+                reads: self.repeats + 1,
+                commanded,
+            },
+        )
+    }
+}
+
 pub struct Watchdog<B> {
     inner: B,
     config: WatchdogConfig,
     last_state_stamp: Option<f64>,
     last_target: Option<Vec<f32>>,
+    frozen: FrozenWatch,
     mode: Mode,
     events: Vec<WatchdogEvent>,
     /// Set from outside (a Ctrl-C handler) to stop at the next tick.
@@ -163,6 +244,7 @@ impl<B: RobotBackend + MotorPower> Watchdog<B> {
             config,
             last_state_stamp: None,
             last_target: None,
+            frozen: FrozenWatch::default(),
             mode: Mode::Running,
             events: Vec::new(),
             stop: Arc::new(AtomicBool::new(false)),
@@ -303,6 +385,16 @@ impl<B: RobotBackend + MotorPower> JointStateReader for Watchdog<B> {
             self.last_state_stamp = Some(state.stamp);
         }
         self.check_state_age()?;
+        if matches!(self.mode, Mode::Running) {
+            if let Some(reason) = self.frozen.observe(
+                &state.positions,
+                self.last_target.as_ref(),
+                self.config.frozen_state_reads,
+                self.config.frozen_command_change,
+            ) {
+                self.trip(reason)?;
+            }
+        }
         Ok(state)
     }
 }
@@ -409,5 +501,47 @@ impl<B: super::GroundTruth> super::GroundTruth for Watchdog<B> {
     }
     fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
         self.inner.ground_truth_mut()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frozen_positions_trip_only_while_the_commands_move() {
+        let frozen = [0.1f32, -0.2, 0.3];
+        // Commands standing still: a robot at rest whose state repeats is not a fault.
+        let mut w = FrozenWatch::default();
+        let still = vec![0.0f32; 3];
+        for _ in 0..20 {
+            assert_eq!(w.observe(&frozen, Some(&still), 6, 0.01), None);
+        }
+        // Commands moving while the positions repeat: trips on the sixth identical read.
+        let mut w = FrozenWatch::default();
+        let mut trips = Vec::new();
+        for k in 0..10 {
+            let target = vec![0.005 * k as f32; 3];
+            trips.push(w.observe(&frozen, Some(&target), 6, 0.01));
+        }
+        let first = trips.iter().position(Option::is_some).unwrap();
+        assert_eq!(first, 5, "{trips:?}");
+        assert!(matches!(
+            trips[first],
+            Some(TripReason::FrozenState { reads: 6, .. })
+        ));
+        // Positions that change by one bit are live.
+        let mut w = FrozenWatch::default();
+        for k in 0..20 {
+            let p = [f32::from_bits(0.1f32.to_bits() + (k % 2)), -0.2, 0.3];
+            let target = vec![0.01 * k as f32; 3];
+            assert_eq!(w.observe(&p, Some(&target), 6, 0.01), None);
+        }
+        // 0 turns the check off.
+        let mut w = FrozenWatch::default();
+        for k in 0..20 {
+            let target = vec![0.01 * k as f32; 3];
+            assert_eq!(w.observe(&frozen, Some(&target), 0, 0.01), None);
+        }
     }
 }
