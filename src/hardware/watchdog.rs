@@ -9,9 +9,9 @@
 //! [`WatchdogConfig::frozen_state_reads`] reads in a row while the commands moved by more than
 //! [`WatchdogConfig::frozen_command_change`]. The state's stamp is the time it was received, so a
 //! server that keeps publishing stale values looks fresh; real encoders are never bit-identical
-//! from one read to the next while the arm is commanded to move. A trip is final for the run: the watchdog holds position, replacing every
-//! command with the last target it let through (already within the limits, so holding never
-//! commands anything new), and after [`WatchdogConfig::hold_ticks`] control ticks of holding it
+//! from one read to the next while the arm is commanded to move. A trip is final for the run: the
+//! watchdog holds position, replacing every command with the last target it let through (already
+//! within the limits, so holding never commands anything new), and after [`WatchdogConfig::hold_ticks`] control ticks of holding it
 //! disables the motors and fails the next command with [`HalError::SafetyStop`]. Ticks, not
 //! seconds, time the hold so that it also ends under a frozen clock.
 //!

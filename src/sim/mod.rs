@@ -580,18 +580,21 @@ impl Simulator {
     /// the pose in the hand, against the table a held object is pressed onto) are not motion the
     /// object had; kept, they tip a tall bottle over the moment it is set down.
     fn move_with_hand(&mut self, object: usize, link: LinkId) {
-        let hand_body = self.robot.link_bodies[link]
-            .expect("every link has a body")
-            .handle;
         let body = self.env.objects[object].body;
-        let center = self.world.bodies[body].center_of_mass();
-        let (v, w) = {
-            let hb = &self.world.bodies[hand_body];
-            (hb.velocity_at_point(center), hb.angvel())
-        };
+        let (v, w) = self.hand_motion_at(link, self.world.bodies[body].center_of_mass());
         let b = &mut self.world.bodies[body];
         b.set_linvel(v, true);
         b.set_angvel(w, true);
+    }
+
+    /// The velocity of hand `link` at world point `point`, and its spin: how an object rigidly
+    /// in that hand would move.
+    fn hand_motion_at(&self, link: LinkId, point: Vector) -> (Vector, Vector) {
+        let hand = self.robot.link_bodies[link]
+            .expect("every link has a body")
+            .handle;
+        let hb = &self.world.bodies[hand];
+        (hb.velocity_at_point(point), hb.angvel())
     }
 
     /// Released objects clear of the hand that let them go collide with the robot again.
@@ -665,14 +668,8 @@ impl Simulator {
                     self.let_go(h.object, side);
                 }
                 Some(h) => {
-                    let hand_body = self.robot.link_bodies[slot.link]
-                        .expect("every link has a body")
-                        .handle;
                     let target = hand * h.relative;
-                    let (v_ff, w_ff) = {
-                        let hb = &self.world.bodies[hand_body];
-                        (hb.velocity_at_point(target.translation), hb.angvel())
-                    };
+                    let (v_ff, w_ff) = self.hand_motion_at(slot.link, target.translation);
                     let b = &mut self.world.bodies[self.env.objects[h.object].body];
                     let pose = *b.position();
                     let lag = target.translation - pose.translation;
@@ -763,7 +760,7 @@ impl Simulator {
                             time = t,
                             object = o,
                             ?side,
-                            // Where the grasp point is in the object: off its axis, up it.
+                            // How far the grasp point is from the object's axis.
                             off_axis = {
                                 let l = relative.inverse_transform_point(grasp::grasp_offset(side));
                                 (l.x * l.x + l.y * l.y).sqrt()
