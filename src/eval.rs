@@ -141,14 +141,16 @@ pub enum EvalError {
 #[allow(clippy::large_enum_variant)]
 pub enum EvalController<'a> {
     Policy(&'a mut dyn Policy),
-    /// The negative control: the policy with its camera frozen at each episode's first frame.
+    /// The negative control: the policy with its camera frozen at the first frame of a decoy
+    /// episode (the same scene, its objects placed independently of this episode's; see
+    /// [`Blind`]).
     Blind(&'a mut dyn Policy),
     Operator {
         operator: OperatorConfig,
         retarget: RetargetConfig,
-        /// The operator with its sight frozen at each episode's first frame (the object's pose
+        /// The operator with its sight frozen at a decoy episode's first frame (the object's pose
         /// and the goal; touch and its own hand stay live): what a grasp that ignores where the
-        /// object now is gets, the negative control that needs no training.
+        /// object is gets, the negative control that needs no training.
         blind: bool,
     },
     /// Open-loop replay of recorded actions (25-d, the action layout), the same every episode.
@@ -165,7 +167,7 @@ impl EvalController<'_> {
         }
     }
 
-    /// The scripted operator with its sight frozen at each episode's first frame.
+    /// The scripted operator with its sight frozen at a decoy episode's first frame.
     pub fn blind_operator() -> Self {
         EvalController::Operator {
             operator: OperatorConfig::default(),
@@ -194,6 +196,15 @@ impl EpisodeAgent<'_> {
         }
     }
 
+    /// Whether its sight is frozen (a blind control).
+    fn is_blind(&self) -> bool {
+        match self {
+            EpisodeAgent::Blind(_) => true,
+            EpisodeAgent::Operator(o) => o.is_blind(),
+            EpisodeAgent::Policy(_) | EpisodeAgent::Replay(_) => false,
+        }
+    }
+
     /// Policy calls, their mean and longest wall time (ms).
     fn latency(&self) -> (u64, f64, f64) {
         match self {
@@ -202,6 +213,11 @@ impl EpisodeAgent<'_> {
             EpisodeAgent::Operator(_) | EpisodeAgent::Replay(_) => (0, 0.0, 0.0),
         }
     }
+}
+
+/// The seed of the decoy episode whose first frame a blind control of episode `ep_seed` sees.
+pub fn decoy_seed(ep_seed: u64) -> u64 {
+    Rng::derive(ep_seed, "blind-decoy").next_u64()
 }
 
 /// Evaluates `policy` on `task` in `scene` for `config.episodes` episodes. Per-episode records go
@@ -258,8 +274,7 @@ pub fn evaluate_controller(
     let state_layout = JointLayout::state32(&model)?;
     let action_layout = JointLayout::action25(&model)?;
     let sim_config = task::sim_config_for(task_kind, &config.sim);
-    for episode in 0..config.episodes {
-        let ep_seed = Rng::derive(seed, &format!("eval-{episode}")).next_u64();
+    let episode_rollout = |ep_seed: u64| -> Result<Rollout<SimBackend>, EvalError> {
         let sim = Simulator::new(
             scene,
             &scene.sample(ep_seed),
@@ -276,6 +291,23 @@ pub fn evaluate_controller(
         };
         let camera_name = camera.name.clone();
         let task = task::build(task_kind, scene, ep_seed)?;
+        let backend = SafetyLayer::new(
+            SimBackend::new(sim).with_camera(camera),
+            &SafetyConfig {
+                period: config.sim.control_period,
+                ..SafetyConfig::default()
+            },
+        )?;
+        Ok(
+            Rollout::new(backend, config.sim.control_period, &action_layout)
+                .with_agent_camera(&camera_name, view, Rng::derive(ep_seed, "eval-cloud"))
+                .with_workspace(workspace_box(scene))
+                .with_monitor(task),
+        )
+    };
+    for episode in 0..config.episodes {
+        let ep_seed = Rng::derive(seed, &format!("eval-{episode}")).next_u64();
+        let mut rollout = episode_rollout(ep_seed)?;
         let mut agent = match &mut controller {
             EvalController::Policy(policy) => EpisodeAgent::Policy(PolicyController::new(
                 &mut **policy,
@@ -302,7 +334,7 @@ pub fn evaluate_controller(
                 blind,
             } => {
                 let agent = OperatorController::new(
-                    &sim,
+                    rollout.backend().inner().sim(),
                     &model,
                     task_kind,
                     ep_seed,
@@ -312,17 +344,10 @@ pub fn evaluate_controller(
                 EpisodeAgent::Operator(if *blind { agent.blind() } else { agent })
             }
         };
-        let backend = SafetyLayer::new(
-            SimBackend::new(sim).with_camera(camera),
-            &SafetyConfig {
-                period: config.sim.control_period,
-                ..SafetyConfig::default()
-            },
-        )?;
-        let mut rollout = Rollout::new(backend, config.sim.control_period, &action_layout)
-            .with_agent_camera(&camera_name, view, Rng::derive(ep_seed, "eval-cloud"))
-            .with_workspace(workspace_box(scene))
-            .with_monitor(task);
+        if agent.is_blind() {
+            // The frozen view: the first frame of a decoy episode (see `Blind`).
+            episode_rollout(decoy_seed(ep_seed))?.show(agent.agent())?;
+        }
         if config.record {
             rollout = rollout.with_recorder(EpisodeRecorder::create(
                 &EvalDir(out).recording(episode),

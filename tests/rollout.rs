@@ -86,12 +86,13 @@ fn eval_on(
 #[test]
 fn the_operator_places_the_object_in_nine_of_ten_rounds_in_new_object_view_and_scene_settings() {
     // The human operator (the demonstrations' default) through the evaluation path, one
-    // 1000-tick episode per setting (same seed, same result). `lab_bottle` is left out: the
-    // rigid grasp throws the tall bottle flat in the hand in about two rounds of five (see
-    // `GraspConfig::hold_response` for the measured trade-off; #15 stays open for it).
+    // 1000-tick episode per setting (same seed, same result). Regression: with the rigid pull
+    // (`hold_response = 0`) the tall bottle was thrown flat in the hand in about two rounds of
+    // five.
     let mut pooled = (0, 0);
     for file in [
         "lab_mug.toml",
+        "lab_bottle.toml",
         "lab_new_view.toml",
         "kitchen.toml",
         "office.toml",
@@ -116,9 +117,8 @@ fn the_operator_places_the_object_in_nine_of_ten_rounds_in_new_object_view_and_s
 #[test]
 fn the_operator_with_frozen_sight_places_at_most_a_quarter_of_what_it_places_seeing() {
     // The negative control measured on the operator itself: the object's pose and the goal as
-    // first seen, its hands and touch live. It gets the first round (the object is where it was
-    // seen) and then grasps where the object no longer is. Two episodes each: it gets each
-    // episode's first round.
+    // seen in a decoy episode's first frame, its hands and touch live: it grasps where the
+    // object is not, unless the placements happen to lie close.
     let seeing = eval_on(
         EvalController::operator(),
         None,
@@ -408,7 +408,7 @@ impl Policy for Watcher {
 }
 
 #[test]
-fn the_blind_control_sees_only_the_first_frame() {
+fn the_blind_control_sees_only_a_decoy_episodes_first_frame() {
     let dir = temp("blind");
     let run = |blind: bool| {
         let mut w = Watcher::default();
@@ -436,9 +436,10 @@ fn the_blind_control_sees_only_the_first_frame() {
     let (seeing, blind) = (run(false), run(true));
     assert_eq!(seeing.len(), blind.len());
     assert!(blind.len() >= 10);
-    // With sight, the noisy camera gives a new cloud each frame; blind, always the first one.
+    // With sight, the noisy camera gives a new cloud each frame; blind, always one frame, and
+    // not this episode's first: another episode's, whose cup stands elsewhere.
     assert!(seeing.windows(2).any(|w| w[0] != w[1]));
     assert!(blind.iter().all(|c| *c == blind[0] && c.len() == 256));
-    assert_eq!(blind[0], seeing[0]);
+    assert_ne!(blind[0], seeing[0]);
     std::fs::remove_dir_all(&dir).ok();
 }

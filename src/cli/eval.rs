@@ -20,9 +20,10 @@ pub(crate) struct EvalArgs {
     checkpoint: Option<PathBuf>,
     /// What drives the robot: `policy` (the trained one), `operator` (the scripted operator: the
     /// positive control, with the same scene sampling, safety layer, monitors and episode
-    /// length), `blind` (the policy with its camera frozen at each episode's first frame: the
-    /// negative control), `blind-operator` (the scripted operator with its sight frozen at each
-    /// episode's first frame: a negative control that needs no training), or `replay=FILE.mcap`
+    /// length), `blind` (the policy with its camera frozen at the first frame of a decoy episode,
+    /// the same scene with the object placed independently: the negative control),
+    /// `blind-operator` (the scripted operator with its sight frozen the same way: a negative
+    /// control that needs no training), or `replay=FILE.mcap`
     /// (open-loop replay of a recording's actions).
     #[arg(long, default_value = "policy", value_parser = parse_eval_controller)]
     controller: EvalControllerArg,

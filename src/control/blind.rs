@@ -1,6 +1,12 @@
-//! The blind control: an agent whose camera observations are frozen at the episode's first frame.
-//! It still reads the live joint state, so what it achieves is what the task gives away without
-//! vision (the negative control of every table: a policy that ignores where the cup is).
+//! The blind control: an agent whose camera observations are frozen at the first frame it is
+//! shown. It still reads the live joint state, so what it achieves is what the task gives away
+//! without vision (the negative control of every table: a policy that ignores where the cup is).
+//!
+//! Evaluation shows it the first frame of *another* episode of the same scene (a decoy seed:
+//! the same table, robot and object, placed independently), through
+//! [`Rollout::show`](crate::rollout::Rollout::show), before the episode starts. Frozen at its own
+//! episode's first frame it would see where the first round's object stands and solve that round
+//! by sight: a third of the rounds of a three-round episode, credited to "no vision".
 
 use super::Agent;
 use crate::hardware::{Controller, ControllerError, JointState};
@@ -26,7 +32,8 @@ impl<A: Agent> Blind<A> {
 
 impl<A: Agent> Controller for Blind<A> {
     fn reset(&mut self, state: &JointState) {
-        self.first = None;
+        // The frozen frame outlives the reset: it may have been shown before the episode began.
+        // A new episode takes a new `Blind`.
         self.inner.reset(state);
     }
 

@@ -1,8 +1,9 @@
 //! Controllers that run through the HAL control loop: scripted ones (`reaching`), the scripted
 //! teleoperator with retargeting (`operator`), a learned policy (`policy`, shared by evaluation
 //! and deployment), and the controls of every table: open-loop `replay` of a recording and the
-//! `blind` decorator (camera frozen at the first frame). [`Agent`] is what the rollout engine asks of a controller besides
-//! joint targets: what it needs to see before each tick.
+//! `blind` decorator (camera frozen at the first frame it is shown). [`Agent`] is what the
+//! rollout engine asks of a controller besides joint targets: what it needs to see before each
+//! tick.
 
 pub mod blind;
 pub mod operator;

@@ -71,13 +71,19 @@ impl OperatorController {
         })
     }
 
-    /// The same operator with its sight frozen at the episode's first frame: the object's pose,
-    /// the goal and the marks stay as first seen; what it feels (holding) and where its own
+    /// The same operator with its sight frozen at the first frame it perceives: the object's
+    /// pose, the goal and the marks stay as first seen; what it feels (holding) and where its own
     /// hands are stay live, as the blind policy keeps its joint state. The negative control that
-    /// needs no trained policy: its successes are what a grasp at a stale place gets.
+    /// needs no trained policy: its successes are what a grasp at a stale place gets. Evaluation
+    /// shows it another episode's first frame before the episode starts (see
+    /// [`Blind`](super::Blind) for why).
     pub fn blind(mut self) -> Self {
         self.blind = true;
         self
+    }
+
+    pub fn is_blind(&self) -> bool {
+        self.blind
     }
 }
 

@@ -214,8 +214,9 @@ pub enum Control {
     /// The scripted operator through the evaluation path: what a competent controller gets (the
     /// positive control; a table whose operator row is low measures the task, not the policies).
     Operator,
-    /// The table's first method with its camera frozen at each episode's first frame: what the
-    /// task gives away without vision (the negative control).
+    /// The table's first method with its camera frozen at a decoy episode's first frame (the
+    /// same scene, the object placed independently): what the task gives away without vision
+    /// (the negative control).
     Blind,
     /// Open-loop replay of the setting's first demonstration on the evaluation's scene draws: how
     /// much closed-loop feedback matters.

@@ -124,7 +124,7 @@ pub enum CellController {
     Policy,
     /// The scripted operator (no training).
     Operator,
-    /// The trained policy of `train_key`, camera frozen at each episode's first frame.
+    /// The trained policy of `train_key`, camera frozen at a decoy episode's first frame.
     Blind,
     /// The actions of the setting's first demonstration, open loop (no training).
     Replay,

@@ -276,8 +276,9 @@ pub fn write_report(
          (the fraction of particles poured, of dirt wiped). Square brackets: the 95% interval \
          (Wilson's for successes / attempts, Student's t over rounds for a score). The rows marked \
          (control) calibrate the table: the scripted operator through the same evaluation (what a \
-         competent controller gets) and the first method with its camera frozen at each episode's \
-         first frame (what the task gives away without vision).\n",
+         competent controller gets) and the first method with its camera frozen at the first frame \
+         of a decoy episode, the same scene with its objects placed independently (what the task \
+         gives away without vision).\n",
         plan.experiment.description.trim(),
         c.experiment,
         plan.source,

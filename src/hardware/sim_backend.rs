@@ -33,6 +33,11 @@ impl SimBackend {
     }
 
     /// Adds a simulated L515 (egocentric or third-person) readable through [`DepthCamera`].
+    /// The simulator it drives.
+    pub fn sim(&self) -> &Simulator {
+        &self.sim
+    }
+
     pub fn with_camera(mut self, camera: SimCamera) -> Self {
         self.cameras.push(camera);
         self

@@ -366,18 +366,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
         if let (Some(inputs), Some(i)) = (&wants, agent_index) {
             let t_agent = Instant::now();
             let f = &frames[i];
-            let cloud = self.agent_cloud(inputs, f)?;
-            let image = inputs.image.then(|| RgbImage {
-                width: POLICY_RGB_SIZE,
-                height: POLICY_RGB_SIZE,
-                pixels: resize_rgb(
-                    &f.color,
-                    f.intrinsics.width,
-                    f.intrinsics.height,
-                    POLICY_RGB_SIZE,
-                    POLICY_RGB_SIZE,
-                ),
-            });
+            let (cloud, image) = self.agent_observation(inputs, f)?;
             agent.see(
                 cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(),
                 image.clone(),
@@ -455,6 +444,46 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
         }
         self.stages.recording += t_record.elapsed().as_secs_f64();
         Ok(result?)
+    }
+
+    /// Shows `agent` what it would sense before a first tick (its camera observation, the ground
+    /// truth), without acting or stepping. The blind controls take their frozen view this way
+    /// from another episode's rollout (see [`crate::control::Blind`]).
+    pub fn show(&mut self, agent: &mut dyn Agent) -> Result<(), RolloutError> {
+        if let (Some(inputs), Some(camera)) = (agent.wants(), self.agent_camera.clone()) {
+            let frame = self.backend.capture(&camera)?;
+            let (cloud, image) = self.agent_observation(&inputs, &frame)?;
+            agent.see(cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(), image);
+        }
+        if agent.wants_ground_truth() {
+            if let Some(sim) = self.backend.ground_truth() {
+                agent
+                    .perceive(sim, self.monitor.as_deref())
+                    .map_err(|source| HalError::Controller { tick: 0, source })?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The agent's observation from `f`: its cloud and, if it reads one, its RGB image.
+    fn agent_observation(
+        &mut self,
+        inputs: &PolicyInputs,
+        f: &DepthFrame,
+    ) -> Result<(Vec<Point>, Option<RgbImage>), RolloutError> {
+        let cloud = self.agent_cloud(inputs, f)?;
+        let image = inputs.image.then(|| RgbImage {
+            width: POLICY_RGB_SIZE,
+            height: POLICY_RGB_SIZE,
+            pixels: resize_rgb(
+                &f.color,
+                f.intrinsics.width,
+                f.intrinsics.height,
+                POLICY_RGB_SIZE,
+                POLICY_RGB_SIZE,
+            ),
+        });
+        Ok((cloud, image))
     }
 
     /// The agent's cloud from `f`, as the demonstrations recorded it for its method (without

@@ -14,8 +14,8 @@
 //! - **Holding** is a force-limited attachment, not a weld: the object stays a dynamic body
 //!   driven each step toward its pose in the hand (taken at the moment of capture, so it turns
 //!   with the wrist in every task) by at most [`GraspConfig::hold_force`] and
-//!   [`GraspConfig::hold_torque`], the Inspire RH56's grip (pulled back within one step, or over
-//!   [`GraspConfig::hold_response`]). It still collides with the world:
+//!   [`GraspConfig::hold_torque`], the Inspire RH56's grip, pulled back over
+//!   [`GraspConfig::hold_response`] (the fingers' compliance). It still collides with the world:
 //!   pressed into the table it stops there. When contact or load holds it back by more than
 //!   [`GraspConfig::slip_distance`], it slides in the fingers (its place in the hand is taken
 //!   anew), and when the grasp point has slid off it by more than the capture distance it slips
@@ -87,13 +87,14 @@ pub struct GraspConfig {
     /// keep a cup tilted that is pressed onto the table by its rim.
     pub hold_torque: f32,
     /// Time (s) over which the grasp pulls a displaced object back to its place in the hand (the
-    /// fingers' compliance); 0, the default: within one physics step, a rigid pull. Measured
-    /// trade-off (operator through evaluation, 9 episodes x 1000 ticks, seed 0): at 0.05 s the
-    /// tall `lab_bottle` is placed in 30 of 30 rounds instead of 18 of 29 (the rigid pull fights
-    /// the table's contact while the bottle is taken or set down and throws it flat in the hand),
-    /// but the operator with frozen sight then places 6 of 8 lab rounds instead of 2 of 8: a
-    /// compliant grasp forgives the centimetres a blind grasp misses by, and the negative control
-    /// stops calibrating the table. Kept rigid until grasps need precision another way.
+    /// fingers' compliance); 0 = within one physics step, a rigid pull. Measured (operator through
+    /// evaluation, 3 episodes x 1000 ticks, seed 0; 2026-12-17): at the default 0.05 s the operator
+    /// places 68 of 69 Pick&Place rounds over the seven Pick&Place scenes, and the tall
+    /// `lab_bottle` 29-30 of 30 over 9 episodes, where the rigid pull placed it in 18 of 29 (it
+    /// fights the table's contact while the bottle is taken or set down and throws it flat in the
+    /// hand); Pour scores 0.78-1.00 per scene, Wipe 0.78. The frozen-sight operator, shown a decoy
+    /// episode's first frame, places 12 of 48 rounds with it and 10 of 47 rigid: compliance does
+    /// not forgive a grasp aimed where the object is not.
     pub hold_response: f32,
     /// The object slides in the fingers when held back from its place in the hand by more than
     /// this (m).
@@ -113,7 +114,7 @@ impl Default for GraspConfig {
             require_contact: true,
             hold_force: 25.0,
             hold_torque: 0.3,
-            hold_response: 0.0,
+            hold_response: 0.05,
             slip_distance: 0.01,
             slip_angle: 0.5,
         }
