@@ -2,7 +2,7 @@
 //! loop, safety layer and camera-to-cloud path as evaluation (`idp3 deploy --backend sim|gr1`).
 //!
 //! The stack, outermost first: `SafetyLayer` (position, step and velocity limits, NaN rejection)
-//! -> `Watchdog` (stale state or frames, a frozen clock, Ctrl-C: hold, then disable) ->
+//! -> `Watchdog` (stale state or frames, a frozen clock, Ctrl-C: hold with the motors on, then the configured escalation) ->
 //! `DryRun` (only with `--dry-run`: prints commands instead of sending) -> the backend.
 //!
 //! A run: enable the motors at the measured pose, move to the initial pose slowly (a linear ramp
@@ -60,7 +60,13 @@ first_state_timeout = 2.0
 left = "192.168.137.19:2333"
 right = "192.168.137.39:2333"
 id = 1
-timeout_ms = 100
+timeout_ms = 5                 # one try of a request; a lost reply is retried once in the tick
+retries = 1
+tick_budget_ms = 24            # both hands' reads and writes in one tick
+max_consecutive_failures = 5   # failed exchanges in a row before the run ends (the arms hold)
+startup_timeout_ms = 100       # clear errors, presets, error/status read
+# speed = [1000, 1000, 1000, 1000, 1000, 1000]   # written at start-up when given (0..=1000)
+# force = [500, 500, 500, 500, 500, 500]
 
 [realsense]        # the L515 through the pyrealsense2 helper
 python = "python3"
@@ -72,6 +78,9 @@ fps = 30
 state_max_age = 0.2
 frame_max_age = 0.5
 hold_ticks = 8
+escalation = "hold"   # after the hold the run ends with the motors on ("disable": torque off)
+tracking_tolerance = 0.5   # rad from the target, waist/head/arms, for tracking_reads reads: hold
+tracking_reads = 10
 clock_tolerance = 1e-6
 frozen_state_reads = 6
 frozen_command_change = 0.01
@@ -226,20 +235,7 @@ impl DeployConfig {
                 "not an IP address",
             ));
         }
-        for (field, v) in [
-            ("hands.left", &self.hands.left),
-            ("hands.right", &self.hands.right),
-        ] {
-            if let Some(a) = v {
-                if a.parse::<std::net::SocketAddr>().is_err() {
-                    return Err(InvalidConfig::new(
-                        field,
-                        format!("\"{a}\""),
-                        "not an ip:port address",
-                    ));
-                }
-            }
-        }
+        self.hands.validate()?;
         if let Some(g) = &self.robot.gains {
             for (field, v) in [
                 ("pd_control_kp", &g.pd_control_kp),
@@ -317,7 +313,7 @@ pub struct DeployReport {
     pub policy_calls: u64,
     pub safety_events: usize,
     pub watchdog_events: Vec<WatchdogEvent>,
-    /// Why the run stopped early (hold, then disable happened), if it did.
+    /// Why the run stopped early (a trip: held, then escalated as configured), if it did.
     pub stopped: Option<String>,
     pub record: Option<PathBuf>,
 }
@@ -404,12 +400,11 @@ pub fn deploy(
             // Feature checks first: a build without them fails before touching the network.
             let transport = gr1::open_zenoh(&cfg.robot)?;
             let camera = realsense::open_l515(&cfg.camera, &cfg.realsense)?;
-            let hands = gr1::open_hands(&cfg.hands)?;
+            let hands = gr1::InspireHands::open(&cfg.hands)?;
             let body = gr1::Gr1Backend::connect(
                 transport,
                 cfg.robot.clone(),
                 hands,
-                cfg.hands.id,
                 WallClock::default(),
             )?;
             let backend = WithCamera {
@@ -474,7 +469,13 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
         dry_run: opts.dry_run,
         ..Default::default()
     };
-    let mut wd = Watchdog::new(backend, cfg.watchdog.clone())?;
+    let mut watchdog = cfg.watchdog.clone();
+    if opts.dry_run {
+        // Nothing reaches the motors in a dry run, so the robot never follows the targets: the
+        // tracking check would trip on every moving command.
+        watchdog.tracking_tolerance = 0.0;
+    }
+    let mut wd = Watchdog::new(backend, watchdog)?;
     wd.set_stop_flag(stop);
     let mut safe = SafetyLayer::new(wd, &cfg.safety())?;
     let model = robot_model(opts)?;
@@ -578,8 +579,8 @@ fn encode_event<T: Serialize>(e: &T) -> serde_json::Value {
     )
 }
 
-/// Every fault ends the same way: hold, then disable (idempotent: a watchdog trip already did).
-/// Returns why the run stopped.
+/// Every fault ends the same way: hold with the motors on, then the configured escalation
+/// (idempotent: a watchdog trip already did). Returns why the run stopped.
 fn stop_on_fault<B: RobotBackend + MotorPower>(
     safe: &mut SafetyLayer<Watchdog<B>>,
     e: &RolloutError,
@@ -647,8 +648,8 @@ fn open_recording(
     })
 }
 
-/// A flag set by the first Ctrl-C (the run then holds and disables); a second Ctrl-C exits at
-/// once.
+/// A flag set by the first Ctrl-C (the run then holds and ends as the watchdog's escalation
+/// says); a second Ctrl-C exits at once.
 pub fn ctrl_c_flag() -> Result<Arc<AtomicBool>, DeployError> {
     let flag = Arc::new(AtomicBool::new(false));
     #[cfg(unix)]

@@ -137,6 +137,106 @@ fn sim_dry_run_end_to_end_with_a_recording() {
     assert_eq!(frames[0].ego_cloud.len(), 32);
 }
 
+#[test]
+fn a_dry_run_is_never_stopped_by_the_tracking_check() {
+    // Regression: nothing is sent in a dry run, so the robot stays put while the targets move;
+    // the tracking check tripped after ten reads.
+    let dir = temp("dry-long");
+    tiny_checkpoint(&dir);
+    let cfg = dir.join("deploy.toml");
+    std::fs::write(&cfg, "startup_seconds = 0.2\n").unwrap();
+    let out = idp3(&[
+        "deploy",
+        "--backend",
+        "sim",
+        "--dry-run",
+        "--checkpoint",
+        dir.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--steps",
+        "40",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout: {stdout}\nstderr: {stderr}");
+    assert!(stdout.contains("40 policy ticks"), "{stdout}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The real signal handler: a child `idp3 deploy --backend sim` sent SIGINT mid-run holds with the
+/// motors on, ends the run, reports why and exits with an error status of its own (not killed by
+/// the signal).
+#[cfg(unix)]
+#[test]
+fn sigint_holds_and_exits_cleanly() {
+    use std::io::Read;
+    let dir = temp("sigint");
+    tiny_checkpoint(&dir);
+    let cfg = dir.join("deploy.toml");
+    // The untrained policy flails the arms into the table, which the tracking check would
+    // (rightly) stop before the signal comes.
+    std::fs::write(
+        &cfg,
+        "startup_seconds = 0.2\n[watchdog]\ntracking_tolerance = 0.0\n",
+    )
+    .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_idp3"))
+        .args([
+            "deploy",
+            "--backend",
+            "sim",
+            "--checkpoint",
+            dir.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--steps",
+            "1000000",
+            "--json",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Well into the policy phase (each tick renders the camera and runs the policy).
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    assert!(child.try_wait().unwrap().is_none(), "the run ended early");
+    // SAFETY: sending a signal to our own child process.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let status = child.wait().unwrap();
+    let mut stdout = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut stdout)
+        .unwrap();
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    assert_eq!(status.code(), Some(1), "{status:?}\nstderr: {stderr}");
+    assert!(stderr.contains("interrupted (Ctrl-C)"), "{stderr}");
+    let start = stdout.find('{').unwrap();
+    let report: serde_json::Value = serde_json::from_str(&stdout[start..]).unwrap();
+    let events: Vec<&str> = report["watchdog_events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["event"].as_str().unwrap())
+        .collect();
+    assert_eq!(events, ["hold", "held"], "{report}");
+    assert_eq!(
+        report["watchdog_events"][0]["reason"]["reason"],
+        "interrupted"
+    );
+    assert!(report["policy_ticks"].as_u64().unwrap() > 0, "{report}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[cfg(not(feature = "gr1"))]
 #[test]
 fn gr1_without_the_feature_names_it() {

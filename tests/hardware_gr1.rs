@@ -17,6 +17,7 @@ use idp3::hardware::gr1::inspire::{self, HandLink, UdpHand};
 use idp3::hardware::gr1::msgpack::{self, Value};
 use idp3::hardware::gr1::protocol::{Gains, Topics};
 use idp3::hardware::gr1::{Gr1Backend, Gr1Config, Gr1Transport, TransportError};
+use idp3::hardware::gr1::{HandsConfig, InspireHands};
 use idp3::hardware::realsense::{self, RawFrame, StreamCamera};
 use idp3::hardware::{
     HalError, JointCommander, JointStateReader, ManualClock, MotorPower, PowerState,
@@ -116,7 +117,7 @@ fn connect(s: &StandIn, gains: Option<Gains>) -> Gr1Backend<StandIn, ManualClock
         gains,
         ..Gr1Config::default()
     };
-    Gr1Backend::connect(s.clone(), cfg, [None, None], 1, ManualClock::default()).unwrap()
+    Gr1Backend::connect(s.clone(), cfg, InspireHands::none(), ManualClock::default()).unwrap()
 }
 
 #[test]
@@ -225,7 +226,7 @@ fn no_state_at_connect_times_out_cleanly() {
     let s = server();
     s.0.lock().unwrap().live = false;
     let cfg = Gr1Config::default();
-    let e = Gr1Backend::connect(s, cfg, [None, None], 1, ManualClock::default())
+    let e = Gr1Backend::connect(s, cfg, InspireHands::none(), ManualClock::default())
         .err()
         .unwrap();
     assert!(
@@ -235,12 +236,32 @@ fn no_state_at_connect_times_out_cleanly() {
     );
 }
 
-/// A loopback Inspire hand: answers ANGLE_ACT reads with its angles and applies ANGLE_SET writes.
-fn spawn_hand() -> (std::net::SocketAddr, Arc<Mutex<Vec<Vec<u8>>>>) {
+/// How the loopback hand misbehaves.
+#[derive(Clone, Copy, Default)]
+struct HandFaults {
+    /// Ignore every `n`-th request (a lost datagram); 0 = none.
+    drop_every: usize,
+    /// Answer this long after the request (ms).
+    delay_ms: u64,
+    /// Answer writes this long after the request (ms).
+    write_delay_ms: u64,
+}
+
+/// What the loopback hand saw: every request datagram, and how many it ignored.
+#[derive(Default)]
+struct HandLog {
+    requests: Vec<Vec<u8>>,
+    dropped: usize,
+}
+
+/// A loopback Inspire hand as the RH56 behaves: answers ANGLE_ACT reads with its angles, ERROR
+/// and STATUS reads with six bytes, and every write with the write reply (command and register
+/// echoed, one status byte), applying ANGLE_SET writes; `faults` drops or delays datagrams.
+fn spawn_hand_with(faults: HandFaults) -> (std::net::SocketAddr, Arc<Mutex<HandLog>>) {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let addr = sock.local_addr().unwrap();
-    let seen: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
-    let seen2 = seen.clone();
+    let log: Arc<Mutex<HandLog>> = Arc::default();
+    let log2 = log.clone();
     std::thread::spawn(move || {
         let mut units: [i16; 6] = [1000, 900, 800, 700, 600, 500];
         let mut buf = [0u8; 256];
@@ -249,43 +270,79 @@ fn spawn_hand() -> (std::net::SocketAddr, Arc<Mutex<Vec<Vec<u8>>>>) {
                 return;
             };
             let frame = buf[..n].to_vec();
-            seen2.lock().unwrap().push(frame.clone());
+            let count = {
+                let mut l = log2.lock().unwrap();
+                l.requests.push(frame.clone());
+                l.requests.len()
+            };
+            if faults.drop_every > 0 && count % faults.drop_every == 0 {
+                log2.lock().unwrap().dropped += 1;
+                continue;
+            }
             let Ok(f) = inspire::parse_frame(&frame, inspire::REQUEST_HEADER) else {
                 continue;
             };
-            match (f.cmd, f.register) {
+            let delay = match f.cmd {
+                inspire::CMD_WRITE => faults.delay_ms + faults.write_delay_ms,
+                _ => faults.delay_ms,
+            };
+            let reply = match (f.cmd, f.register) {
                 (inspire::CMD_READ, inspire::ANGLE_ACT) => {
                     let data: Vec<u8> = units.iter().flat_map(|v| v.to_le_bytes()).collect();
-                    let r =
-                        inspire::reply_frame(f.id, inspire::CMD_READ, inspire::ANGLE_ACT, &data);
-                    let _ = sock.send_to(&r, from);
+                    inspire::reply_frame(f.id, inspire::CMD_READ, inspire::ANGLE_ACT, &data)
                 }
-                (inspire::CMD_WRITE, inspire::ANGLE_SET) => {
-                    for (k, c) in f.payload.chunks_exact(2).enumerate() {
-                        units[k] = i16::from_le_bytes([c[0], c[1]]);
+                (inspire::CMD_READ, r @ (inspire::ERROR | inspire::STATUS)) => {
+                    inspire::reply_frame(f.id, inspire::CMD_READ, r, &[0; 6])
+                }
+                (inspire::CMD_WRITE, r) => {
+                    if r == inspire::ANGLE_SET {
+                        for (k, c) in f.payload.chunks_exact(2).enumerate() {
+                            units[k] = i16::from_le_bytes([c[0], c[1]]);
+                        }
                     }
+                    inspire::write_reply_frame(f.id, r)
                 }
-                _ => {}
+                _ => continue,
+            };
+            if delay > 0 {
+                std::thread::sleep(Duration::from_millis(delay));
             }
+            let _ = sock.send_to(&reply, from);
         }
     });
-    (addr, seen)
+    (addr, log)
+}
+
+fn hand_link(addr: std::net::SocketAddr) -> Box<dyn HandLink> {
+    Box::new(UdpHand::connect(addr).unwrap())
+}
+
+/// Generous timing for loopback on a loaded 2-core machine.
+fn loopback_hands() -> HandsConfig {
+    HandsConfig {
+        timeout_ms: 200,
+        tick_budget_ms: 2000,
+        ..HandsConfig::default()
+    }
 }
 
 #[test]
 fn hands_over_loopback_udp() {
-    let (addr, seen) = spawn_hand();
-    let left: Box<dyn HandLink> =
-        Box::new(UdpHand::connect(addr, 1, Duration::from_secs(5)).unwrap());
+    let (addr, log) = spawn_hand_with(HandFaults::default());
+    let hands = InspireHands::new(loopback_hands(), [Some(hand_link(addr)), None]);
     let s = server();
-    let mut b = Gr1Backend::connect(
-        s,
-        Gr1Config::default(),
-        [Some(left), None],
-        1,
-        ManualClock::default(),
-    )
-    .unwrap();
+    let mut b =
+        Gr1Backend::connect(s, Gr1Config::default(), hands, ManualClock::default()).unwrap();
+    // Start-up: errors cleared, then the ERROR and STATUS registers read.
+    {
+        let l = log.lock().unwrap();
+        assert_eq!(
+            l.requests[0],
+            inspire::write_frame(1, inspire::CLEAR_ERROR, &[1]).unwrap()
+        );
+        assert_eq!(l.requests[1], inspire::read_frame(1, inspire::ERROR, 6));
+        assert_eq!(l.requests[2], inspire::read_frame(1, inspire::STATUS, 6));
+    }
     let st = b.read_joint_state().unwrap();
     assert_eq!(&st.positions[20..26], &[1.0, 0.9, 0.8, 0.7, 0.6, 0.5]);
     assert_eq!(&st.positions[26..], &[1.0; 6]);
@@ -293,18 +350,137 @@ fn hands_over_loopback_udp() {
     let mut t = st.positions.clone();
     t[20..26].copy_from_slice(&[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]);
     b.command_positions(&t).unwrap();
-    // The next read sees the hand where it was told to go (the write preceded the read).
+    // The write's reply was read with the write, so the next read gets the angles, not it.
     let st = b.read_joint_state().unwrap();
     assert_eq!(&st.positions[20..26], &[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]);
-    let frames = seen.lock().unwrap();
-    let write = frames
+    let stats = b.hand_stats()[0].clone().unwrap();
+    assert_eq!(
+        (stats.failures, stats.retries, stats.stale),
+        (0, 0, 0),
+        "{stats:?}"
+    );
+    assert_eq!(stats.errors, vec![0; 6]);
+    let l = log.lock().unwrap();
+    let write = l
+        .requests
         .iter()
-        .find(|f| f[4] == inspire::CMD_WRITE)
+        .find(|f| f[4] == inspire::CMD_WRITE && f[5..7] == inspire::ANGLE_SET.to_le_bytes())
         .expect("an ANGLE_SET write");
     assert_eq!(
         write,
         &inspire::angle_set_frame(1, &[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]).unwrap()
     );
+}
+
+#[test]
+fn the_hands_start_with_the_configured_speed_and_force() {
+    let (addr, log) = spawn_hand_with(HandFaults::default());
+    let config = HandsConfig {
+        speed: Some([1000, 900, 800, 700, 600, 500]),
+        force: Some([500; 6]),
+        ..loopback_hands()
+    };
+    let mut hands = InspireHands::new(config, [None, Some(hand_link(addr))]);
+    hands.start().unwrap();
+    let l = log.lock().unwrap();
+    let speed: Vec<u8> = [1000u16, 900, 800, 700, 600, 500]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    assert_eq!(
+        l.requests[1],
+        inspire::write_frame(1, inspire::SPEED_SET, &speed).unwrap()
+    );
+    let force: Vec<u8> = [500u16; 6].iter().flat_map(|v| v.to_le_bytes()).collect();
+    assert_eq!(
+        l.requests[2],
+        inspire::write_frame(1, inspire::FORCE_SET, &force).unwrap()
+    );
+}
+
+#[test]
+fn a_lost_datagram_is_retried_within_the_tick() {
+    // Every third request is lost: each is sent again at once, and nothing fails.
+    let (addr, log) = spawn_hand_with(HandFaults {
+        drop_every: 3,
+        ..HandFaults::default()
+    });
+    let config = HandsConfig {
+        timeout_ms: 50,
+        ..loopback_hands()
+    };
+    let mut hands = InspireHands::new(config, [Some(hand_link(addr)), None]);
+    hands.start().unwrap();
+    for k in 0..20 {
+        hands.read().unwrap();
+        let u = 0.05 * k as f32;
+        hands.command([[u; 6], [1.0; 6]]).unwrap();
+    }
+    hands.read().unwrap();
+    assert_eq!(hands.openings()[0], [0.95; 6]);
+    let stats = hands.stats()[0].clone().unwrap();
+    let dropped = log.lock().unwrap().dropped as u64;
+    assert!(dropped >= 10, "{dropped}");
+    assert_eq!(stats.failures, 0, "{stats:?}");
+    assert_eq!(stats.retries, dropped, "{stats:?}");
+}
+
+#[test]
+fn a_slow_hand_costs_at_most_the_tick_budget_and_ends_the_run_only_after_repeated_failures() {
+    // The hand answers 60 ms late. One try waits 30 ms and a request may be tried twice, so
+    // unbounded each exchange would take 60 ms and a tick 120; the tick allows 10 ms for each
+    // direction instead. Every exchange fails, the openings hold their last value.
+    let (addr, _log) = spawn_hand_with(HandFaults {
+        delay_ms: 60,
+        ..HandFaults::default()
+    });
+    let config = HandsConfig {
+        timeout_ms: 30,
+        retries: 1,
+        tick_budget_ms: 20,
+        max_consecutive_failures: 4,
+        ..HandsConfig::default()
+    };
+    let mut hands = InspireHands::new(config, [Some(hand_link(addr)), None]);
+    let t0 = std::time::Instant::now();
+    hands.read().unwrap();
+    hands.command([[0.3; 6], [1.0; 6]]).unwrap();
+    hands.read().unwrap();
+    let e = hands.command([[0.3; 6], [1.0; 6]]).unwrap_err();
+    let wall = t0.elapsed().as_secs_f64() * 1e3;
+    assert!(e.to_string().contains("left hand"), "{e}");
+    assert!(e.to_string().contains("4 exchanges in a row"), "{e}");
+    assert_eq!(hands.openings()[0], [1.0; 6], "the last openings hold");
+    let stats = hands.stats()[0].clone().unwrap();
+    assert_eq!(stats.failures, 4);
+    // About 20 ms per tick (the margin is for a loaded machine's scheduling), never 120.
+    assert!(stats.io_ms_max < 60.0, "{stats:?}");
+    assert!(wall < 160.0, "{wall} ms");
+}
+
+#[test]
+fn a_late_write_reply_is_dropped_not_read_as_the_angles() {
+    // The write's reply comes after its try gave up; the next read sees it first and must skip
+    // it (wrong command) and take the angle reply that follows.
+    let (addr, _log) = spawn_hand_with(HandFaults {
+        write_delay_ms: 40,
+        ..HandFaults::default()
+    });
+    let config = HandsConfig {
+        timeout_ms: 10,
+        retries: 0,
+        tick_budget_ms: 2000,
+        ..HandsConfig::default()
+    };
+    let mut hands = InspireHands::new(config, [Some(hand_link(addr)), None]);
+    hands.command([[0.5; 6], [1.0; 6]]).unwrap();
+    std::thread::sleep(Duration::from_millis(80));
+    hands.read().unwrap();
+    // The write did arrive: the angles read back are the commanded ones.
+    assert_eq!(hands.openings()[0], [0.5; 6]);
+    let stats = hands.stats()[0].clone().unwrap();
+    assert_eq!(stats.failures, 1, "{stats:?}");
+    assert_eq!(stats.stale, 1, "{stats:?}");
 }
 
 /// Plays the measured pose back, slightly moved.
@@ -408,6 +584,61 @@ fn deploy_on_the_stand_in_then_the_link_drops() {
     assert!(g.enabled, "the stand-in never got OFF: its link was down");
 }
 
+/// The deploy loop on the stand-in server with two stand-in hands that answer every write, for
+/// 300 ticks.
+fn deploy_with_hands(faults: HandFaults) -> (deploy::DeployReport, usize) {
+    let (left, left_log) = spawn_hand_with(faults);
+    let (right, right_log) = spawn_hand_with(faults);
+    let hands = InspireHands::new(
+        loopback_hands(),
+        [Some(hand_link(left)), Some(hand_link(right))],
+    );
+    let s = server();
+    let body = Gr1Backend::connect(s, Gr1Config::default(), hands, ManualClock::default()).unwrap();
+    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(2)));
+    camera.join_reader();
+    let backend = WithCamera {
+        inner: body,
+        camera,
+    };
+    let mut cfg = DeployConfig::embedded().unwrap();
+    cfg.startup_seconds = 0.2;
+    cfg.watchdog.frame_max_age = 60.0;
+    let opts = DeployOptions {
+        backend: BackendKind::Gr1,
+        checkpoint: "unused".into(),
+        config: cfg,
+        steps: 300,
+        dry_run: false,
+        record: None,
+        seed: 0,
+    };
+    let report =
+        deploy::drive(backend, &mut Nudge, &opts, Arc::new(AtomicBool::new(false))).unwrap();
+    let dropped = left_log.lock().unwrap().dropped + right_log.lock().unwrap().dropped;
+    (report, dropped)
+}
+
+#[test]
+fn the_deploy_loop_with_answering_hands_runs_300_ticks_without_a_trip() {
+    let (report, _) = deploy_with_hands(HandFaults::default());
+    assert_eq!(report.stopped, None, "{report:?}");
+    assert_eq!(report.policy_ticks, 300);
+    assert!(report.watchdog_events.is_empty(), "{report:?}");
+}
+
+#[test]
+fn one_lost_hand_datagram_in_fifty_holds_nothing() {
+    let (report, dropped) = deploy_with_hands(HandFaults {
+        drop_every: 50,
+        ..HandFaults::default()
+    });
+    assert!(dropped >= 20, "{dropped}");
+    assert_eq!(report.stopped, None, "{report:?}");
+    assert_eq!(report.policy_ticks, 300);
+    assert!(report.watchdog_events.is_empty(), "{report:?}");
+}
+
 /// Drops the stand-in's link after `after` state reads.
 struct DropAfter {
     inner: Gr1Backend<StandIn, ManualClock>,
@@ -496,7 +727,8 @@ fn zenoh_loopback_stand_in_server() {
         first_state_timeout: 30.0,
         ..Gr1Config::default()
     };
-    let mut b = Gr1Backend::connect(transport, cfg, [None, None], 1, WallClock::default()).unwrap();
+    let mut b =
+        Gr1Backend::connect(transport, cfg, InspireHands::none(), WallClock::default()).unwrap();
     let st = b.read_joint_state().unwrap();
     assert!((st.positions[9] - (-90.0f64).to_radians() as f32).abs() < 1e-6);
     b.enable().unwrap();

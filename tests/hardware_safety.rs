@@ -1,8 +1,9 @@
 //! The safety stack under injected faults in the simulator, driven through the deployment loop
 //! (`deploy::drive`: SafetyLayer -> Watchdog -> backend) by a scripted policy that asks for far
 //! more than the limits allow. Each fault ends as documented (stale state, frozen state, stale
-//! frames, a frozen clock: hold, then disable after `hold_ticks`; a dropped connection or Ctrl-C: hold, then
-//! disable; a NaN action: rejected, never sent, then hold and disable), and a recording decorator
+//! frames, a frozen clock, a dropped connection, Ctrl-C: hold with the motors on for
+//! `hold_ticks`, then the run ends holding, never disabled unless `escalation = "disable"`; a NaN
+//! action: rejected, never sent, then the same hold), and a recording decorator
 //! in front of the simulator checks that nothing it ever received was beyond the position limits
 //! or further than one tick's step from the previous command.
 
@@ -15,7 +16,7 @@ use std::sync::Arc;
 use idp3::deploy::{self, BackendKind, DeployConfig, DeployOptions, DeployReport};
 use idp3::hardware::decorators::{Recording, Sent};
 use idp3::hardware::safety::resolve_limits;
-use idp3::hardware::watchdog::WatchdogEvent;
+use idp3::hardware::watchdog::{Escalation, WatchdogEvent};
 use idp3::hardware::{
     Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
     PowerState, RobotBackend, SimBackend,
@@ -33,6 +34,9 @@ enum Fault {
     FrozenClock,
     Dropped,
     CtrlC,
+    /// The arm stops following (blocked by an obstacle): live, slightly noisy readings that stay
+    /// where they were while the commands move on.
+    Blocked,
 }
 
 /// The simulator with one fault switched on from control tick `from` (counted in clock waits).
@@ -61,6 +65,16 @@ impl JointStateReader for FaultySim {
             }),
             Fault::StaleState if self.active() && self.state.is_some() => {
                 Ok(self.state.clone().unwrap())
+            }
+            Fault::Blocked if self.active() && self.state.is_some() => {
+                let mut s = self.state.clone().unwrap();
+                s.stamp = self.sim.now();
+                // Encoder noise: never bit-identical, so the frozen-state check stays quiet.
+                let bit = (self.ticks % 2) as u32;
+                for q in s.positions.iter_mut() {
+                    *q = f32::from_bits(q.to_bits() ^ bit);
+                }
+                Ok(s)
             }
             // A server that keeps publishing the values it last had: stamped as received now.
             Fault::FrozenState if self.active() && self.state.is_some() => {
@@ -146,6 +160,8 @@ impl MotorPower for FaultySim {
 struct Wild {
     calls: u64,
     nan_call: Option<u64>,
+    /// Always ask for +4 (the targets walk to the upper limits) instead of alternating.
+    drift: bool,
 }
 
 impl Policy for Wild {
@@ -164,7 +180,7 @@ impl Policy for Wild {
         assert_eq!(obs.state.len(), 32);
         self.calls += 1;
         let mut chunk: Vec<Vec<f32>> = (0..4)
-            .map(|k| vec![if k % 2 == 0 { 4.0 } else { -4.0 }; 25])
+            .map(|k| vec![if self.drift || k % 2 == 0 { 4.0 } else { -4.0 }; 25])
             .collect();
         if self.nan_call == Some(self.calls) {
             chunk[1][3] = f32::NAN;
@@ -180,7 +196,7 @@ fn config() -> DeployConfig {
 }
 
 fn run(fault: Fault, from: u64, nan_call: Option<u64>, steps: u64) -> (DeployReport, Vec<Sent>) {
-    run_recorded(fault, from, nan_call, steps, None)
+    run_recorded(fault, from, nan_call, steps, None, Escalation::Hold)
 }
 
 fn run_recorded(
@@ -189,8 +205,10 @@ fn run_recorded(
     nan_call: Option<u64>,
     steps: u64,
     record: Option<std::path::PathBuf>,
+    escalation: Escalation,
 ) -> (DeployReport, Vec<Sent>) {
-    let cfg = config();
+    let mut cfg = config();
+    cfg.watchdog.escalation = escalation;
     let ctrl_c = Arc::new(AtomicBool::new(false));
     let sim = deploy::sim_backend(&cfg).unwrap();
     let faulty = FaultySim {
@@ -213,7 +231,12 @@ fn run_recorded(
         record,
         seed: 0,
     };
-    let mut policy = Wild { calls: 0, nan_call };
+    let mut policy = Wild {
+        calls: 0,
+        nan_call,
+        // A blocked arm shows only while the commands move away from it.
+        drift: fault == Fault::Blocked,
+    };
     let report = deploy::drive(rec, &mut policy, &opts, ctrl_c).unwrap();
     let sent = log.lock().unwrap().clone();
     check_limits(&cfg, &sent);
@@ -258,6 +281,27 @@ fn check_limits(cfg: &DeployConfig, sent: &[Sent]) {
     assert!(n > 0, "nothing was commanded");
 }
 
+/// The trip held with the motors on and the run ended holding: never a disable.
+fn held_to_the_end(report: &DeployReport, sent: &[Sent], what: &str) {
+    let e = &report.watchdog_events;
+    assert!(
+        matches!(e.first(), Some(WatchdogEvent::Hold { .. })),
+        "{what}: {e:?}"
+    );
+    assert!(
+        matches!(e.last(), Some(WatchdogEvent::Held { .. })),
+        "{what}: {e:?}"
+    );
+    assert_eq!(e.len(), 2, "{what}: {e:?}");
+    assert!(
+        !sent.iter().any(|s| matches!(s, Sent::Disable { .. })),
+        "{what}: the motors were disabled"
+    );
+    let stopped = report.stopped.as_deref().unwrap_or("");
+    assert!(stopped.contains(what), "expected '{what}' in '{stopped}'");
+}
+
+/// With `escalation = "disable"`: the hold, then torque off as the last thing sent.
 fn hold_then_disable(report: &DeployReport, sent: &[Sent], what: &str) {
     let e = &report.watchdog_events;
     assert!(
@@ -322,53 +366,70 @@ fn no_fault_runs_to_the_end_clamped_and_holding() {
 }
 
 #[test]
-fn stale_state_holds_then_disables() {
+fn stale_state_holds_with_the_motors_on() {
     let (report, sent) = run(Fault::StaleState, 6, None, 40);
-    hold_then_disable(&report, &sent, "joint state");
+    held_to_the_end(&report, &sent, "joint state");
     held_after_trip(&sent);
     assert!(report.policy_ticks < 40);
 }
 
 #[test]
-fn a_frozen_state_holds_then_disables() {
+fn a_frozen_state_holds_with_the_motors_on() {
     // Fresh stamps on frozen values: the age check cannot see it; the frozen-state check does.
     let (report, sent) = run(Fault::FrozenState, 6, None, 60);
-    hold_then_disable(&report, &sent, "frozen joint state");
+    held_to_the_end(&report, &sent, "frozen joint state");
     held_after_trip(&sent);
     assert!(report.policy_ticks < 60);
 }
 
 #[test]
-fn stale_frames_hold_then_disable() {
+fn stale_frames_hold_with_the_motors_on() {
     let (report, sent) = run(Fault::StaleFrames, 6, None, 60);
-    hold_then_disable(&report, &sent, "camera 'ego' frame");
+    held_to_the_end(&report, &sent, "camera 'ego' frame");
     held_after_trip(&sent);
 }
 
 #[test]
-fn a_frozen_clock_holds_then_disables() {
+fn a_frozen_clock_holds_with_the_motors_on() {
     let (report, sent) = run(Fault::FrozenClock, 6, None, 40);
-    hold_then_disable(&report, &sent, "clock stands");
+    held_to_the_end(&report, &sent, "clock stands");
     held_after_trip(&sent);
 }
 
 #[test]
-fn a_dropped_connection_holds_then_disables() {
+fn a_dropped_connection_holds_and_never_disables() {
     let (report, sent) = run(Fault::Dropped, 6, None, 40);
-    hold_then_disable(&report, &sent, "connection lost");
+    held_to_the_end(&report, &sent, "connection lost");
 }
 
 #[test]
-fn ctrl_c_holds_then_disables() {
+fn ctrl_c_holds_with_the_motors_on() {
     let (report, sent) = run(Fault::CtrlC, 6, None, 40);
-    hold_then_disable(&report, &sent, "interrupted");
+    held_to_the_end(&report, &sent, "interrupted");
     held_after_trip(&sent);
+}
+
+#[test]
+fn a_blocked_arm_trips_the_tracking_error_and_holds() {
+    let (report, sent) = run(Fault::Blocked, 6, None, 80);
+    held_to_the_end(&report, &sent, "tracking error");
+    held_after_trip(&sent);
+    assert!(report.policy_ticks < 80);
+}
+
+#[test]
+fn the_disable_escalation_cuts_torque_after_the_hold() {
+    let (report, sent) = run_recorded(Fault::StaleState, 6, None, 40, None, Escalation::Disable);
+    hold_then_disable(&report, &sent, "joint state");
+    held_after_trip(&sent);
+    let (report, sent) = run_recorded(Fault::CtrlC, 6, None, 40, None, Escalation::Disable);
+    hold_then_disable(&report, &sent, "interrupted");
 }
 
 #[test]
 fn a_nan_action_is_never_sent_and_stops_the_run() {
     let (report, sent) = run(Fault::None, u64::MAX, Some(2), 40);
-    hold_then_disable(&report, &sent, "not a finite number");
+    held_to_the_end(&report, &sent, "not a finite number");
     assert!(report.safety_events > 0);
 }
 
@@ -377,7 +438,14 @@ fn a_recorded_stopped_run_shows_why_it_stopped() {
     let dir = std::env::temp_dir().join(format!("idp3-safety-rec-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("stale.mcap");
-    let (report, _) = run_recorded(Fault::StaleState, 6, None, 40, Some(path.clone()));
+    let (report, _) = run_recorded(
+        Fault::StaleState,
+        6,
+        None,
+        40,
+        Some(path.clone()),
+        Escalation::Hold,
+    );
     assert_eq!(report.record.as_deref(), Some(path.as_path()));
     let (meta, frames) = idp3::record::read_episode(&path).unwrap();
     assert_eq!(meta.task, "deploy");
@@ -389,11 +457,12 @@ fn a_recorded_stopped_run_shows_why_it_stopped() {
         .iter()
         .position(|e| e.contains("\"hold\""))
         .expect("a hold event");
-    let disable = events
+    let held = events
         .iter()
-        .position(|e| e.contains("\"disable\"") && e.contains("stale_state"))
-        .expect("a disable event");
-    assert!(hold < disable);
+        .position(|e| e.contains("\"held\"") && e.contains("stale_state"))
+        .expect("a held event");
+    assert!(hold < held);
+    assert!(!events.iter().any(|e| e.contains("\"disable\"")));
     assert!(events
         .iter()
         .any(|e| e.contains("StepLimited") || e.contains("PositionClamped")));

@@ -9,13 +9,21 @@
 //! [`WatchdogConfig::frozen_state_reads`] reads in a row while the commands moved by more than
 //! [`WatchdogConfig::frozen_command_change`]. The state's stamp is the time it was received, so a
 //! server that keeps publishing stale values looks fresh; real encoders are never bit-identical
-//! from one read to the next while the arm is commanded to move. A trip is final for the run: the
-//! watchdog holds position, replacing every command with the last target it let through (already
-//! within the limits, so holding never commands anything new), and after [`WatchdogConfig::hold_ticks`] control ticks of holding it
-//! disables the motors and fails the next command with [`HalError::SafetyStop`]. Ticks, not
-//! seconds, time the hold so that it also ends under a frozen clock.
+//! from one read to the next while the arm is commanded to move. It also trips on a tracking
+//! error, as a ros2_control trajectory controller's path tolerance does: a waist, head or arm
+//! joint more than [`WatchdogConfig::tracking_tolerance`] from the last target sent, in
+//! [`WatchdogConfig::tracking_reads`] reads in a row (an arm blocked by an obstacle or a person,
+//! a servo that stopped following). A trip is final for the run: the
+//! watchdog holds position with the motors on, replacing every command with the last target it
+//! let through (already within the limits, so holding never commands anything new). After
+//! [`WatchdogConfig::hold_ticks`] control ticks of holding the run ends (the next command fails
+//! with [`HalError::SafetyStop`]) and the trip escalates as [`WatchdogConfig::escalation`] says:
+//! by default not at all, the motors stay on holding the last target and the disable is left to
+//! the operator's emergency stop (what Fourier's own teleoperation does: cutting torque drops the
+//! arms onto whatever is below them); `disable` cuts torque then. Ticks, not seconds, time the
+//! hold so that it also ends under a frozen clock.
 //!
-//! [`safe_stop`] is the same hold-then-disable for Ctrl-C and a lost connection.
+//! [`safe_stop`] is the hold for Ctrl-C and a lost connection outside the watchdog.
 
 use crate::util::InvalidConfig;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -27,7 +35,7 @@ use super::{
     Clock, DepthCamera, HalError, JointCommander, JointState, JointStateReader, MotorPower,
     PowerState, RobotBackend,
 };
-use crate::robot::JointLayout;
+use crate::robot::{ChannelUnit, JointLayout};
 use crate::sensor::DepthFrame;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -37,8 +45,10 @@ pub struct WatchdogConfig {
     pub state_max_age: f64,
     /// Oldest camera frame (s) the policy may see.
     pub frame_max_age: f64,
-    /// Control ticks to hold position before disabling the motors.
+    /// Control ticks of holding position after a trip before the run ends (and escalates).
     pub hold_ticks: u32,
+    /// What a trip escalates to once the hold is over.
+    pub escalation: Escalation,
     /// Slack (s) when checking that the clock reached the awaited time.
     pub clock_tolerance: f64,
     /// Reads in a row with bit-identical joint positions after which the state counts as frozen
@@ -47,6 +57,13 @@ pub struct WatchdogConfig {
     /// Largest change (rad, any channel) of the commanded targets since the positions froze that
     /// still counts as standing still.
     pub frozen_command_change: f32,
+    /// Largest distance (rad) of a waist, head or arm joint from the last target sent that may
+    /// persist; 0 turns the check off. Commands move at most half the URDF speed per tick (about
+    /// 0.2 rad at the shoulder at 15 Hz), and the servo follows within a few ticks.
+    pub tracking_tolerance: f32,
+    /// Reads in a row beyond the tolerance after which the watchdog holds (ten are 0.67 s at
+    /// 15 Hz).
+    pub tracking_reads: u32,
 }
 
 impl Default for WatchdogConfig {
@@ -57,9 +74,12 @@ impl Default for WatchdogConfig {
             // The L515 streams at 30 Hz; iDP3's camera loop delivers 12-20 Hz.
             frame_max_age: 0.5,
             hold_ticks: 8,
+            escalation: Escalation::Hold,
             clock_tolerance: 1e-6,
             frozen_state_reads: 6,
             frozen_command_change: 0.01,
+            tracking_tolerance: 0.5,
+            tracking_reads: 10,
         }
     }
 }
@@ -78,6 +98,20 @@ impl WatchdogConfig {
                 ));
             }
         }
+        if !(self.tracking_tolerance >= 0.0 && self.tracking_tolerance.is_finite()) {
+            return Err(InvalidConfig::new(
+                "tracking_tolerance",
+                self.tracking_tolerance,
+                "must be >= 0 rad (0 turns the check off)",
+            ));
+        }
+        if self.tracking_tolerance > 0.0 && self.tracking_reads == 0 {
+            return Err(InvalidConfig::new(
+                "tracking_reads",
+                0,
+                "must be at least 1 while tracking_tolerance is on",
+            ));
+        }
         if !(self.frozen_command_change >= 0.0 && self.frozen_command_change.is_finite()) {
             return Err(InvalidConfig::new(
                 "frozen_command_change",
@@ -94,6 +128,18 @@ impl WatchdogConfig {
         }
         Ok(())
     }
+}
+
+/// What a trip leads to once its hold is over.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Escalation {
+    /// Keep holding with the motors on; the run ends and the disable is the operator's
+    /// (emergency stop). The server keeps servoing the last target.
+    #[default]
+    Hold,
+    /// Disable the motors (torque off): only for a robot that rests safely without torque.
+    Disable,
 }
 
 /// Why the watchdog (or a clean stop) stopped the robot.
@@ -118,6 +164,12 @@ pub enum TripReason {
     FrozenState {
         reads: u32,
         commanded: f32,
+    },
+    /// `channel` stood `error` rad from its target in `reads` reads in a row.
+    TrackingError {
+        channel: String,
+        error: f32,
+        reads: u32,
     },
     ConnectionLost {
         message: String,
@@ -148,6 +200,14 @@ impl std::fmt::Display for TripReason {
                 f,
                 "frozen joint state: the same positions in {reads} reads while the commands moved by {commanded:.3} rad"
             ),
+            TripReason::TrackingError {
+                channel,
+                error,
+                reads,
+            } => write!(
+                f,
+                "tracking error: {channel} {error:.3} rad from its target in {reads} reads"
+            ),
             TripReason::ConnectionLost { message } => write!(f, "connection lost: {message}"),
             TripReason::Interrupted => write!(f, "interrupted (Ctrl-C)"),
             TripReason::Error { message } => write!(f, "error: {message}"),
@@ -159,15 +219,28 @@ impl std::fmt::Display for TripReason {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
 pub enum WatchdogEvent {
+    /// The trip: from here every command is the held target.
     Hold { time: f64, reason: TripReason },
+    /// The hold is over and the run ends with the motors on, holding (escalation `hold`).
+    Held { time: f64, reason: TripReason },
+    /// The motors were disabled (escalation `disable`, or an explicit disable).
     Disable { time: f64, reason: TripReason },
 }
 
 #[derive(Clone, Debug, PartialEq)]
 enum Mode {
     Running,
-    Holding { reason: TripReason, ticks: u32 },
-    Disabled { reason: TripReason },
+    Holding {
+        reason: TripReason,
+        ticks: u32,
+    },
+    /// The hold is over; the motors stay on holding the last target; no command passes.
+    Held {
+        reason: TripReason,
+    },
+    Disabled {
+        reason: TripReason,
+    },
 }
 
 /// What the frozen-state check remembers between reads.
@@ -221,9 +294,68 @@ impl FrozenWatch {
     }
 }
 
+/// The channels the tracking check reads (angles: waist, head, arms) and how long the error has
+/// stood beyond the tolerance.
+#[derive(Debug, Default)]
+struct TrackingWatch {
+    angles: Vec<usize>,
+    over: u32,
+}
+
+impl TrackingWatch {
+    fn new(layout: &JointLayout) -> Self {
+        let angles = layout
+            .channels()
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.unit == ChannelUnit::Radians)
+            .map(|(i, _)| i)
+            .collect();
+        Self { angles, over: 0 }
+    }
+
+    /// Takes one read against the last target; the trip reason once the error stood beyond
+    /// `tolerance` for `reads` reads.
+    fn observe(
+        &mut self,
+        positions: &[f32],
+        target: &[f32],
+        names: &[&'static str],
+        tolerance: f32,
+        reads: u32,
+    ) -> Option<TripReason> {
+        if tolerance <= 0.0 {
+            return None;
+        }
+        let worst = self
+            .angles
+            .iter()
+            .filter_map(|&i| Some((i, (positions.get(i)? - target.get(i)?).abs())))
+            .fold(None, |best: Option<(usize, f32)>, (i, e)| match best {
+                Some((_, b)) if b >= e => best,
+                _ => Some((i, e)),
+            });
+        match worst {
+            Some((i, error)) if error > tolerance => {
+                self.over += 1;
+                (self.over >= reads).then(|| TripReason::TrackingError {
+                    channel: names.get(i).copied().unwrap_or("?").to_string(),
+                    error,
+                    reads: self.over,
+                })
+            }
+            _ => {
+                self.over = 0;
+                None
+            }
+        }
+    }
+}
+
 pub struct Watchdog<B> {
     inner: B,
     config: WatchdogConfig,
+    tracking: TrackingWatch,
     last_state_stamp: Option<f64>,
     last_target: Option<Vec<f32>>,
     frozen: FrozenWatch,
@@ -239,9 +371,11 @@ impl<B: RobotBackend + MotorPower> Watchdog<B> {
             backend: inner.name().into(),
             message: format!("watchdog config: {message}"),
         })?;
+        let tracking = TrackingWatch::new(inner.layout());
         Ok(Self {
             inner,
             config,
+            tracking,
             last_state_stamp: None,
             last_target: None,
             frozen: FrozenWatch::default(),
@@ -282,7 +416,9 @@ impl<B: RobotBackend + MotorPower> Watchdog<B> {
     pub fn tripped(&self) -> Option<&TripReason> {
         match &self.mode {
             Mode::Running => None,
-            Mode::Holding { reason, .. } | Mode::Disabled { reason } => Some(reason),
+            Mode::Holding { reason, .. } | Mode::Held { reason } | Mode::Disabled { reason } => {
+                Some(reason)
+            }
         }
     }
 
@@ -301,12 +437,33 @@ impl<B: RobotBackend + MotorPower> Watchdog<B> {
         self.hold_now()
     }
 
-    /// Trips with `reason` and disables at once: the clean stop for Ctrl-C, a lost connection or
-    /// an error outside the loop. Both steps run even if the first fails.
+    /// Trips with `reason` and escalates at once: the clean stop for an error outside the loop
+    /// or a lost connection. Both steps run even if the first fails.
     pub fn stop(&mut self, reason: TripReason) -> Result<(), HalError> {
         let held = self.trip(reason);
-        let disabled = self.disable_now();
-        held.and(disabled)
+        let escalated = self.escalate();
+        held.and(escalated)
+    }
+
+    /// Ends the hold as configured: keeps the motors on holding, or disables them.
+    fn escalate(&mut self) -> Result<(), HalError> {
+        match self.config.escalation {
+            Escalation::Disable => self.disable_now(),
+            Escalation::Hold => {
+                let Mode::Holding { reason, .. } = &self.mode else {
+                    return Ok(());
+                };
+                let reason = reason.clone();
+                let time = self.inner.now();
+                tracing::warn!(%reason, time, "watchdog: run ends holding position, motors on (disable with the emergency stop)");
+                self.events.push(WatchdogEvent::Held {
+                    time,
+                    reason: reason.clone(),
+                });
+                self.mode = Mode::Held { reason };
+                Ok(())
+            }
+        }
     }
 
     fn hold_now(&mut self) -> Result<(), HalError> {
@@ -352,16 +509,20 @@ impl<B: RobotBackend + MotorPower> Watchdog<B> {
     }
 }
 
-/// Hold, then disable: the clean stop for Ctrl-C, a lost connection or any error. Errors while
-/// holding (the link may be gone) do not prevent the disable attempt; the first error is returned.
+/// The clean stop outside the watchdog (Ctrl-C, a lost connection, any error): hold position
+/// with the motors on, then escalate as `escalation` says. Errors while holding (the link may be
+/// gone) do not prevent a disable attempt; the first error is returned.
 pub fn safe_stop<B: MotorPower + ?Sized>(
     backend: &mut B,
     reason: &TripReason,
+    escalation: Escalation,
 ) -> Result<(), HalError> {
-    tracing::warn!(%reason, "clean stop: hold, then disable");
+    tracing::warn!(%reason, ?escalation, "clean stop: hold");
     let held = backend.hold();
-    let disabled = backend.disable();
-    held.and(disabled)
+    match escalation {
+        Escalation::Hold => held,
+        Escalation::Disable => held.and(backend.disable()),
+    }
 }
 
 impl<B: RobotBackend + MotorPower> JointStateReader for Watchdog<B> {
@@ -376,7 +537,7 @@ impl<B: RobotBackend + MotorPower> JointStateReader for Watchdog<B> {
                     };
                     // Best effort: the hold may not reach a robot whose link is gone.
                     let _ = self.trip(reason);
-                    let _ = self.disable_now();
+                    let _ = self.escalate();
                 }
                 return Err(e);
             }
@@ -395,6 +556,20 @@ impl<B: RobotBackend + MotorPower> JointStateReader for Watchdog<B> {
                 self.trip(reason)?;
             }
         }
+        if matches!(self.mode, Mode::Running) {
+            if let Some(target) = &self.last_target {
+                let names = self.inner.layout().names();
+                if let Some(reason) = self.tracking.observe(
+                    &state.positions,
+                    target,
+                    &names,
+                    self.config.tracking_tolerance,
+                    self.config.tracking_reads,
+                ) {
+                    self.trip(reason)?;
+                }
+            }
+        }
         Ok(state)
     }
 }
@@ -410,7 +585,7 @@ impl<B: RobotBackend + MotorPower> JointCommander for Watchdog<B> {
                 Ok(())
             }
             Mode::Holding { .. } => self.hold_now(),
-            Mode::Disabled { reason } => Err(HalError::SafetyStop {
+            Mode::Held { reason } | Mode::Disabled { reason } => Err(HalError::SafetyStop {
                 reason: reason.to_string(),
             }),
         }
@@ -431,7 +606,7 @@ impl<B: RobotBackend + MotorPower> Clock for Watchdog<B> {
         if let Mode::Holding { ticks, .. } = &mut self.mode {
             *ticks += 1;
             if *ticks >= self.config.hold_ticks {
-                self.disable_now()?;
+                self.escalate()?;
             }
         }
         Ok(())
@@ -469,7 +644,7 @@ impl<B: RobotBackend + MotorPower + DepthCamera> DepthCamera for Watchdog<B> {
 
 impl<B: RobotBackend + MotorPower> MotorPower for Watchdog<B> {
     fn enable(&mut self) -> Result<(), HalError> {
-        if let Mode::Disabled { reason } = &self.mode {
+        if let Mode::Held { reason } | Mode::Disabled { reason } = &self.mode {
             return Err(HalError::SafetyStop {
                 reason: reason.to_string(),
             });
@@ -489,7 +664,7 @@ impl<B: RobotBackend + MotorPower> MotorPower for Watchdog<B> {
     fn power(&self) -> PowerState {
         match self.mode {
             Mode::Running => self.inner.power(),
-            Mode::Holding { .. } => PowerState::Holding,
+            Mode::Holding { .. } | Mode::Held { .. } => PowerState::Holding,
             Mode::Disabled { .. } => PowerState::Disabled,
         }
     }
@@ -542,6 +717,45 @@ mod tests {
         for k in 0..20 {
             let target = vec![0.01 * k as f32; 3];
             assert_eq!(w.observe(&frozen, Some(&target), 0, 0.01), None);
+        }
+    }
+
+    #[test]
+    fn a_tracking_error_trips_only_when_it_persists_on_an_angle_channel() {
+        let names = ["elbow", "hand"];
+        let mut w = TrackingWatch {
+            angles: vec![0],
+            over: 0,
+        };
+        let target = [1.0f32, 1.0];
+        // A lag that recovers never trips; nor does any error on the hand channel.
+        for k in 0..30 {
+            let lag = if k % 5 == 4 { 0.1 } else { 0.8 };
+            assert_eq!(w.observe(&[1.0 - lag, 0.0], &target, &names, 0.5, 5), None);
+        }
+        // Blocked: the fifth read in a row beyond the tolerance trips, naming the joint.
+        let trips: Vec<_> = (0..6)
+            .map(|_| w.observe(&[0.3, 0.0], &target, &names, 0.5, 5))
+            .collect();
+        assert!(trips[..4].iter().all(Option::is_none), "{trips:?}");
+        match &trips[4] {
+            Some(TripReason::TrackingError {
+                channel,
+                reads: 5,
+                error,
+            }) => {
+                assert_eq!(channel, "elbow");
+                assert!((error - 0.7).abs() < 1e-6);
+            }
+            other => panic!("{other:?}"),
+        }
+        // 0 turns it off.
+        let mut w = TrackingWatch {
+            angles: vec![0],
+            over: 0,
+        };
+        for _ in 0..20 {
+            assert_eq!(w.observe(&[0.3, 0.0], &target, &names, 0.0, 5), None);
         }
     }
 }

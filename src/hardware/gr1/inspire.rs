@@ -21,12 +21,20 @@ pub const ANGLE_SET: u16 = 1486;
 pub const ANGLE_ACT: u16 = 1546;
 /// Writing 1 clears latched errors (byte address 1004).
 pub const CLEAR_ERROR: u16 = 1004;
+/// Force limit per DoF, 6 x i16 in 0..=1000 (byte address 1498).
+pub const FORCE_SET: u16 = 1498;
+/// Speed per DoF, 6 x i16 in 0..=1000 (byte address 1522).
+pub const SPEED_SET: u16 = 1522;
+/// Latched error code per DoF, 6 x u8 (byte address 1606).
+pub const ERROR: u16 = 1606;
+/// Status per DoF, 6 x u8 (byte address 1612).
+pub const STATUS: u16 = 1612;
 /// Degrees of freedom per hand.
 pub const DOF: usize = 6;
 /// The register value of a fully open DoF.
 pub const FULL_SCALE: i16 = 1000;
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Clone, Debug, thiserror::Error, PartialEq)]
 pub enum InspireError {
     #[error("inspire frame is {len} bytes; at least {min} needed")]
     TooShort { len: usize, min: usize },
@@ -54,6 +62,19 @@ pub enum InspireError {
     BadOpening { index: usize, value: f32 },
     #[error("hand at {addr}: {message}")]
     Io { addr: String, message: String },
+    #[error("no valid reply within {waited_ms:.1} ms{}", refused_note(.refused))]
+    NoReply {
+        waited_ms: f64,
+        /// Why the last datagram that did arrive was not the awaited reply.
+        refused: Option<Box<InspireError>>,
+    },
+}
+
+fn refused_note(refused: &Option<Box<InspireError>>) -> String {
+    refused
+        .as_ref()
+        .map(|e| format!(" (a datagram was refused: {e})"))
+        .unwrap_or_default()
 }
 
 /// The low byte of the sum of `bytes`.
@@ -175,8 +196,8 @@ pub fn parse_frame(bytes: &[u8], header: [u8; 2]) -> Result<Frame, InspireError>
     })
 }
 
-/// The six register values of an ANGLE_ACT read reply from hand `id`.
-pub fn parse_angle_reply(bytes: &[u8], id: u8) -> Result<[i16; DOF], InspireError> {
+/// A reply from hand `id` to command `cmd` on `register`, checked field by field.
+pub fn parse_reply(bytes: &[u8], id: u8, cmd: u8, register: u16) -> Result<Frame, InspireError> {
     let f = parse_frame(bytes, REPLY_HEADER)?;
     if f.id != id {
         return Err(InspireError::WrongId {
@@ -184,66 +205,89 @@ pub fn parse_angle_reply(bytes: &[u8], id: u8) -> Result<[i16; DOF], InspireErro
             expected: id,
         });
     }
-    if f.cmd != CMD_READ {
+    if f.cmd != cmd {
         return Err(InspireError::WrongCommand {
             got: f.cmd,
-            expected: CMD_READ,
+            expected: cmd,
         });
     }
-    if f.register != ANGLE_ACT {
+    if f.register != register {
         return Err(InspireError::WrongRegister {
             got: f.register,
-            expected: ANGLE_ACT,
+            expected: register,
         });
     }
-    if f.payload.len() != DOF * 2 {
+    Ok(f)
+}
+
+/// The data bytes of a read reply: `nbytes` from `register` of hand `id`.
+pub fn parse_read_reply(
+    bytes: &[u8],
+    id: u8,
+    register: u16,
+    nbytes: usize,
+) -> Result<Vec<u8>, InspireError> {
+    let f = parse_reply(bytes, id, CMD_READ, register)?;
+    if f.payload.len() != nbytes {
         return Err(InspireError::WrongPayload {
             got: f.payload.len(),
-            expected: DOF * 2,
+            expected: nbytes,
         });
     }
+    Ok(f.payload)
+}
+
+/// The reply to a write of `register` on hand `id`: the command and register echoed, as
+/// Fourier's driver checks (`InspireHand.Send_Messages`, fourier-dhx: bytes 4-5 of the reply
+/// against the request's). Returns its data bytes (one status byte on the RH56; what its value
+/// means is not in the public sources, so it is returned, not judged).
+pub fn parse_write_reply(bytes: &[u8], id: u8, register: u16) -> Result<Vec<u8>, InspireError> {
+    Ok(parse_reply(bytes, id, CMD_WRITE, register)?.payload)
+}
+
+/// The reply a hand sends to a write (one status byte, 1).
+pub fn write_reply_frame(id: u8, register: u16) -> Vec<u8> {
+    reply_frame(id, CMD_WRITE, register, &[1])
+}
+
+/// The six register values of an ANGLE_ACT read reply from hand `id`.
+pub fn parse_angle_reply(bytes: &[u8], id: u8) -> Result<[i16; DOF], InspireError> {
+    let payload = parse_read_reply(bytes, id, ANGLE_ACT, DOF * 2)?;
     let mut units = [0i16; DOF];
-    for (i, c) in f.payload.chunks_exact(2).enumerate() {
+    for (i, c) in payload.chunks_exact(2).enumerate() {
         units[i] = i16::from_le_bytes([c[0], c[1]]);
     }
     Ok(units)
 }
 
-/// One hand's link: send a request datagram, optionally wait for the reply.
+/// One hand's link: datagrams out and in. The exchange logic (matching replies, retries, the tick
+/// budget) lives in [`super::hands`].
 pub trait HandLink: Send {
     fn send(&mut self, frame: &[u8]) -> Result<(), InspireError>;
-    fn request(&mut self, frame: &[u8]) -> Result<Vec<u8>, InspireError>;
+    /// The next datagram to arrive within `timeout`, or `None` when none did.
+    fn receive(&mut self, timeout: Duration) -> Result<Option<Vec<u8>>, InspireError>;
 }
 
-/// A hand reached over UDP (the GR1's Ethernet-to-RS485 bridges). Blocking with a timeout, as
-/// the reference deployment does (0.1 s).
+/// A hand reached over UDP (the GR1's Ethernet-to-RS485 bridges).
 pub struct UdpHand {
     socket: UdpSocket,
     addr: SocketAddr,
-    pub id: u8,
 }
 
 impl UdpHand {
-    pub fn connect(addr: SocketAddr, id: u8, timeout: Duration) -> Result<Self, InspireError> {
+    pub fn connect(addr: SocketAddr) -> Result<Self, InspireError> {
         let io = |e: std::io::Error| InspireError::Io {
             addr: addr.to_string(),
             message: e.to_string(),
         };
         let bind: SocketAddr = if addr.is_ipv4() {
-            "0.0.0.0:0".parse().map_err(|_| InspireError::Io {
-                addr: addr.to_string(),
-                message: "bad bind address".into(),
-            })?
+            SocketAddr::from(([0, 0, 0, 0], 0))
         } else {
-            "[::]:0".parse().map_err(|_| InspireError::Io {
-                addr: addr.to_string(),
-                message: "bad bind address".into(),
-            })?
+            SocketAddr::from(([0u16; 8], 0))
         };
         let socket = UdpSocket::bind(bind).map_err(io)?;
-        socket.set_read_timeout(Some(timeout)).map_err(io)?;
         socket.connect(addr).map_err(io)?;
-        Ok(Self { socket, addr, id })
+        Ok(Self { socket, addr })
     }
 
     fn io(&self, e: std::io::Error) -> InspireError {
@@ -259,26 +303,24 @@ impl HandLink for UdpHand {
         self.socket.send(frame).map(|_| ()).map_err(|e| self.io(e))
     }
 
-    fn request(&mut self, frame: &[u8]) -> Result<Vec<u8>, InspireError> {
-        self.send(frame)?;
+    fn receive(&mut self, timeout: Duration) -> Result<Option<Vec<u8>>, InspireError> {
+        // A zero timeout means "block forever" to the socket: wait at least a microsecond.
+        let timeout = timeout.max(Duration::from_micros(1));
+        self.socket
+            .set_read_timeout(Some(timeout))
+            .map_err(|e| self.io(e))?;
         let mut buf = [0u8; 512];
-        let n = self.socket.recv(&mut buf).map_err(|e| self.io(e))?;
-        Ok(buf[..n].to_vec())
+        match self.socket.recv(&mut buf) {
+            Ok(n) => Ok(Some(buf[..n].to_vec())),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                Ok(None)
+            }
+            Err(e) => Err(self.io(e)),
+        }
     }
-}
-
-/// Reads the six openings of hand `id` over `link`.
-pub fn read_openings(link: &mut dyn HandLink, id: u8) -> Result<[f32; DOF], InspireError> {
-    let reply = link.request(&angle_read_frame(id))?;
-    Ok(units_to_openings(&parse_angle_reply(&reply, id)?))
-}
-
-/// Commands six openings of hand `id` over `link` (fire and forget: the write reply is not awaited,
-/// so a slow hand never stalls the control tick).
-pub fn command_openings(
-    link: &mut dyn HandLink,
-    id: u8,
-    openings: &[f32; DOF],
-) -> Result<(), InspireError> {
-    link.send(&angle_set_frame(id, openings)?)
 }

@@ -5,18 +5,17 @@
 //! a dropped connection) is compiled and tested everywhere against an in-process stand-in; the
 //! zenoh 0.11 implementation is behind the `gr1` cargo feature ([`open_zenoh`]).
 
+pub mod hands;
 pub mod inspire;
 pub mod msgpack;
 pub mod protocol;
 #[cfg(feature = "gr1")]
 pub mod zenoh_transport;
 
-use std::net::SocketAddr;
-use std::time::Duration;
-
 use serde::{Deserialize, Serialize};
 
-use self::inspire::{HandLink, UdpHand, DOF};
+pub use self::hands::{HandStats, HandsConfig, InspireHands};
+use self::inspire::DOF;
 use self::protocol::{
     CommandUnits, ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS,
 };
@@ -46,30 +45,6 @@ pub trait Gr1Transport: Send {
     fn publish(&mut self, key: &str, payload: &[u8]) -> Result<(), TransportError>;
     /// A service call: the first reply's payload.
     fn query(&mut self, key: &str, value: Option<&[u8]>) -> Result<Vec<u8>, TransportError>;
-}
-
-/// Addresses and ids of the Inspire hands.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct HandsConfig {
-    /// `ip:port` of the left hand's bridge; `None` = no left hand (its channels hold 1.0 = open).
-    pub left: Option<String>,
-    pub right: Option<String>,
-    /// Inspire device id on the RS-485 bus behind each bridge.
-    pub id: u8,
-    /// Blocking read timeout (ms); the reference deployment uses 100.
-    pub timeout_ms: u64,
-}
-
-impl Default for HandsConfig {
-    fn default() -> Self {
-        Self {
-            left: Some("192.168.137.19:2333".into()),
-            right: Some("192.168.137.39:2333".into()),
-            id: 1,
-            timeout_ms: 100,
-        }
-    }
 }
 
 /// The robot server side of the configuration.
@@ -116,14 +91,12 @@ pub struct Gr1Backend<T, C> {
     transport: T,
     topics: Topics,
     config: Gr1Config,
-    hands: [Option<Box<dyn HandLink>>; 2],
-    hand_id: u8,
+    hands: InspireHands,
     clock: C,
     layout: JointLayout,
     state: Option<Gr1State>,
     velocity_rad: [f64; UPPER_JOINTS],
     stamp: f64,
-    hand_openings: [[f32; DOF]; 2],
     power: PowerState,
 }
 
@@ -147,40 +120,13 @@ fn protocol_err(e: protocol::Gr1ProtocolError) -> HalError {
     }
 }
 
-fn hand_err(side: &str, e: inspire::InspireError) -> HalError {
-    HalError::Backend {
-        backend: "gr1".into(),
-        message: format!("{side} hand: {e}"),
-    }
-}
-
-/// Opens UDP links to the configured hands.
-pub fn open_hands(config: &HandsConfig) -> Result<[Option<Box<dyn HandLink>>; 2], HalError> {
-    let open = |side: &str, addr: &Option<String>| -> Result<Option<Box<dyn HandLink>>, HalError> {
-        let Some(addr) = addr else { return Ok(None) };
-        let parsed: SocketAddr = addr.parse().map_err(|_| HalError::Backend {
-            backend: "gr1".into(),
-            message: format!("hands.{side} = \"{addr}\": not an ip:port address"),
-        })?;
-        let hand = UdpHand::connect(
-            parsed,
-            config.id,
-            Duration::from_millis(config.timeout_ms.max(1)),
-        )
-        .map_err(|e| hand_err(side, e))?;
-        Ok(Some(Box::new(hand)))
-    };
-    Ok([open("left", &config.left)?, open("right", &config.right)?])
-}
-
 impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
     /// Connects: checks the server is alive (`robot/info`), subscribes to the joint state and
     /// waits for the first sample. Motors are not touched until [`MotorPower::enable`].
     pub fn connect(
         mut transport: T,
         config: Gr1Config,
-        hands: [Option<Box<dyn HandLink>>; 2],
-        hand_id: u8,
+        mut hands: InspireHands,
         clock: C,
     ) -> Result<Self, HalError> {
         let topics = Topics {
@@ -189,6 +135,7 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
         transport.query(&topics.info(), None).map_err(hal)?;
         transport.subscribe(&topics.joint_position()).map_err(hal)?;
         transport.subscribe(&topics.joint_velocity()).map_err(hal)?;
+        hands.start()?;
         let model = RobotModel::default_gr1().map_err(|e| HalError::Backend {
             backend: "gr1".into(),
             message: e.to_string(),
@@ -202,13 +149,11 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
             topics,
             config,
             hands,
-            hand_id,
             clock,
             layout,
             state: None,
             velocity_rad: [0.0; UPPER_JOINTS],
             stamp: 0.0,
-            hand_openings: [[1.0; DOF]; 2],
             power: PowerState::Disabled,
         };
         let deadline = b.clock.now() + b.config.first_state_timeout;
@@ -233,6 +178,11 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
         Ok(b)
     }
 
+    /// Each hand's exchange counters and I/O time (None for an absent hand).
+    pub fn hand_stats(&self) -> [Option<HandStats>; 2] {
+        self.hands.stats()
+    }
+
     /// Takes the newest samples; a new position sample is stamped with the backend clock.
     fn poll(&mut self) -> Result<(), HalError> {
         let pos_key = self.topics.joint_position();
@@ -247,14 +197,7 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
                 *v = deg[protocol::UPPER_START + i].to_radians();
             }
         }
-        for (side, link) in self.hands.iter_mut().enumerate() {
-            if let Some(link) = link {
-                let name = if side == 0 { "left" } else { "right" };
-                self.hand_openings[side] = inspire::read_openings(link.as_mut(), self.hand_id)
-                    .map_err(|e| hand_err(name, e))?;
-            }
-        }
-        Ok(())
+        self.hands.read()
     }
 
     fn query(&mut self, key: String, value: &[u8]) -> Result<Vec<u8>, HalError> {
@@ -288,7 +231,7 @@ impl<T: Gr1Transport, C: Clock> JointStateReader for Gr1Backend<T, C> {
         })?;
         let mut positions = Vec::with_capacity(32);
         positions.extend(state.upper_rad.iter().map(|v| *v as f32));
-        positions.extend(self.hand_openings.iter().flatten());
+        positions.extend(self.hands.openings().iter().flatten());
         let mut velocities: Vec<f32> = self.velocity_rad.iter().map(|v| *v as f32).collect();
         velocities.resize(32, 0.0);
         Ok(JointState {
@@ -331,15 +274,9 @@ impl<T: Gr1Transport, C: Clock> JointCommander for Gr1Backend<T, C> {
         self.transport
             .publish(&self.topics.command_position(), &cmd.encode())
             .map_err(hal)?;
-        for (side, link) in self.hands.iter_mut().enumerate() {
-            if let Some(link) = link {
-                let start = UPPER_JOINTS + side * DOF;
-                let openings: [f32; DOF] = std::array::from_fn(|k| targets[start + k]);
-                let name = if side == 0 { "left" } else { "right" };
-                inspire::command_openings(link.as_mut(), self.hand_id, &openings)
-                    .map_err(|e| hand_err(name, e))?;
-            }
-        }
+        self.hands.command(std::array::from_fn(|side| {
+            std::array::from_fn(|k| targets[UPPER_JOINTS + side * DOF + k])
+        }))?;
         self.power = PowerState::Enabled;
         Ok(())
     }
