@@ -51,8 +51,8 @@ camera = "ego"
 [robot]            # the Fourier robot server (fourier-grx, zenoh 0.11)
 ip = "192.168.137.252"
 port = 7447
-namespace = "gr"
-command_units = "radians"   # fourier-grx-client 0.2; "degrees" for robot_rcs 0.4 as iDP3 ran
+namespace = ""     # REQUIRED for --backend gr1: "gr/<robot_id>" (GRX_ROBOT_ID) or "gr/daq"
+control_mode = "position"   # or "pd" with [robot.gains]; neither verified on a robot (README)
 query_timeout_ms = 2000
 first_state_timeout = 2.0
 
@@ -399,6 +399,17 @@ pub fn deploy(
         BackendKind::Gr1 => {
             // Feature checks first: a build without them fails before touching the network.
             let transport = gr1::open_zenoh(&cfg.robot)?;
+            let mut out = out;
+            if opts.dry_run {
+                writeln!(
+                    out,
+                    "dry-run: robot server {} namespace \"{}\", mode {:?}",
+                    cfg.robot.endpoint(),
+                    cfg.robot.namespace,
+                    cfg.robot.control_mode
+                )
+                .map_err(|e| setup("dry-run output", e))?;
+            }
             let camera = realsense::open_l515(&cfg.camera, &cfg.realsense)?;
             let hands = gr1::InspireHands::open(&cfg.hands)?;
             let body = gr1::Gr1Backend::connect(

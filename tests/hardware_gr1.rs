@@ -16,7 +16,7 @@ use idp3::hardware::decorators::WithCamera;
 use idp3::hardware::gr1::inspire::{self, HandLink, UdpHand};
 use idp3::hardware::gr1::msgpack::{self, Value};
 use idp3::hardware::gr1::protocol::{Gains, Topics};
-use idp3::hardware::gr1::{Gr1Backend, Gr1Config, Gr1Transport, TransportError};
+use idp3::hardware::gr1::{Gr1Backend, Gr1Config, Gr1ControlMode, Gr1Transport, TransportError};
 use idp3::hardware::gr1::{HandsConfig, InspireHands};
 use idp3::hardware::realsense::{self, RawFrame, StreamCamera};
 use idp3::hardware::{
@@ -83,6 +83,12 @@ impl Gr1Transport for StandIn {
         if s.dropped {
             return Err(down());
         }
+        if !key.starts_with("gr/robot/") && !key.starts_with("gr/control/") {
+            return Err(TransportError::Timeout {
+                key: key.into(),
+                timeout_ms: 2000,
+            });
+        }
         let v = value.map(|b| msgpack::decode(b).unwrap());
         if key == "gr/control/enable" {
             s.enabled = v == Some(Value::str("ON"));
@@ -112,12 +118,79 @@ fn server() -> StandIn {
     s
 }
 
+/// The robot server config of these tests: the stand-in's namespace `gr`.
+fn robot_config() -> Gr1Config {
+    Gr1Config {
+        namespace: "gr".into(),
+        ..Gr1Config::default()
+    }
+}
+
 fn connect(s: &StandIn, gains: Option<Gains>) -> Gr1Backend<StandIn, ManualClock> {
     let cfg = Gr1Config {
+        control_mode: match gains {
+            Some(_) => Gr1ControlMode::Pd,
+            None => Gr1ControlMode::Position,
+        },
         gains,
-        ..Gr1Config::default()
+        ..robot_config()
     };
     Gr1Backend::connect(s.clone(), cfg, InspireHands::none(), ManualClock::default()).unwrap()
+}
+
+#[test]
+fn the_namespace_is_required_and_named_when_the_server_does_not_answer_under_it() {
+    let s = server();
+    let err = |cfg: Gr1Config| match Gr1Backend::connect(
+        s.clone(),
+        cfg,
+        InspireHands::none(),
+        ManualClock::default(),
+    ) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("connected"),
+    };
+    let e = err(Gr1Config::default());
+    assert!(e.contains("`robot.namespace` is not set"), "{e}");
+    assert!(e.contains("gr/daq"), "{e}");
+    let e = err(Gr1Config {
+        namespace: "gr/".into(),
+        ..Gr1Config::default()
+    });
+    assert!(e.contains("no leading or trailing"), "{e}");
+    // The stand-in serves `gr` only: under another namespace nothing answers.
+    let e = err(Gr1Config {
+        namespace: "gr/daq".into(),
+        ..Gr1Config::default()
+    });
+    assert!(
+        e.contains("gr/daq/robot/info did not answer") && e.contains("robot.namespace"),
+        "{e}"
+    );
+}
+
+#[test]
+fn gains_and_the_control_mode_must_agree() {
+    let gains = Gains {
+        pd_control_kp: vec![0.2; 32],
+        pd_control_kd: vec![0.02; 32],
+    };
+    let position_with_gains = Gr1Config {
+        gains: Some(gains),
+        ..robot_config()
+    };
+    let e = position_with_gains
+        .check_for_robot()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("PD gains act only in PD mode"), "{e}");
+    let pd_without = Gr1Config {
+        control_mode: Gr1ControlMode::Pd,
+        ..robot_config()
+    };
+    let e = pd_without.check_for_robot().unwrap_err().to_string();
+    assert!(e.contains("needs `robot.gains`"), "{e}");
+    assert!(robot_config().check_for_robot().is_ok());
 }
 
 #[test]
@@ -166,7 +239,8 @@ fn enable_sets_modes_and_gains_then_holds_the_measured_pose() {
     );
     let modes = msgpack::to_f64_vec(g.calls[1].1.as_ref().unwrap()).unwrap();
     assert_eq!(&modes[..12], &[0.0; 12]);
-    assert_eq!(&modes[12..], &[4.0; 20]);
+    // PD mode (9): the gains act only there.
+    assert_eq!(&modes[12..], &[9.0; 20]);
     let sent = Gains::decode("gains", &msgpack::encode(g.calls[2].1.as_ref().unwrap())).unwrap();
     assert_eq!(sent, gains);
     assert_eq!(g.calls[3].1, Some(Value::str("ON")));
@@ -225,7 +299,7 @@ fn a_dropped_connection_is_a_disconnect() {
 fn no_state_at_connect_times_out_cleanly() {
     let s = server();
     s.0.lock().unwrap().live = false;
-    let cfg = Gr1Config::default();
+    let cfg = robot_config();
     let e = Gr1Backend::connect(s, cfg, InspireHands::none(), ManualClock::default())
         .err()
         .unwrap();
@@ -331,8 +405,7 @@ fn hands_over_loopback_udp() {
     let (addr, log) = spawn_hand_with(HandFaults::default());
     let hands = InspireHands::new(loopback_hands(), [Some(hand_link(addr)), None]);
     let s = server();
-    let mut b =
-        Gr1Backend::connect(s, Gr1Config::default(), hands, ManualClock::default()).unwrap();
+    let mut b = Gr1Backend::connect(s, robot_config(), hands, ManualClock::default()).unwrap();
     // Start-up: errors cleared, then the ERROR and STATUS registers read.
     {
         let l = log.lock().unwrap();
@@ -594,7 +667,7 @@ fn deploy_with_hands(faults: HandFaults) -> (deploy::DeployReport, usize) {
         [Some(hand_link(left)), Some(hand_link(right))],
     );
     let s = server();
-    let body = Gr1Backend::connect(s, Gr1Config::default(), hands, ManualClock::default()).unwrap();
+    let body = Gr1Backend::connect(s, robot_config(), hands, ManualClock::default()).unwrap();
     let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(2)));
     camera.join_reader();
     let backend = WithCamera {
@@ -725,7 +798,7 @@ fn zenoh_loopback_stand_in_server() {
     let transport = ZenohTransport::connect(&endpoint, Duration::from_secs(5)).unwrap();
     let cfg = Gr1Config {
         first_state_timeout: 30.0,
-        ..Gr1Config::default()
+        ..robot_config()
     };
     let mut b =
         Gr1Backend::connect(transport, cfg, InspireHands::none(), WallClock::default()).unwrap();

@@ -6,9 +6,7 @@
 
 use idp3::hardware::gr1::inspire::{self, InspireError};
 use idp3::hardware::gr1::msgpack::{self, MsgpackError, Value};
-use idp3::hardware::gr1::protocol::{
-    self, CommandUnits, ControlMode, Gains, Gr1Command, Topics, UpperBody,
-};
+use idp3::hardware::gr1::protocol::{self, ControlMode, Gains, Gr1Command, Topics, UpperBody};
 use idp3::robot::layout::STATE_CHANNELS;
 
 fn hex(s: &str) -> Vec<u8> {
@@ -145,8 +143,8 @@ fn a_32_joint_command_is_an_ndarray_with_bin16_data() {
     assert!((decoded.upper_rad[1] - (-1.0f64).to_radians()).abs() < 1e-15);
 
     let upper = UpperBody(std::array::from_fn(|i| i as f64 * 0.01));
-    let cmd = Gr1Command::new(&upper, &decoded.legs, CommandUnits::Radians);
-    // The legs carry their own measured angles back, converted to the command's units.
+    let cmd = Gr1Command::new(&upper, &decoded.legs);
+    // The legs carry their own measured angles back, converted to radians.
     for (sent, measured) in cmd.values()[..12].iter().zip(&legs_deg) {
         assert_eq!(*sent, measured.to_radians());
     }
@@ -162,9 +160,6 @@ fn a_32_joint_command_is_an_ndarray_with_bin16_data() {
         &bytes[header.len() + 13 * 8..header.len() + 14 * 8],
         &0.01f64.to_le_bytes()
     );
-    let deg = Gr1Command::new(&upper, &decoded.legs, CommandUnits::Degrees);
-    assert_eq!(deg.values()[5], 50.0);
-    assert!((deg.values()[13] - 0.01f64.to_degrees()).abs() < 1e-12);
 }
 
 #[test]

@@ -16,9 +16,7 @@ use serde::{Deserialize, Serialize};
 
 pub use self::hands::{HandStats, HandsConfig, InspireHands};
 use self::inspire::DOF;
-use self::protocol::{
-    CommandUnits, ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS,
-};
+use self::protocol::{ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS};
 use super::{
     Clock, HalError, JointCommander, JointState, JointStateReader, MotorPower, PowerState,
     RobotBackend,
@@ -54,10 +52,17 @@ pub struct Gr1Config {
     /// The robot PC running `grx run`.
     pub ip: String,
     pub port: u16,
-    /// The server's namespace (`GRX_ROBOT_ID`), `gr` by default.
+    /// The server's namespace, required (no default: a wrong one silently subscribes to nothing).
+    /// fourier-grx-client uses `gr/<robot_id>` (`GRX_ROBOT_ID` or `~/.fourier/robot_id.yaml`)
+    /// and calls the bare `gr` not recommended; Fourier's teleoperation uses `gr/daq`.
     pub namespace: String,
-    pub command_units: CommandUnits,
-    /// PD gains sent before enabling (32 each, robot order); `None` keeps the server's.
+    /// The `control/modes` mode set before enabling: `position` (the server's position servo)
+    /// or `pd` (its PD law with `gains`). Neither is verified against a robot: no public example
+    /// streams positions in either (iDP3 ran `robot_rcs`, which has no modes service).
+    pub control_mode: Gr1ControlMode,
+    /// PD gains sent before enabling (32 each, robot order), only with `control_mode = "pd"`
+    /// (they mean nothing in position mode); iDP3's deploy sets kp 0.2 / kd 0.02 on the arm
+    /// joints (0.35 / 0.02 on the wrists).
     pub gains: Option<Gains>,
     /// Query timeout (ms).
     pub query_timeout_ms: u64,
@@ -70,8 +75,8 @@ impl Default for Gr1Config {
         Self {
             ip: "192.168.137.252".into(),
             port: 7447,
-            namespace: "gr".into(),
-            command_units: CommandUnits::Radians,
+            namespace: String::new(),
+            control_mode: Gr1ControlMode::Position,
             gains: None,
             query_timeout_ms: 2000,
             first_state_timeout: 2.0,
@@ -79,7 +84,53 @@ impl Default for Gr1Config {
     }
 }
 
+/// The server-side control mode (`control/modes`) the backend sets before enabling.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Gr1ControlMode {
+    #[default]
+    Position,
+    Pd,
+}
+
 impl Gr1Config {
+    /// What connecting to a robot needs beyond a parseable config: a namespace, and gains exactly
+    /// when the mode uses them.
+    pub fn check_for_robot(&self) -> Result<(), HalError> {
+        let bad = |message: String| HalError::Backend {
+            backend: "gr1".into(),
+            message,
+        };
+        let ns = self.namespace.trim();
+        if ns.is_empty() {
+            return Err(bad(
+                "`robot.namespace` is not set: give the robot server's namespace, \
+                 e.g. \"gr/<robot_id>\" (fourier-grx-client: GRX_ROBOT_ID or \
+                 ~/.fourier/robot_id.yaml) or \"gr/daq\" (Fourier's teleoperation)"
+                    .into(),
+            ));
+        }
+        if ns.starts_with('/') || ns.ends_with('/') || ns != self.namespace {
+            return Err(bad(format!(
+                "`robot.namespace` = \"{}\": no leading or trailing '/' or spaces",
+                self.namespace
+            )));
+        }
+        match (self.control_mode, &self.gains) {
+            (Gr1ControlMode::Position, Some(_)) => Err(bad(
+                "`robot.gains` given with `robot.control_mode = \"position\"`: PD gains act only \
+                 in PD mode; set control_mode = \"pd\" or remove the gains"
+                    .into(),
+            )),
+            (Gr1ControlMode::Pd, None) => Err(bad(
+                "`robot.control_mode = \"pd\"` needs `robot.gains` (pd_control_kp and \
+                 pd_control_kd, 32 each)"
+                    .into(),
+            )),
+            _ => Ok(()),
+        }
+    }
+
     /// The zenoh endpoint `tcp/<ip>:<port>`.
     pub fn endpoint(&self) -> String {
         format!("tcp/{}:{}", self.ip, self.port)
@@ -129,10 +180,20 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
         mut hands: InspireHands,
         clock: C,
     ) -> Result<Self, HalError> {
+        config.check_for_robot()?;
         let topics = Topics {
             namespace: config.namespace.clone(),
         };
-        transport.query(&topics.info(), None).map_err(hal)?;
+        transport
+            .query(&topics.info(), None)
+            .map_err(|e| HalError::Disconnected {
+                backend: "gr1".into(),
+                message: format!(
+                    "{} did not answer ({e}): is `robot.namespace` = \"{}\" the server's namespace?",
+                    topics.info(),
+                    config.namespace
+                ),
+            })?;
         transport.subscribe(&topics.joint_position()).map_err(hal)?;
         transport.subscribe(&topics.joint_velocity()).map_err(hal)?;
         hands.start()?;
@@ -211,11 +272,7 @@ impl<T: Gr1Transport, C: Clock> Gr1Backend<T, C> {
             backend: "gr1".into(),
             message: "no joint state to hold".into(),
         })?;
-        let cmd = Gr1Command::new(
-            &UpperBody(state.upper_rad),
-            &state.legs,
-            self.config.command_units,
-        );
+        let cmd = Gr1Command::new(&UpperBody(state.upper_rad), &state.legs);
         self.transport
             .publish(&self.topics.command_position(), &cmd.encode())
             .map_err(hal)
@@ -270,7 +327,7 @@ impl<T: Gr1Transport, C: Clock> JointCommander for Gr1Backend<T, C> {
                     message: "no joint state yet: cannot fill the leg echo".into(),
                 })?;
         let upper = UpperBody(std::array::from_fn(|i| targets[i] as f64));
-        let cmd = Gr1Command::new(&upper, &legs, self.config.command_units);
+        let cmd = Gr1Command::new(&upper, &legs);
         self.transport
             .publish(&self.topics.command_position(), &cmd.encode())
             .map_err(hal)?;
@@ -305,7 +362,11 @@ impl<T: Gr1Transport, C: Clock> MotorPower for Gr1Backend<T, C> {
     /// ON`; the first published target is the measured pose, so enabling moves nothing.
     fn enable(&mut self) -> Result<(), HalError> {
         let modes = self.topics.modes();
-        self.query(modes, &protocol::encode_modes(ControlMode::Position))?;
+        let mode = match self.config.control_mode {
+            Gr1ControlMode::Position => ControlMode::Position,
+            Gr1ControlMode::Pd => ControlMode::Pd,
+        };
+        self.query(modes, &protocol::encode_modes(mode))?;
         if let Some(g) = self.config.gains.clone() {
             let key = self.topics.gains();
             self.query(key, &g.encode())?;
@@ -346,6 +407,7 @@ pub fn open_zenoh(_config: &Gr1Config) -> Result<Box<dyn Gr1Transport>, HalError
 
 #[cfg(feature = "gr1")]
 pub fn open_zenoh(config: &Gr1Config) -> Result<Box<dyn Gr1Transport>, HalError> {
+    config.check_for_robot()?;
     zenoh_transport::ZenohTransport::open(config).map(|t| Box::new(t) as Box<dyn Gr1Transport>)
 }
 

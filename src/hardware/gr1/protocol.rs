@@ -11,8 +11,10 @@
 //! (20 values, no leg field) plus a [`LegEcho`] that only [`decode_joint_state`] can produce, so the
 //! leg slots of the published 32-vector always carry the legs' own measured angles back.
 //!
-//! Units: state arrives in degrees (deg/s); fourier-grx-client 0.2 publishes commands in radians,
-//! the older `robot_rcs` that iDP3 ran took degrees. [`CommandUnits`] picks, radians by default.
+//! Units: state arrives in degrees (deg/s); commands are published in radians, as
+//! fourier-grx-client 0.2 does ("all user-facing interfaces default to radians"). The older
+//! `robot_rcs` 1.9 that iDP3 ran speaks a different protocol (it subscribes `{ns}/control/joints`,
+//! takes degrees and has no `control/modes` service); it is not supported.
 
 use serde::{Deserialize, Serialize};
 
@@ -123,17 +125,6 @@ impl Topics {
     }
 }
 
-/// Units of the published position command.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum CommandUnits {
-    /// fourier-grx-client 0.2 ("all user-facing interfaces default to radians").
-    #[default]
-    Radians,
-    /// robot_rcs 0.4 / robot_rcs_gr 1.9 as iDP3 ran them.
-    Degrees,
-}
-
 /// Control modes of the `control/modes` service.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(i64)]
@@ -239,20 +230,14 @@ pub struct Gr1Command {
 }
 
 impl Gr1Command {
-    pub fn new(upper: &UpperBody, legs: &LegEcho, units: CommandUnits) -> Self {
+    /// The command in radians: the upper-body targets, and the measured legs (degrees in the
+    /// state) converted back.
+    pub fn new(upper: &UpperBody, legs: &LegEcho) -> Self {
         let mut values = [0.0; ROBOT_JOINTS];
         for (i, v) in legs.0.iter().enumerate() {
-            values[i] = match units {
-                CommandUnits::Degrees => *v,
-                CommandUnits::Radians => v.to_radians(),
-            };
+            values[i] = v.to_radians();
         }
-        for (i, v) in upper.0.iter().enumerate() {
-            values[UPPER_START + i] = match units {
-                CommandUnits::Radians => *v,
-                CommandUnits::Degrees => v.to_degrees(),
-            };
-        }
+        values[UPPER_START..].copy_from_slice(&upper.0);
         Self { values }
     }
 
