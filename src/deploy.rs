@@ -91,6 +91,7 @@ practical = true
 speed_fraction = 0.5
 position_overrides = []   # [["left_elbow_pitch", -2.0, 0.0], ...]
 velocity_overrides = []   # [["head_yaw", 0.5], ...]
+max_acceleration = 8.0    # rad/s^2, joint angles speed up at most this fast (braking is free)
 
 [sim]              # --backend sim
 seed = 0
@@ -104,6 +105,8 @@ pub struct LimitsConfig {
     pub speed_fraction: f32,
     pub position_overrides: Vec<(String, f32, f32)>,
     pub velocity_overrides: Vec<(String, f32)>,
+    /// Largest speed-up of a joint angle (rad/s^2); 0 = unlimited.
+    pub max_acceleration: f32,
 }
 
 impl Default for LimitsConfig {
@@ -113,6 +116,7 @@ impl Default for LimitsConfig {
             speed_fraction: 0.5,
             position_overrides: Vec::new(),
             velocity_overrides: Vec::new(),
+            max_acceleration: 8.0,
         }
     }
 }
@@ -279,6 +283,7 @@ impl DeployConfig {
             }
         };
         s.speed_fraction = self.limits.speed_fraction;
+        s.max_acceleration = self.limits.max_acceleration;
         s.position_overrides
             .extend(self.limits.position_overrides.iter().cloned());
         s.velocity_overrides

@@ -22,7 +22,7 @@ use idp3::hardware::{
     PowerState, RobotBackend, SimBackend,
 };
 use idp3::policy::{Observation, Policy, PolicyError};
-use idp3::robot::{JointLayout, RobotModel};
+use idp3::robot::{ChannelUnit, JointLayout, RobotModel};
 use idp3::sensor::DepthFrame;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -249,13 +249,37 @@ fn check_limits(cfg: &DeployConfig, sent: &[Sent]) {
     let layout = JointLayout::state32(&model).unwrap();
     let lim = resolve_limits(&layout, &cfg.safety(), "sim").unwrap();
     let names = layout.names();
+    let safety = cfg.safety();
+    let dv = safety.max_acceleration * (safety.period * safety.period) as f32;
     let mut prev: Option<&Vec<f32>> = None;
+    let mut last_step = vec![0.0f32; layout.len()];
     let mut n = 0;
     for s in sent {
         let Sent::Positions { targets, time } = s else {
             continue;
         };
         n += 1;
+        if let Some(p) = prev {
+            // Joint angles speed up by at most max_acceleration (stops are free).
+            for (i, c) in layout.channels().iter().enumerate() {
+                if c.unit != ChannelUnit::Radians {
+                    continue;
+                }
+                let step = targets[i] - p[i];
+                let along = if last_step[i] == 0.0 {
+                    step.abs()
+                } else {
+                    step * last_step[i].signum()
+                };
+                assert!(
+                    along <= last_step[i].abs() + dv + 1e-5 && along >= -dv - 1e-5,
+                    "t={time}: {} stepped {step} after {} (speed-up limit {dv})",
+                    names[i],
+                    last_step[i]
+                );
+                last_step[i] = step;
+            }
+        }
         for i in 0..targets.len() {
             let v = targets[i];
             assert!(v.is_finite(), "t={time}: {} is {v}", names[i]);

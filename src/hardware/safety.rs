@@ -1,8 +1,10 @@
 //! The safety layer: a decorator between any controller and any backend. Every command passes
 //! through it: non-finite values are rejected with an error naming the channel (the previous target
 //! stays in force), targets are clamped to the joint position limits (optionally tighter practical
-//! limits) and to a per-tick step derived from the joint speed limits. What it changed is recorded
-//! as [`SafetyEvent`]s.
+//! limits), to a per-tick step derived from the joint speed limits and, when
+//! [`SafetyConfig::max_acceleration`] is set, to a speed-up of at most that acceleration on every
+//! joint angle (braking is never limited: a limiter that delayed a stop would carry the arm past
+//! the target it was told to stop at). What it changed is recorded as [`SafetyEvent`]s.
 //!
 //! [`SafetyConfig::gr1_practical`] is the profile for the real robot: the narrower position and
 //! velocity limits Fourier's own GR1T2 teleoperation uses (reference section 1.7) on top of the
@@ -12,7 +14,7 @@ use crate::util::InvalidConfig;
 use serde::{Deserialize, Serialize};
 
 use super::{Clock, HalError, JointCommander, JointState, JointStateReader, RobotBackend};
-use crate::robot::JointLayout;
+use crate::robot::{ChannelUnit, JointLayout};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -25,6 +27,9 @@ pub struct SafetyConfig {
     pub position_overrides: Vec<(String, f32, f32)>,
     /// Tighter speed limits (channel units per second) by channel name: (name, max speed).
     pub velocity_overrides: Vec<(String, f32)>,
+    /// Largest speed-up (rad/s^2) of any joint angle from one tick to the next; 0 = unlimited.
+    /// Hand openings are not limited (the Inspire hand ramps its own speed).
+    pub max_acceleration: f32,
 }
 
 impl Default for SafetyConfig {
@@ -34,6 +39,7 @@ impl Default for SafetyConfig {
             speed_fraction: 1.0,
             position_overrides: Vec::new(),
             velocity_overrides: Vec::new(),
+            max_acceleration: 0.0,
         }
     }
 }
@@ -43,7 +49,9 @@ impl SafetyConfig {
     /// pitch [-2.27, 0.3], shoulder roll L [0, 1.57] / R [-1.57, 0], shoulder yaw [-2.09, 2.09],
     /// elbow [-2.27, 0.3], waist yaw [-0.5, 0.5], waist pitch [-0.08, 0.35], wrist pitch
     /// [-0.6, 0.6], wrist roll [-0.87, 0.87]; speeds waist yaw 1.0, waist pitch 0.3, head 1.0,
-    /// arms 2 pi rad/s; and half the URDF speed at most.
+    /// arms 2 pi rad/s; half the URDF speed at most; and a speed-up of at most 8 rad/s^2 (our
+    /// choice, not Fourier's: no public source gives one; at 15 Hz an arm joint reaches its
+    /// largest step in about 0.4 s).
     pub fn gr1_practical(period: f64) -> Self {
         let mut position_overrides = vec![
             ("waist_yaw".to_string(), -0.5, 0.5),
@@ -89,6 +97,7 @@ impl SafetyConfig {
             speed_fraction: 0.5,
             position_overrides,
             velocity_overrides,
+            max_acceleration: 8.0,
         }
     }
 
@@ -105,6 +114,13 @@ impl SafetyConfig {
                 "speed_fraction",
                 self.speed_fraction,
                 "must lie in (0, 1]",
+            ));
+        }
+        if !(self.max_acceleration >= 0.0 && self.max_acceleration.is_finite()) {
+            return Err(InvalidConfig::new(
+                "max_acceleration",
+                self.max_acceleration,
+                "must be >= 0 rad/s^2 (0: unlimited)",
             ));
         }
         for (name, v) in &self.velocity_overrides {
@@ -130,6 +146,12 @@ pub enum SafetyEvent {
     },
     /// A target further than one tick's step from the previous target was limited.
     StepLimited {
+        channel: String,
+        requested: f32,
+        sent: f32,
+    },
+    /// A target whose step grew faster than the acceleration limit allows was held back.
+    AccelerationLimited {
         channel: String,
         requested: f32,
         sent: f32,
@@ -207,6 +229,10 @@ pub struct SafetyLayer<B> {
     lower: Vec<f32>,
     upper: Vec<f32>,
     max_step: Vec<f32>,
+    /// Largest growth of a step from one tick to the next, per channel (0: unlimited).
+    max_step_change: Vec<f32>,
+    /// The step of the last command per channel (zero after anchoring).
+    last_step: Vec<f32>,
     names: Vec<&'static str>,
     last_target: Option<Vec<f32>>,
     events: Vec<SafetyEvent>,
@@ -216,11 +242,24 @@ impl<B: RobotBackend> SafetyLayer<B> {
     pub fn new(inner: B, config: &SafetyConfig) -> Result<Self, HalError> {
         let limits = resolve_limits(inner.layout(), config, inner.name())?;
         let names = inner.layout().names();
+        let dv = config.max_acceleration * (config.period * config.period) as f32;
+        let max_step_change = inner
+            .layout()
+            .channels()
+            .iter()
+            .map(|c| match c.unit {
+                ChannelUnit::Radians => dv,
+                ChannelUnit::HandOpening { .. } => 0.0,
+            })
+            .collect();
+        let n = names.len();
         Ok(Self {
             inner,
             lower: limits.lower,
             upper: limits.upper,
             max_step: limits.max_step,
+            max_step_change,
+            last_step: vec![0.0; n],
             names,
             last_target: None,
             events: Vec::new(),
@@ -300,13 +339,33 @@ impl<B: RobotBackend> SafetyLayer<B> {
                     });
                     out[i] = stepped;
                 }
+                let dv = self.max_step_change[i];
+                if dv > 0.0 {
+                    let step = out[i] - prev[i];
+                    let limited = prev[i] + limit_speed_up(step, self.last_step[i], dv);
+                    if limited != out[i] {
+                        tracing::debug!(
+                            channel = self.names[i],
+                            requested = out[i],
+                            sent = limited,
+                            "safety: acceleration limited"
+                        );
+                        self.events.push(SafetyEvent::AccelerationLimited {
+                            channel: self.names[i].into(),
+                            requested: out[i],
+                            sent: limited,
+                        });
+                        out[i] = limited;
+                    }
+                }
             }
         }
         Ok(out)
     }
 
-    /// Starts the step limiter from the measured state (call before the first command).
+    /// Starts the step limiter from the measured state (call before the first command), at rest.
     pub fn anchor_to(&mut self, state: &JointState) {
+        self.last_step.iter_mut().for_each(|v| *v = 0.0);
         let anchored = state
             .positions
             .iter()
@@ -327,6 +386,11 @@ impl<B: RobotBackend> JointCommander for SafetyLayer<B> {
     fn command_positions(&mut self, targets: &[f32]) -> Result<(), HalError> {
         let safe = self.filter(targets)?;
         self.inner.command_positions(&safe)?;
+        if let Some(prev) = &self.last_target {
+            for (s, (a, b)) in self.last_step.iter_mut().zip(safe.iter().zip(prev)) {
+                *s = a - b;
+            }
+        }
         self.last_target = Some(safe);
         Ok(())
     }
@@ -410,5 +474,38 @@ impl<B: super::GroundTruth> super::GroundTruth for SafetyLayer<B> {
     }
     fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
         self.inner.ground_truth_mut()
+    }
+}
+
+/// The step actually taken when `step` is asked after `last`: it may grow along `last`'s direction
+/// by at most `dv` per tick, start from rest or reverse by at most `dv`, and shrink freely.
+fn limit_speed_up(step: f32, last: f32, dv: f32) -> f32 {
+    if last == 0.0 {
+        return step.clamp(-dv, dv);
+    }
+    let dir = last.signum();
+    (step * dir).clamp(-dv, last.abs() + dv) * dir
+}
+
+#[cfg(test)]
+mod tests {
+    use super::limit_speed_up;
+
+    #[test]
+    fn speed_ups_are_limited_and_stops_are_not() {
+        let dv = 0.03;
+        // From rest: at most dv, either way.
+        assert_eq!(limit_speed_up(0.2, 0.0, dv), dv);
+        assert_eq!(limit_speed_up(-0.2, 0.0, dv), -dv);
+        // Speeding up along the motion: by dv per tick.
+        assert!((limit_speed_up(0.2, 0.1, dv) - 0.13).abs() < 1e-6);
+        assert!((limit_speed_up(-0.2, -0.1, dv) + 0.13).abs() < 1e-6);
+        // Slowing down or stopping at once is allowed.
+        assert_eq!(limit_speed_up(0.02, 0.1, dv), 0.02);
+        assert_eq!(limit_speed_up(0.0, 0.1, dv), 0.0);
+        // Reversing: through the stop, then at most dv the other way.
+        assert_eq!(limit_speed_up(-0.2, 0.1, dv), -dv);
+        // Within the limit nothing changes.
+        assert_eq!(limit_speed_up(0.11, 0.1, dv), 0.11);
     }
 }
