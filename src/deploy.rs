@@ -67,6 +67,7 @@ max_consecutive_failures = 5   # failed exchanges in a row before the run ends (
 startup_timeout_ms = 100       # clear errors, presets, error/status read
 # speed = [1000, 1000, 1000, 1000, 1000, 1000]   # written at start-up when given (0..=1000)
 # force = [500, 500, 500, 500, 500, 500]
+command_order = "by-side"      # "idp3": the command's first hand block to `right`, as iDP3 sends
 
 [realsense]        # the L515 through the pyrealsense2 helper
 python = "python3"

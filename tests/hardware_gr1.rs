@@ -17,7 +17,7 @@ use idp3::hardware::gr1::inspire::{self, HandLink, UdpHand};
 use idp3::hardware::gr1::msgpack::{self, Value};
 use idp3::hardware::gr1::protocol::{Gains, Topics};
 use idp3::hardware::gr1::{Gr1Backend, Gr1Config, Gr1ControlMode, Gr1Transport, TransportError};
-use idp3::hardware::gr1::{HandsConfig, InspireHands};
+use idp3::hardware::gr1::{HandOrder, HandsConfig, InspireHands};
 use idp3::hardware::realsense::{self, RawFrame, StreamCamera};
 use idp3::hardware::{
     HalError, JointCommander, JointStateReader, ManualClock, MotorPower, PowerState,
@@ -443,6 +443,27 @@ fn hands_over_loopback_udp() {
         write,
         &inspire::angle_set_frame(1, &[0.0, 0.25, 0.5, 0.75, 1.0, 0.123]).unwrap()
     );
+}
+
+#[test]
+fn the_idp3_command_order_sends_the_first_hand_block_to_the_right_hand() {
+    // iDP3's deploy calls send_hand_cmd(hand[6:], hand[:6]) with the signature (left, right):
+    // the action's first hand block drives the right endpoint. Reads stay left, then right.
+    let (left, _) = spawn_hand_with(HandFaults::default());
+    let (right, _) = spawn_hand_with(HandFaults::default());
+    for (order, expect_left, expect_right) in [
+        (HandOrder::BySide, [0.1; 6], [0.9; 6]),
+        (HandOrder::Idp3, [0.9; 6], [0.1; 6]),
+    ] {
+        let config = HandsConfig {
+            command_order: order,
+            ..loopback_hands()
+        };
+        let mut hands = InspireHands::new(config, [Some(hand_link(left)), Some(hand_link(right))]);
+        hands.command([[0.1; 6], [0.9; 6]]).unwrap();
+        hands.read().unwrap();
+        assert_eq!(hands.openings(), [expect_left, expect_right], "{order:?}");
+    }
 }
 
 #[test]

@@ -54,6 +54,21 @@ pub struct HandsConfig {
     pub speed: Option<[u16; DOF]>,
     /// Force limit per DoF (0..=1000) written at start-up; `None` keeps the hand's.
     pub force: Option<[u16; DOF]>,
+    /// Which hand each command block drives. `by-side` (default): the state's and the command's
+    /// left block both belong to `left`. `idp3`: as iDP3's deploy and teleoperation send them
+    /// (`send_hand_cmd(hand[6:], hand[:6])` with the signature `(left, right)`), the command's
+    /// first block goes to `right` and its second to `left`, while reads stay left then right;
+    /// for policies trained on iDP3's recorded data, whose hand blocks follow that order.
+    pub command_order: HandOrder,
+}
+
+/// How the two hand blocks of a command map onto the two hands.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HandOrder {
+    #[default]
+    BySide,
+    Idp3,
 }
 
 impl Default for HandsConfig {
@@ -69,6 +84,7 @@ impl Default for HandsConfig {
             startup_timeout_ms: 100,
             speed: None,
             force: None,
+            command_order: HandOrder::BySide,
         }
     }
 }
@@ -376,9 +392,14 @@ impl InspireHands {
         Ok(())
     }
 
-    /// Commands both hands' openings within half the tick budget, each write's reply awaited and
-    /// checked.
-    pub fn command(&mut self, openings: [[f32; DOF]; 2]) -> Result<(), HalError> {
+    /// Commands both hands' openings (the command's two blocks, mapped by
+    /// [`HandsConfig::command_order`]) within half the tick budget, each write's reply awaited
+    /// and checked.
+    pub fn command(&mut self, blocks: [[f32; DOF]; 2]) -> Result<(), HalError> {
+        let openings = match self.config.command_order {
+            HandOrder::BySide => blocks,
+            HandOrder::Idp3 => [blocks[1], blocks[0]],
+        };
         let id = self.config.id;
         let deadline = Instant::now() + self.half_budget();
         let (tries, timeout) = (

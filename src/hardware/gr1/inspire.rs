@@ -7,6 +7,21 @@
 //! to the last payload byte. Replies have the header `90 EB` and the same layout; register values
 //! are little-endian i16, one per DoF in register order (little, ring, middle, index, thumb bend,
 //! thumb rotation), 0..=1000 with 1000 = fully open. Our hand channels are that value / 1000.
+//!
+//! Sources of every constant (commits: YanjieZe/Humanoid-Teleoperation 8221c58, "H-T"; PyPI
+//! `fourier-dhx` 0.0.2, Fourier's hand SDK, whose source is only in the wheel):
+//! - port 2333, the two bridge addresses, the 0.1 s timeout, the frame layout and checksum, the
+//!   ANGLE_SET write (`EB 90 id 0F 12 CE 05`, 20 bytes) and the ANGLE_ACT read (`EB 90 id 04 11
+//!   0A 06 0C`, reply data from byte 7): H-T `teleop-zenoh/communication.py`,
+//!   `HandCommunication.__init__`, `_angle_set`, `get_angle`, `UDPServer.__init__`; the same
+//!   bytes in fourier-dhx `fourier_dhx/sdk/InspireHand.py`, `set_angle`, `get_angle`;
+//! - CLEAR_ERROR, SPEED_SET, FORCE_SET, ERROR and STATUS: fourier-dhx `InspireHand.clean_error`
+//!   (`EC 03`), `set_speed` (`F2 05`), `set_force_limit` (`DA 05`), `get_errorcode` (`46 06`,
+//!   6 bytes), `get_status` (`4C 06`, 6 bytes). The register names are ours (the sources have
+//!   only the address bytes; community Inspire demos use the same decimal numbers);
+//! - the write reply and its check (bytes 4-5 of the reply against the request's):
+//!   fourier-dhx `InspireHand.Send_Messages`; H-T's `send_hand_cmd` also reads a datagram after
+//!   each write.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::time::Duration;

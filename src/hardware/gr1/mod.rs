@@ -14,7 +14,7 @@ pub mod zenoh_transport;
 
 use serde::{Deserialize, Serialize};
 
-pub use self::hands::{HandStats, HandsConfig, InspireHands};
+pub use self::hands::{HandOrder, HandStats, HandsConfig, InspireHands};
 use self::inspire::DOF;
 use self::protocol::{ControlMode, Gains, Gr1Command, Gr1State, Topics, UpperBody, UPPER_JOINTS};
 use super::{

@@ -15,6 +15,26 @@
 //! fourier-grx-client 0.2 does ("all user-facing interfaces default to radians"). The older
 //! `robot_rcs` 1.9 that iDP3 ran speaks a different protocol (it subscribes `{ns}/control/joints`,
 //! takes degrees and has no `control/modes` service); it is not supported.
+//!
+//! Sources (FFTAI/fourier-grx-client at 94b14a1, 0.2.0a8, `src/fourier_grx_client/`):
+//! - the namespace (`gr/<GRX_ROBOT_ID>` or `~/.fourier/robot_id.yaml`, bare `gr` "not
+//!   recommended"): `client.py`, `RobotClient._retrieve_namespace`;
+//! - state keys: `RobotClient.__init__` subscribes `{ns}/joint/*` and `_state_callback` files
+//!   each sample under its last key segment (`position`, `velocity`); degrees, converted with
+//!   `np.deg2rad` in `joint_positions` / `joint_velocities`;
+//! - the command key `{ns}/control/joints/position`, radians as given (`control_joints`,
+//!   `degrees=False`), a numpy array (so a msgpack-numpy map); publishers REAL_TIME / DROP in
+//!   `__init__`;
+//! - services: `control/enable` with "ON" / "OFF" (`set_enable`), `control/gains` with the
+//!   `pd_control_kp` / `pd_control_kd` map of 32-arrays (`set_gains`), `control/modes` with 32
+//!   integers (`set_control_modes`), `robot/info` (`liveness_check`); msgpack after
+//!   `msgpack_numpy.patch()` (`utils.py`, `Serde.pack`);
+//! - the mode values (`utils.py`, `ControlMode`) and the joint order (`client.py`, the
+//!   `move_joints` docstring; `utils.py`, `ControlGroup`).
+//!
+//! Unverified (no public server source): which unit the server expects on
+//! `control/joints/position` beyond what the client sends, whether it accepts plain msgpack
+//! lists, and what `robot/info` replies.
 
 use serde::{Deserialize, Serialize};
 
