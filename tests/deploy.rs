@@ -137,26 +137,40 @@ fn sim_dry_run_end_to_end_with_a_recording() {
     assert_eq!(frames[0].ego_cloud.len(), 32);
 }
 
-#[test]
-fn a_dry_run_is_never_stopped_by_the_tracking_check() {
-    // Regression: nothing is sent in a dry run, so the robot stays put while the targets move;
-    // the tracking check tripped after ten reads.
-    let dir = temp("dry-long");
-    tiny_checkpoint(&dir);
+/// A run directory with the tiny checkpoint and a deploy config of `toml`; returns the config.
+fn sim_run_dir(dir: &Path, toml: &str) -> PathBuf {
+    tiny_checkpoint(dir);
     let cfg = dir.join("deploy.toml");
-    std::fs::write(&cfg, "startup_seconds = 0.2\n").unwrap();
-    let out = idp3(&[
+    std::fs::write(&cfg, toml).unwrap();
+    cfg
+}
+
+/// `deploy --backend sim` of the run in `dir` with `cfg` for `steps` ticks.
+fn sim_deploy_args(dir: &Path, cfg: &Path, steps: u64) -> Vec<String> {
+    [
         "deploy",
         "--backend",
         "sim",
-        "--dry-run",
         "--checkpoint",
         dir.to_str().unwrap(),
         "--config",
         cfg.to_str().unwrap(),
         "--steps",
-        "40",
-    ]);
+        &steps.to_string(),
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+#[test]
+fn a_dry_run_is_never_stopped_by_the_tracking_check() {
+    // Regression: nothing is sent in a dry run, so the robot stays put while the targets move;
+    // the tracking check tripped after ten reads.
+    let dir = temp("dry-long");
+    let cfg = sim_run_dir(&dir, "startup_seconds = 0.2\n");
+    let mut args = sim_deploy_args(&dir, &cfg, 40);
+    args.push("--dry-run".into());
+    let out = idp3(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "stdout: {stdout}\nstderr: {stderr}");
@@ -172,28 +186,16 @@ fn a_dry_run_is_never_stopped_by_the_tracking_check() {
 fn sigint_holds_and_exits_cleanly() {
     use std::io::Read;
     let dir = temp("sigint");
-    tiny_checkpoint(&dir);
-    let cfg = dir.join("deploy.toml");
     // The untrained policy flails the arms into the table, which the tracking check would
     // (rightly) stop before the signal comes.
-    std::fs::write(
-        &cfg,
+    let cfg = sim_run_dir(
+        &dir,
         "startup_seconds = 0.2\n[watchdog]\ntracking_tolerance = 0.0\n",
-    )
-    .unwrap();
+    );
+    let mut args = sim_deploy_args(&dir, &cfg, 1_000_000);
+    args.push("--json".into());
     let mut child = Command::new(env!("CARGO_BIN_EXE_idp3"))
-        .args([
-            "deploy",
-            "--backend",
-            "sim",
-            "--checkpoint",
-            dir.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-            "--steps",
-            "1000000",
-            "--json",
-        ])
+        .args(&args)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()

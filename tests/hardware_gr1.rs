@@ -513,6 +513,11 @@ fn a_lost_datagram_is_retried_within_the_tick() {
     hands.read().unwrap();
     assert_eq!(hands.openings()[0], [0.95; 6]);
     let stats = hands.stats()[0].clone().unwrap();
+    println!(
+        "loopback hand, every third datagram lost: {:.3} ms mean, {:.3} ms max I/O per tick",
+        stats.io_ms_total / stats.ticks as f64,
+        stats.io_ms_max
+    );
     let dropped = log.lock().unwrap().dropped as u64;
     assert!(dropped >= 10, "{dropped}");
     assert_eq!(stats.failures, 0, "{stats:?}");
@@ -624,29 +629,39 @@ fn recorded_stream(n: usize) -> Vec<u8> {
     out
 }
 
+/// A camera that plays `n` recorded frames, all read at once (then the latest stays).
+fn recorded_camera(n: usize) -> StreamCamera {
+    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(n)));
+    camera.join_reader();
+    camera
+}
+
+/// Deployment options for the stand-in server: a short start-up, and a frame age limit that the
+/// recorded frame (read once; on the manual clock its age is real time, small) never reaches.
+fn stand_in_options(steps: u64) -> DeployOptions {
+    let mut cfg = DeployConfig::embedded().unwrap();
+    cfg.startup_seconds = 0.2;
+    cfg.watchdog.frame_max_age = 60.0;
+    DeployOptions {
+        backend: BackendKind::Gr1,
+        checkpoint: "unused".into(),
+        config: cfg,
+        steps,
+        dry_run: false,
+        record: None,
+        seed: 0,
+    }
+}
+
 #[test]
 fn deploy_on_the_stand_in_then_the_link_drops() {
     let s = server();
     let body = connect(&s, None);
-    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(2)));
-    camera.join_reader();
     let backend = WithCamera {
         inner: body,
-        camera,
+        camera: recorded_camera(2),
     };
-    let mut cfg = DeployConfig::embedded().unwrap();
-    cfg.startup_seconds = 0.2;
-    // The recorded frame was read once; on the manual clock its age is real time, small.
-    cfg.watchdog.frame_max_age = 60.0;
-    let opts = DeployOptions {
-        backend: BackendKind::Gr1,
-        checkpoint: "unused".into(),
-        config: cfg,
-        steps: 6,
-        dry_run: false,
-        record: None,
-        seed: 0,
-    };
+    let opts = stand_in_options(6);
     let report =
         deploy::drive(backend, &mut Nudge, &opts, Arc::new(AtomicBool::new(false))).unwrap();
     assert_eq!(report.stopped, None, "{report:?}");
@@ -658,16 +673,14 @@ fn deploy_on_the_stand_in_then_the_link_drops() {
     // the report says so), and nothing more is published.
     let s2 = server();
     let body = connect(&s2, None);
-    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(1)));
-    camera.join_reader();
     let backend = WithCamera {
+        camera: recorded_camera(1),
         inner: DropAfter {
             inner: body,
             server: s2.clone(),
             after: 5,
             reads: 0,
         },
-        camera,
     };
     let report =
         deploy::drive(backend, &mut Nudge, &opts, Arc::new(AtomicBool::new(false))).unwrap();
@@ -689,24 +702,11 @@ fn deploy_with_hands(faults: HandFaults) -> (deploy::DeployReport, usize) {
     );
     let s = server();
     let body = Gr1Backend::connect(s, robot_config(), hands, ManualClock::default()).unwrap();
-    let mut camera = StreamCamera::from_reader("ego", std::io::Cursor::new(recorded_stream(2)));
-    camera.join_reader();
     let backend = WithCamera {
         inner: body,
-        camera,
+        camera: recorded_camera(2),
     };
-    let mut cfg = DeployConfig::embedded().unwrap();
-    cfg.startup_seconds = 0.2;
-    cfg.watchdog.frame_max_age = 60.0;
-    let opts = DeployOptions {
-        backend: BackendKind::Gr1,
-        checkpoint: "unused".into(),
-        config: cfg,
-        steps: 300,
-        dry_run: false,
-        record: None,
-        seed: 0,
-    };
+    let opts = stand_in_options(300);
     let report =
         deploy::drive(backend, &mut Nudge, &opts, Arc::new(AtomicBool::new(false))).unwrap();
     let dropped = left_log.lock().unwrap().dropped + right_log.lock().unwrap().dropped;

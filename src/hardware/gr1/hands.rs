@@ -354,39 +354,33 @@ impl InspireHands {
         std::array::from_fn(|k| self.slots[k].as_ref().map(|s| s.stats.clone()))
     }
 
-    fn half_budget(&self) -> Duration {
-        Duration::from_micros(self.config.tick_budget_ms * 500)
+    /// This tick's share for one direction: half the budget from now, the tries and their
+    /// timeout.
+    fn turn(&self) -> Turn {
+        Turn {
+            deadline: Instant::now() + Duration::from_micros(self.config.tick_budget_ms * 500),
+            tries: self.config.retries + 1,
+            timeout: Duration::from_millis(self.config.timeout_ms),
+            max_failures: self.config.max_consecutive_failures,
+        }
     }
 
     /// Reads both hands' openings within half the tick budget; a hand without a valid reply keeps
     /// its last openings until `max_consecutive_failures` ticks in a row failed.
     pub fn read(&mut self) -> Result<(), HalError> {
         let id = self.config.id;
-        let deadline = Instant::now() + self.half_budget();
-        let (tries, timeout) = (
-            self.config.retries + 1,
-            Duration::from_millis(self.config.timeout_ms),
-        );
-        let max = self.config.max_consecutive_failures;
+        let turn = self.turn();
         let frame = inspire::angle_read_frame(id);
         for s in self.slots.iter_mut().flatten() {
             let t0 = Instant::now();
-            let got = exchange(
-                s.link.as_mut(),
-                &frame,
-                tries,
-                timeout,
-                deadline,
-                &mut s.stats,
-                |b| inspire::parse_angle_reply(b, id),
-            );
+            let got = turn.exchange(s, &frame, |b| inspire::parse_angle_reply(b, id));
             s.tick_ms = t0.elapsed().as_secs_f64() * 1e3;
             match got {
                 Ok(units) => {
                     s.openings = inspire::units_to_openings(&units);
                     s.consecutive = 0;
                 }
-                Err(e) => failed(s, "read", e, max)?,
+                Err(e) => failed(s, "read", e, turn.max_failures)?,
             }
         }
         Ok(())
@@ -401,27 +395,16 @@ impl InspireHands {
             HandOrder::Idp3 => [blocks[1], blocks[0]],
         };
         let id = self.config.id;
-        let deadline = Instant::now() + self.half_budget();
-        let (tries, timeout) = (
-            self.config.retries + 1,
-            Duration::from_millis(self.config.timeout_ms),
-        );
-        let max = self.config.max_consecutive_failures;
+        let turn = self.turn();
         for (k, slot) in self.slots.iter_mut().enumerate() {
             let Some(s) = slot else { continue };
             // Out-of-range openings are a caller's error, not a lost datagram.
             let frame =
                 inspire::angle_set_frame(id, &openings[k]).map_err(|e| hand_err(s.name, e))?;
             let t0 = Instant::now();
-            let got = exchange(
-                s.link.as_mut(),
-                &frame,
-                tries,
-                timeout,
-                deadline,
-                &mut s.stats,
-                |b| inspire::parse_write_reply(b, id, inspire::ANGLE_SET).map(|_| ()),
-            );
+            let got = turn.exchange(s, &frame, |b| {
+                inspire::parse_write_reply(b, id, inspire::ANGLE_SET).map(|_| ())
+            });
             let ms = s.tick_ms + t0.elapsed().as_secs_f64() * 1e3;
             s.tick_ms = 0.0;
             s.stats.ticks += 1;
@@ -429,10 +412,37 @@ impl InspireHands {
             s.stats.io_ms_max = s.stats.io_ms_max.max(ms);
             match got {
                 Ok(()) => s.consecutive = 0,
-                Err(e) => failed(s, "write", e, max)?,
+                Err(e) => failed(s, "write", e, turn.max_failures)?,
             }
         }
         Ok(())
+    }
+}
+
+/// One direction's share of a tick (see [`InspireHands::turn`]).
+struct Turn {
+    deadline: Instant,
+    tries: u32,
+    timeout: Duration,
+    max_failures: u32,
+}
+
+impl Turn {
+    fn exchange<T>(
+        &self,
+        s: &mut Slot,
+        request: &[u8],
+        parse: impl Fn(&[u8]) -> Result<T, InspireError>,
+    ) -> Result<T, InspireError> {
+        exchange(
+            s.link.as_mut(),
+            request,
+            self.tries,
+            self.timeout,
+            self.deadline,
+            &mut s.stats,
+            parse,
+        )
     }
 }
 

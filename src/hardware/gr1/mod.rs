@@ -426,5 +426,25 @@ impl Gr1Transport for Box<dyn Gr1Transport> {
     }
 }
 
+/// At the end of a run, what the hands' exchanges met and cost goes to the log.
+impl<T, C> Drop for Gr1Backend<T, C> {
+    fn drop(&mut self) {
+        for (side, stats) in ["left", "right"].iter().zip(self.hands.stats()) {
+            if let Some(s) = stats {
+                tracing::info!(
+                    hand = side,
+                    requests = s.requests,
+                    retries = s.retries,
+                    failures = s.failures,
+                    stale = s.stale,
+                    io_ms_mean = s.io_ms_total / s.ticks.max(1) as f64,
+                    io_ms_max = s.io_ms_max,
+                    "inspire hand exchanges over the run"
+                );
+            }
+        }
+    }
+}
+
 /// The real robot has no ground truth.
 impl<T: Gr1Transport, C: Clock> super::GroundTruth for Gr1Backend<T, C> {}
