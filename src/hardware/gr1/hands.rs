@@ -303,31 +303,17 @@ impl InspireHands {
             for (register, payload) in &writes {
                 let frame = inspire::write_frame(id, *register, payload)
                     .map_err(|e| hand_err(s.name, e))?;
-                let deadline = Instant::now() + timeout * tries;
-                exchange(
-                    s.link.as_mut(),
-                    &frame,
-                    tries,
-                    timeout,
-                    deadline,
-                    &mut s.stats,
-                    |b| inspire::parse_write_reply(b, id, *register),
-                )
-                .map_err(|e| hand_err(s.name, format!("write of register {register}: {e}")))?;
+                Turn::unhurried(tries, timeout)
+                    .exchange(s, &frame, |b| inspire::parse_write_reply(b, id, *register))
+                    .map_err(|e| hand_err(s.name, format!("write of register {register}: {e}")))?;
             }
             for (register, into_errors) in [(inspire::ERROR, true), (inspire::STATUS, false)] {
                 let frame = inspire::read_frame(id, register, DOF as u8);
-                let deadline = Instant::now() + timeout * tries;
-                let bytes = exchange(
-                    s.link.as_mut(),
-                    &frame,
-                    tries,
-                    timeout,
-                    deadline,
-                    &mut s.stats,
-                    |b| inspire::parse_read_reply(b, id, register, DOF),
-                )
-                .map_err(|e| hand_err(s.name, format!("read of register {register}: {e}")))?;
+                let bytes = Turn::unhurried(tries, timeout)
+                    .exchange(s, &frame, |b| {
+                        inspire::parse_read_reply(b, id, register, DOF)
+                    })
+                    .map_err(|e| hand_err(s.name, format!("read of register {register}: {e}")))?;
                 if into_errors {
                     s.stats.errors = bytes;
                 } else {
@@ -428,6 +414,16 @@ struct Turn {
 }
 
 impl Turn {
+    /// One start-up exchange: every try may use its whole timeout.
+    fn unhurried(tries: u32, timeout: Duration) -> Self {
+        Self {
+            deadline: Instant::now() + timeout * tries,
+            tries,
+            timeout,
+            max_failures: 1,
+        }
+    }
+
     fn exchange<T>(
         &self,
         s: &mut Slot,
