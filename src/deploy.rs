@@ -1,15 +1,16 @@
 //! Deployment: a trained policy drives the simulated or the real GR1 through the same control
 //! loop, safety layer and camera-to-cloud path as evaluation (`idp3 deploy --backend sim|gr1`).
 //!
-//! The stack, outermost first: `SafetyLayer` (position, step and velocity limits, NaN rejection)
-//! -> `Watchdog` (stale state or frames, a frozen clock, Ctrl-C: hold with the motors on, then the configured escalation) ->
-//! `DryRun` (only with `--dry-run`: prints commands instead of sending) -> the backend.
+//! The stack, outermost first: `SafetyLayer` (position, step, velocity and acceleration limits,
+//! NaN rejection) -> `Watchdog` (stale state or frames, frozen state, a frozen clock, tracking
+//! error, Ctrl-C: hold with the motors on, then the configured escalation) -> `DryRun` (only
+//! with `--dry-run`: prints commands instead of sending) -> the backend.
 //!
-//! A run: enable the motors at the measured pose, move to the initial pose slowly (a linear ramp
-//! over [`DeployConfig::startup_seconds`] through the same loop and limits, as iDP3's deployment
-//! interpolates its start), then run the policy for `steps` control ticks. A normal end holds the
-//! last pose with the motors on (disabling would drop the arms); every fault ends in hold, then
-//! disable, and is reported in [`DeployReport::stopped`].
+//! A run: enable the motors at the measured pose, move to the initial pose slowly along iDP3's
+//! start-up path ([`startup_path`]: linear ramps through its reset waypoints over
+//! [`DeployConfig::startup_seconds`], through the same loop and limits), then run the policy for
+//! `steps` control ticks. A normal end holds the last pose with the motors on (disabling would
+//! drop the arms); so does every fault, reported in [`DeployReport::stopped`].
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -349,10 +350,10 @@ pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployE
     crate::policy::load_policy(run_dir, seed).map_err(|e| bad(e.to_string()))
 }
 
-/// A linear ramp from the measured pose to `goal` over `ticks` ticks.
+/// Linear ramps from the measured pose through `waypoints`, the ticks shared equally.
 struct StartupRamp {
     from: Vec<f32>,
-    goal: Vec<f32>,
+    waypoints: Vec<Vec<f32>>,
     ticks: u64,
 }
 
@@ -367,14 +368,58 @@ impl Controller for StartupRamp {
         _time: f64,
         _state: &JointState,
     ) -> Result<Vec<f32>, ControllerError> {
-        let s = ((tick + 1) as f32 / self.ticks.max(1) as f32).min(1.0);
-        Ok(self
-            .from
-            .iter()
-            .zip(&self.goal)
-            .map(|(a, b)| a + (b - a) * s)
-            .collect())
+        let legs = self.waypoints.len().max(1) as f32;
+        // Progress along the whole path, in legs: leg k runs from waypoint k-1 (or the measured
+        // pose) to waypoint k.
+        let p = ((tick + 1) as f32 / self.ticks.max(1) as f32).min(1.0) * legs;
+        let k = (p.ceil() as usize).clamp(1, self.waypoints.len().max(1)) - 1;
+        let Some(to) = self.waypoints.get(k) else {
+            return Ok(self.from.clone());
+        };
+        let start = if k == 0 {
+            &self.from
+        } else {
+            &self.waypoints[k - 1]
+        };
+        let s = (p - k as f32).clamp(0.0, 1.0);
+        Ok(start.iter().zip(to).map(|(a, b)| a + (b - a) * s).collect())
     }
+}
+
+/// The start-up path of iDP3's deployment reset (`deploy.py`, `init_set_pos`; reference 5):
+/// the arms first to `[-pi/12, 0, +-1.5, -1.6, 0, 0, 0]` (upper arms turned out, so the forearms
+/// come up beside the body rather than through the table), the hands open, then to
+/// `[-pi/12, 0, 0, -1.6, 0, 0, 0]`, then to `initial` (the simulator's start pose, where the
+/// demonstrations began; iDP3 reaches its own by IK). Waist and head stay at 0 on the way.
+pub fn startup_path(layout: &JointLayout, initial: &[f32]) -> Vec<Vec<f32>> {
+    let pose = |yaw: f32| -> Vec<f32> {
+        let mut q = initial.to_vec();
+        for (i, c) in layout.channels().iter().enumerate() {
+            let name = c.name;
+            let side = if name.starts_with("left_") {
+                1.0
+            } else if name.starts_with("right_") {
+                -1.0
+            } else {
+                0.0
+            };
+            q[i] = match name.split_once('_').map(|(_, j)| j) {
+                _ if name.starts_with("waist_") || name.starts_with("head_") => 0.0,
+                Some("shoulder_pitch") => -std::f32::consts::PI / 12.0,
+                Some("shoulder_roll")
+                | Some("wrist_yaw")
+                | Some("wrist_roll")
+                | Some("wrist_pitch") => 0.0,
+                Some("shoulder_yaw") => side * yaw,
+                Some("elbow_pitch") => -1.6,
+                // Hand channels: open.
+                _ if !matches!(c.unit, crate::robot::ChannelUnit::Radians) => 1.0,
+                _ => q[i],
+            };
+        }
+        q
+    };
+    vec![pose(1.5), pose(0.0), initial.to_vec()]
 }
 
 /// The initial pose in channel units: iDP3's deployment start pose (the simulator's).
@@ -519,7 +564,7 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
     let startup_ticks = (cfg.startup_seconds / cfg.control_period).ceil() as u64;
     let mut ramp = StartupRamp {
         from: Vec::new(),
-        goal: initial_pose(&model, &state_layout),
+        waypoints: startup_path(&state_layout, &initial_pose(&model, &state_layout)),
         ticks: startup_ticks,
     };
     if let Err(e) = control.run(&mut safe, &mut ramp, startup_ticks, |_| {}) {

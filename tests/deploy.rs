@@ -61,6 +61,46 @@ fn the_embedded_config_is_the_default() {
 }
 
 #[test]
+fn the_start_up_path_follows_idp3s_reset_within_the_robots_limits() {
+    use idp3::hardware::safety::resolve_limits;
+    use idp3::robot::{JointLayout, RobotModel};
+    let model = RobotModel::default_gr1().unwrap();
+    let layout = JointLayout::state32(&model).unwrap();
+    let initial = idp3::deploy::initial_pose(&model, &layout);
+    let path = idp3::deploy::startup_path(&layout, &initial);
+    assert_eq!(path.len(), 3);
+    assert_eq!(path[2], initial);
+    let at = |k: usize, name: &str| path[k][layout.index_of(name).unwrap()];
+    // Upper arms turned out first, then in; elbows bent; waist and head level; hands open.
+    assert_eq!(
+        (at(0, "left_shoulder_yaw"), at(0, "right_shoulder_yaw")),
+        (1.5, -1.5)
+    );
+    assert_eq!(
+        (at(1, "left_shoulder_yaw"), at(1, "right_shoulder_yaw")),
+        (0.0, 0.0)
+    );
+    for (k, q) in path[..2].iter().enumerate() {
+        assert_eq!(at(k, "left_elbow_pitch"), -1.6);
+        assert_eq!(at(k, "right_shoulder_pitch"), -std::f32::consts::PI / 12.0);
+        assert_eq!(at(k, "waist_pitch"), 0.0);
+        assert_eq!(at(k, "head_pitch"), 0.0);
+        assert!(q[20..].iter().all(|&u| u == 1.0));
+    }
+    let cfg = DeployConfig::default();
+    let lim = resolve_limits(&layout, &cfg.safety(), "gr1").unwrap();
+    for (k, q) in path.iter().enumerate() {
+        for (i, v) in q.iter().enumerate() {
+            assert!(
+                *v >= lim.lower[i] - 1e-6 && *v <= lim.upper[i] + 1e-6,
+                "waypoint {k}: {} = {v}",
+                layout.names()[i]
+            );
+        }
+    }
+}
+
+#[test]
 fn config_errors_name_file_and_field() {
     let e = DeployConfig::parse("[watchdog]\nstate_max_agee = 1.0\n", "x.toml").unwrap_err();
     let m = e.to_string();

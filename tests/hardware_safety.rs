@@ -252,7 +252,9 @@ fn check_limits(cfg: &DeployConfig, sent: &[Sent]) {
     let safety = cfg.safety();
     let dv = safety.max_acceleration * (safety.period * safety.period) as f32;
     let mut prev: Option<&Vec<f32>> = None;
-    let mut last_step = vec![0.0f32; layout.len()];
+    // The step of the previous command (unknown for the first: the layer measured it from the
+    // state it anchored to).
+    let mut last_step: Option<Vec<f32>> = None;
     let mut n = 0;
     for s in sent {
         let Sent::Positions { targets, time } = s else {
@@ -260,25 +262,28 @@ fn check_limits(cfg: &DeployConfig, sent: &[Sent]) {
         };
         n += 1;
         if let Some(p) = prev {
+            let steps: Vec<f32> = targets.iter().zip(p).map(|(a, b)| a - b).collect();
             // Joint angles speed up by at most max_acceleration (stops are free).
             for (i, c) in layout.channels().iter().enumerate() {
+                let Some(last) = last_step.as_ref().map(|l| l[i]) else {
+                    break;
+                };
                 if c.unit != ChannelUnit::Radians {
                     continue;
                 }
-                let step = targets[i] - p[i];
-                let along = if last_step[i] == 0.0 {
+                let step = steps[i];
+                let along = if last == 0.0 {
                     step.abs()
                 } else {
-                    step * last_step[i].signum()
+                    step * last.signum()
                 };
                 assert!(
-                    along <= last_step[i].abs() + dv + 1e-5 && along >= -dv - 1e-5,
-                    "t={time}: {} stepped {step} after {} (speed-up limit {dv})",
+                    along <= last.abs() + dv + 1e-5 && along >= -dv - 1e-5,
+                    "t={time}: {} stepped {step} after {last} (speed-up limit {dv})",
                     names[i],
-                    last_step[i]
                 );
-                last_step[i] = step;
             }
+            last_step = Some(steps);
         }
         for i in 0..targets.len() {
             let v = targets[i];
