@@ -310,45 +310,43 @@ fn check_limits(cfg: &DeployConfig, sent: &[Sent]) {
     assert!(n > 0, "nothing was commanded");
 }
 
-/// The trip held with the motors on and the run ended holding: never a disable.
-fn held_to_the_end(report: &DeployReport, sent: &[Sent], what: &str) {
+/// The trip held, then the run ended as `escalation` says: holding with the motors on (never a
+/// disable sent), or with torque off as the last thing sent.
+fn ended_after_a_hold(report: &DeployReport, sent: &[Sent], what: &str, escalation: Escalation) {
     let e = &report.watchdog_events;
     assert!(
         matches!(e.first(), Some(WatchdogEvent::Hold { .. })),
         "{what}: {e:?}"
     );
-    assert!(
-        matches!(e.last(), Some(WatchdogEvent::Held { .. })),
-        "{what}: {e:?}"
-    );
     assert_eq!(e.len(), 2, "{what}: {e:?}");
-    assert!(
-        !sent.iter().any(|s| matches!(s, Sent::Disable { .. })),
-        "{what}: the motors were disabled"
-    );
+    let disabled = sent.iter().any(|s| matches!(s, Sent::Disable { .. }));
+    match escalation {
+        Escalation::Hold => {
+            assert!(
+                matches!(e.last(), Some(WatchdogEvent::Held { .. })),
+                "{what}: {e:?}"
+            );
+            assert!(!disabled, "{what}: the motors were disabled");
+        }
+        Escalation::Disable => {
+            assert!(
+                matches!(e.last(), Some(WatchdogEvent::Disable { .. })),
+                "{what}: {e:?}"
+            );
+            assert!(
+                matches!(sent.last(), Some(Sent::Disable { .. })),
+                "{what}: the last thing the backend got was {:?}",
+                sent.last()
+            );
+        }
+    }
     let stopped = report.stopped.as_deref().unwrap_or("");
     assert!(stopped.contains(what), "expected '{what}' in '{stopped}'");
 }
 
-/// With `escalation = "disable"`: the hold, then torque off as the last thing sent.
-fn hold_then_disable(report: &DeployReport, sent: &[Sent], what: &str) {
-    let e = &report.watchdog_events;
-    assert!(
-        matches!(e.first(), Some(WatchdogEvent::Hold { .. })),
-        "{what}: {e:?}"
-    );
-    assert!(
-        matches!(e.last(), Some(WatchdogEvent::Disable { .. })),
-        "{what}: {e:?}"
-    );
-    assert_eq!(e.len(), 2, "{what}: {e:?}");
-    assert!(
-        matches!(sent.last(), Some(Sent::Disable { .. })),
-        "{what}: the last thing the backend got was {:?}",
-        sent.last()
-    );
-    let stopped = report.stopped.as_deref().unwrap_or("");
-    assert!(stopped.contains(what), "expected '{what}' in '{stopped}'");
+/// The default escalation: the run ended holding.
+fn held_to_the_end(report: &DeployReport, sent: &[Sent], what: &str) {
+    ended_after_a_hold(report, sent, what, Escalation::Hold);
 }
 
 /// After the trip every position command is the held target.
@@ -449,10 +447,10 @@ fn a_blocked_arm_trips_the_tracking_error_and_holds() {
 #[test]
 fn the_disable_escalation_cuts_torque_after_the_hold() {
     let (report, sent) = run_recorded(Fault::StaleState, 6, None, 40, None, Escalation::Disable);
-    hold_then_disable(&report, &sent, "joint state");
+    ended_after_a_hold(&report, &sent, "joint state", Escalation::Disable);
     held_after_trip(&sent);
     let (report, sent) = run_recorded(Fault::CtrlC, 6, None, 40, None, Escalation::Disable);
-    hold_then_disable(&report, &sent, "interrupted");
+    ended_after_a_hold(&report, &sent, "interrupted", Escalation::Disable);
 }
 
 #[test]

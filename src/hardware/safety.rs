@@ -308,55 +308,50 @@ impl<B: RobotBackend> SafetyLayer<B> {
         }
         let mut out = targets.to_vec();
         for i in 0..out.len() {
+            let channel = self.names[i];
+            let events = &mut self.events;
             let clamped = out[i].clamp(self.lower[i], self.upper[i]);
-            if clamped != out[i] {
-                tracing::debug!(
-                    channel = self.names[i],
-                    requested = out[i],
-                    sent = clamped,
-                    "safety: position clamped"
-                );
-                self.events.push(SafetyEvent::PositionClamped {
-                    channel: self.names[i].into(),
-                    requested: out[i],
-                    sent: clamped,
-                });
-                out[i] = clamped;
-            }
+            apply(
+                events,
+                channel,
+                &mut out[i],
+                clamped,
+                "position clamped",
+                |c, r, s| SafetyEvent::PositionClamped {
+                    channel: c,
+                    requested: r,
+                    sent: s,
+                },
+            );
             if let Some(prev) = &self.last_target {
                 let stepped = out[i].clamp(prev[i] - self.max_step[i], prev[i] + self.max_step[i]);
-                if stepped != out[i] {
-                    tracing::debug!(
-                        channel = self.names[i],
-                        requested = out[i],
-                        sent = stepped,
-                        "safety: step limited"
-                    );
-                    self.events.push(SafetyEvent::StepLimited {
-                        channel: self.names[i].into(),
-                        requested: out[i],
-                        sent: stepped,
-                    });
-                    out[i] = stepped;
-                }
+                apply(
+                    events,
+                    channel,
+                    &mut out[i],
+                    stepped,
+                    "step limited",
+                    |c, r, s| SafetyEvent::StepLimited {
+                        channel: c,
+                        requested: r,
+                        sent: s,
+                    },
+                );
                 let dv = self.max_step_change[i];
                 if dv > 0.0 {
-                    let step = out[i] - prev[i];
-                    let limited = prev[i] + limit_speed_up(step, self.last_step[i], dv);
-                    if limited != out[i] {
-                        tracing::debug!(
-                            channel = self.names[i],
-                            requested = out[i],
-                            sent = limited,
-                            "safety: acceleration limited"
-                        );
-                        self.events.push(SafetyEvent::AccelerationLimited {
-                            channel: self.names[i].into(),
-                            requested: out[i],
-                            sent: limited,
-                        });
-                        out[i] = limited;
-                    }
+                    let limited = prev[i] + limit_speed_up(out[i] - prev[i], self.last_step[i], dv);
+                    apply(
+                        events,
+                        channel,
+                        &mut out[i],
+                        limited,
+                        "acceleration limited",
+                        |c, r, s| SafetyEvent::AccelerationLimited {
+                            channel: c,
+                            requested: r,
+                            sent: s,
+                        },
+                    );
                 }
             }
         }
@@ -474,6 +469,23 @@ impl<B: super::GroundTruth> super::GroundTruth for SafetyLayer<B> {
     }
     fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
         self.inner.ground_truth_mut()
+    }
+}
+
+/// Replaces `value` by `sent` where they differ, recording the change as `event(channel,
+/// requested, sent)`.
+fn apply(
+    events: &mut Vec<SafetyEvent>,
+    channel: &'static str,
+    value: &mut f32,
+    sent: f32,
+    what: &str,
+    event: fn(String, f32, f32) -> SafetyEvent,
+) {
+    if sent != *value {
+        tracing::debug!(channel, requested = *value, sent, "safety: {what}");
+        events.push(event(channel.into(), *value, sent));
+        *value = sent;
     }
 }
 

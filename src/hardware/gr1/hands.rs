@@ -205,11 +205,11 @@ fn exchange<T>(
         let until = (start + timeout).min(deadline);
         loop {
             let left = until.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                last = Some(no_reply(start, &refused));
-                break;
-            }
-            match link.receive(left) {
+            let got = match left.is_zero() {
+                true => Ok(None),
+                false => link.receive(left),
+            };
+            match got {
                 Ok(Some(bytes)) => match parse(&bytes) {
                     Ok(v) => return Ok(v),
                     Err(e) => {
