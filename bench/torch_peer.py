@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch peer benchmark: the iDP3 diffusion policy network (pyramid point encoder, state MLP,
 FiLM-conditioned 1D U-Net) on the same shapes as the Rust/burn implementation, timing one training
-step and one full DDIM inference call on the CPU.
+step and one full DDIM inference call on the CPU (or, with ``--device cuda``, the GPU).
 
 With ``"policy": "dp"`` in the config it is the image Diffusion Policy instead: a ResNet18 with
 GroupNorm (channels/16 groups, no classifier, first-stage width ``resnet_width``) on random
@@ -10,8 +10,8 @@ the Rust ``DpConfig`` (its integer fields ``crop_size`` and ``resnet_width`` rep
 encoder's).
 
 Usage:
-    python3 bench/torch_peer.py --config CONFIG.json [--threads 2] [--train-batch 32]
-        [--train-iters 3] [--infer-iters 3] [--out RESULT.json]
+    python3 bench/torch_peer.py --config CONFIG.json [--device cpu|cuda] [--threads 2]
+        [--train-batch 32] [--train-iters 3] [--infer-iters 3] [--out RESULT.json]
 
 The config (written by the Rust side; the contract)
 ---------------------------------------------------
@@ -45,8 +45,10 @@ What it measures
   ``r = T // steps``, eta 0, x0 clipped to [-1, 1]). One untimed warm-up call, then
   ``--infer-iters`` timed calls; MEDIAN in milliseconds (``torch_infer_ms_best`` is the fastest).
 
-``torch.set_num_threads(--threads)`` (default 2), ``torch.set_num_interop_threads(1)``, float32,
-CPU only.
+``torch.set_num_threads(--threads)`` (default 2), ``torch.set_num_interop_threads(1)``, float32.
+With ``--device cuda`` every tensor and the networks live on the GPU (``torch.set_default_device``),
+each timed step or call ends with ``torch.cuda.synchronize()``, and TF32 stays off (burn's CUDA
+backend computes in float32); without a usable GPU the result is ``"available": false``.
 
 Output (one JSON line on stdout, also written to --out):
 ``{"available": true, "torch_version", "threads", "train_batch", "torch_train_samples_per_s",
@@ -380,6 +382,10 @@ def run(torch, cfg, args):
     Bt = args.train_batch
     enc.train(); smlp.train(); unet.train()
 
+    def sync():
+        if args.device == "cuda":
+            torch.cuda.synchronize()
+
     def train_step():
         points = torch.randn(Bt, n_obs, *frame)
         state = torch.randn(Bt, n_obs, S)
@@ -395,7 +401,9 @@ def run(torch, cfg, args):
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
-        return float(loss.detach())
+        value = float(loss.detach())
+        sync()
+        return value
 
     train_step()  # warm-up, untimed
     train_times = []
@@ -435,6 +443,7 @@ def run(torch, cfg, args):
                     # diffusers 0.11.1 DDIM with a sample-predicting model: the output is used as eps.
                     eps = x0
                 x = math.sqrt(a_prev) * x0c + math.sqrt(1.0 - a_prev) * eps
+            sync()
             return x
 
     infer()  # warm-up, untimed
@@ -451,6 +460,8 @@ def run(torch, cfg, args):
     return {
         "available": True,
         "torch_version": torch.__version__,
+        "device": args.device,
+        "device_name": torch.cuda.get_device_name() if args.device == "cuda" else "cpu",
         "threads": torch.get_num_threads(),
         "train_batch": Bt,
         "torch_train_samples_per_s": Bt / s_med,
@@ -495,6 +506,7 @@ def emit(result, out_path):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", required=True, help="network/shape config JSON written by the Rust side")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the network runs (default cpu)")
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     ap.add_argument("--train-batch", type=int, default=32, help="training batch size (default 32)")
     ap.add_argument("--train-iters", type=int, default=3, help="timed training steps (default 3)")
@@ -523,6 +535,13 @@ def main(argv=None):
     except RuntimeError:
         pass  # already set (only possible before any parallel work starts)
     torch.set_default_dtype(torch.float32)
+    if args.device == "cuda":
+        if not torch.cuda.is_available():
+            emit({"available": False, "reason": "torch sees no CUDA device"}, args.out)
+            return 0
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+        torch.set_default_device("cuda")
     emit(run(torch, cfg, args), args.out)
     return 0
 

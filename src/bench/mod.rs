@@ -31,6 +31,12 @@ pub enum BenchError {
     },
     #[error("benchmark report: {0}")]
     Json(#[from] serde_json::Error),
+    #[error("benchmark policy: the {device} device failed to finish its work")]
+    Device {
+        device: String,
+        #[source]
+        source: burn::tensor::backend::ExecutionError,
+    },
 }
 
 /// A fresh working folder for a peer's files, removed by [`PeerDir::drop`] unless

@@ -1,6 +1,7 @@
 //! `idp3 bench policy`: training throughput and inference latency of iDP3, DP3 or the image
-//! Diffusion Policy on the CPU backend, and PyTorch (`bench/torch_peer.py`) on the same network
-//! and shapes in the same run.
+//! Diffusion Policy on any compute device this build has (burn's CPU backend, or CUDA / wgpu
+//! behind their features), and PyTorch (`bench/torch_peer.py`) on the same network, shapes and
+//! device kind in the same run.
 
 use std::path::Path;
 use std::time::Instant;
@@ -8,6 +9,7 @@ use std::time::Instant;
 use burn::backend::{Autodiff, Flex};
 use burn::module::AutodiffModule;
 use burn::optim::Optimizer;
+use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData};
 use serde::Serialize;
 
@@ -19,7 +21,7 @@ use crate::policy::idp3::{Idp3Config, Idp3Model};
 use crate::policy::Normalizer;
 use crate::policy::PolicyConfig;
 use crate::policy::TrainConfig;
-use crate::policy::{Observation, Policy};
+use crate::policy::{ComputeDevice, Observation, Policy};
 use crate::util::machine::CpuPeak;
 use crate::util::rng::Rng;
 
@@ -31,17 +33,23 @@ pub const TORCH_PEER: &str = include_str!("../../bench/torch_peer.py");
 #[derive(Clone, Debug, Serialize)]
 pub struct PolicyBench {
     pub profile: String,
+    /// The compute device the figures ran on (`cpu`, `cuda`, `wgpu`).
+    pub device: ComputeDevice,
     pub params: usize,
     pub train_batch: usize,
-    /// Worker threads the training and inference figures ran on (`--threads`, default every core).
+    /// Worker threads the training and inference figures ran on (`--threads`, default every core;
+    /// on a GPU the host threads that launch its kernels).
     pub threads: usize,
     /// Shards each training batch is split into (`TrainConfig::shards`, what `idp3 train` runs).
     pub train_shards: usize,
     /// Training samples per second (median step), AdamW step included, on `threads` threads.
     pub train_samples_per_s: f64,
-    /// The same on one thread: `train_samples_per_s` over this is what the extra cores give.
-    pub train_samples_per_s_1_thread: f64,
-    pub train_thread_scaling: f64,
+    /// The same on one thread: `train_samples_per_s` over this is what the extra cores give (CPU
+    /// only: on a GPU the host threads do not do the arithmetic).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_samples_per_s_1_thread: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_thread_scaling: Option<f64>,
     pub train_s_per_batch: f64,
     /// One action chunk at batch 1: two frames encoded plus the denoising steps (the peer's work).
     pub infer_ms: f64,
@@ -54,28 +62,36 @@ pub struct PolicyBench {
     pub flops: SampleFlops,
     /// Training arithmetic rate: `flops.train_flops` x samples per second, GFLOP/s.
     pub train_gflops: f64,
-    pub train_gflops_1_thread: f64,
-    /// The machine's estimated FP32 peak (`util::machine`).
-    pub cpu: CpuPeak,
-    /// `train_gflops` over the peak of `threads` cores.
-    pub train_peak_fraction: f64,
-    /// `train_gflops_1_thread` over one core's peak.
-    pub train_peak_fraction_1_thread: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_gflops_1_thread: Option<f64>,
+    /// The machine's estimated FP32 peak (`util::machine`; CPU only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu: Option<CpuPeak>,
+    /// `train_gflops` over the peak of `threads` cores (CPU only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_peak_fraction: Option<f64>,
+    /// `train_gflops_1_thread` over one core's peak (CPU only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_peak_fraction_1_thread: Option<f64>,
 }
 
 fn random(n: usize, lo: f64, hi: f64, rng: &mut Rng) -> Vec<f32> {
     (0..n).map(|_| rng.range(lo, hi) as f32).collect()
 }
 
-pub fn run(
+/// iDP3 or DP3 (one network family, [`Idp3Model`]) on backend `B`: a training step on a random
+/// batch of clouds and states (encoder, U-Net, epsilon loss, AdamW), then batch-1 inference with
+/// two frames encoded (`infer_ms`, the peer's work) and through `Idp3Policy` as evaluation runs it
+/// (`infer_cached_ms`).
+pub fn run<B: AutodiffBackend>(
     profile: &str,
     cfg: &Idp3Config,
     train_batch: usize,
     iters: usize,
+    on: Device<B>,
 ) -> Result<PolicyBench, BenchError> {
     cfg.validate()?;
-    type B = Autodiff<Flex>;
-    let device = Default::default();
+    let device = on.device.clone();
     let mut rng = Rng::new(0);
     let b = train_batch.max(1);
     let points = Tensor::<B, 4>::from_data(
@@ -106,9 +122,10 @@ pub fn run(
     );
     let params = burn::module::Module::num_params(&Idp3Model::<B>::new(cfg, &device));
     let sched = cfg.scheduler();
-    let train_s = train_step_s_by_threads(&mut rng, |rng| {
+    let train_s = train_step_s_by_threads(&on, &mut rng, |rng| {
         median_training_step_s(
             Idp3Model::<B>::new(cfg, &device),
+            &device,
             b,
             iters,
             rng,
@@ -129,12 +146,12 @@ pub fn run(
         )
     })?;
 
-    let infer_model = Idp3Model::<Flex>::new(cfg, &device);
+    let infer_model = Idp3Model::<B::InnerBackend>::new(cfg, &device);
     let mut policy = Idp3Policy::new(
         infer_model,
         cfg.clone(),
         Normalizer::identity(cfg.action_dim),
-        device,
+        device.clone(),
         0,
     )?;
     let frames: Vec<Observation> = (0..iters.max(1) + 2)
@@ -153,8 +170,9 @@ pub fn run(
             .copied()
             .chain(f.points.iter().flatten().copied())
             .collect();
-        let pts = Tensor::<Flex, 4>::from_data(TensorData::new(two, [1, 2, n, 3]), &device);
-        let st = Tensor::<Flex, 3>::from_data(
+        let pts =
+            Tensor::<B::InnerBackend, 4>::from_data(TensorData::new(two, [1, 2, n, 3]), &device);
+        let st = Tensor::<B::InnerBackend, 3>::from_data(
             TensorData::new(
                 [f.state.clone(), f.state.clone()].concat(),
                 [1, 2, cfg.state_dim],
@@ -176,6 +194,7 @@ pub fn run(
     }
     Ok(PolicyBench::new(
         profile,
+        on.kind,
         params,
         b,
         train_s,
@@ -188,25 +207,33 @@ pub fn run(
     ))
 }
 
-/// Median training-step seconds on one thread and on the whole pool: `measure` runs once inside a
-/// one-worker pool, then on the caller's pool, each from the same random stream.
-fn train_step_s_by_threads(
+/// The device a benchmark runs on: its kind (for the report and the peer) and burn's handle.
+pub struct Device<B: Backend> {
+    pub kind: ComputeDevice,
+    pub device: B::Device,
+}
+
+/// Median training-step seconds on the whole pool and, on the CPU, on one thread: `measure` runs
+/// once inside a one-worker pool, then on the caller's pool, each from the same random stream.
+/// On a GPU the host threads only launch kernels, so there is no one-thread figure.
+fn train_step_s_by_threads<B: Backend>(
+    on: &Device<B>,
     rng: &mut Rng,
-    measure: impl Fn(&mut Rng) -> f64 + Sync,
-) -> Result<TrainSeconds, crate::util::ThreadPoolError> {
+    measure: impl Fn(&mut Rng) -> Result<f64, BenchError> + Sync,
+) -> Result<TrainSeconds, BenchError> {
     let threads = rayon::current_num_threads();
     let mut one_rng = rng.clone();
-    let one = if threads == 1 {
+    let one = if on.kind != ComputeDevice::Cpu || threads == 1 {
         None
     } else {
-        Some(crate::util::with_threads(1, || measure(&mut one_rng))?)
+        Some(crate::util::with_threads(1, || measure(&mut one_rng))??)
     };
-    let all = measure(rng);
-    Ok(TrainSeconds {
-        threads,
-        all,
-        one: one.unwrap_or(all),
-    })
+    let all = measure(rng)?;
+    let one = match on.kind {
+        ComputeDevice::Cpu => Some(one.unwrap_or(all)),
+        _ => None,
+    };
+    Ok(TrainSeconds { threads, all, one })
 }
 
 /// Milliseconds per action chunk without and with the frame cache, over `steps` denoising steps.
@@ -216,23 +243,25 @@ struct InferenceMs {
     steps: usize,
 }
 
-/// Median seconds per training step on `threads` workers and on one.
+/// Median seconds per training step on `threads` workers and (CPU only) on one.
 struct TrainSeconds {
     threads: usize,
     all: f64,
-    one: f64,
+    one: Option<f64>,
 }
 
 /// Median seconds of one training step (loss and backward in the training's shards, then AdamW)
 /// over `iters` timed steps after an untimed warm-up step: the step `idp3 train` runs
-/// ([`crate::policy::common::trainer::sharded_step`] with the default shard count).
-fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>> + Clone + Send + Sync>(
+/// ([`crate::policy::common::trainer::sharded_step`] with the default shard count). Each step
+/// ends with the device drained, so a GPU's queued kernels are inside the time they belong to.
+fn median_training_step_s<B: AutodiffBackend, M: AutodiffModule<B> + Clone + Send + Sync>(
     mut model: M,
+    device: &B::Device,
     batch: usize,
     iters: usize,
     rng: &mut Rng,
-    loss: impl Fn(&M, std::ops::Range<usize>, &mut Rng) -> Tensor<Autodiff<Flex>, 1> + Sync,
-) -> f64 {
+    loss: impl Fn(&M, std::ops::Range<usize>, &mut Rng) -> Tensor<B, 1> + Sync,
+) -> Result<f64, BenchError> {
     let tc = TrainConfig::default();
     let mut optim = tc.optimizer().init();
     let mut times = Vec::new();
@@ -241,11 +270,15 @@ fn median_training_step_s<M: AutodiffModule<Autodiff<Flex>> + Clone + Send + Syn
         let (_, grads) =
             crate::policy::common::trainer::sharded_step(&model, batch, tc.shards, rng, &loss);
         model = optim.step(1e-4, model, grads);
+        B::sync(device).map_err(|source| BenchError::Device {
+            device: B::name(device),
+            source,
+        })?;
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());
         }
     }
-    median(times)
+    Ok(median(times))
 }
 
 /// Milliseconds per action chunk with the previous frame's features cached (what evaluation and
@@ -275,41 +308,52 @@ fn cached_chunk_ms(
 impl PolicyBench {
     fn new(
         profile: &str,
+        device: ComputeDevice,
         params: usize,
         batch: usize,
         train_s: TrainSeconds,
         infer: InferenceMs,
         flops: SampleFlops,
     ) -> Self {
-        let cpu = CpuPeak::detect();
-        let (rate, rate_1) = (batch as f64 / train_s.all, batch as f64 / train_s.one);
+        // The CPU's peak is the yardstick only where the CPU does the arithmetic.
+        let cpu = (device == ComputeDevice::Cpu).then(CpuPeak::detect);
+        let rate = batch as f64 / train_s.all;
+        let rate_1 = train_s.one.map(|one| batch as f64 / one);
         let gflops = |samples_per_s: f64| samples_per_s * flops.train_flops as f64 / 1e9;
         Self {
             profile: profile.to_string(),
+            device,
             params,
             train_batch: batch,
             threads: train_s.threads,
             train_shards: TrainConfig::default().shards,
             train_samples_per_s: rate,
             train_samples_per_s_1_thread: rate_1,
-            train_thread_scaling: train_s.one / train_s.all,
+            train_thread_scaling: train_s.one.map(|one| one / train_s.all),
             train_s_per_batch: train_s.all,
             infer_ms: median(infer.uncached),
             infer_cached_ms: median(infer.cached),
             inference_steps: infer.steps,
             flops,
             train_gflops: gflops(rate),
-            train_gflops_1_thread: gflops(rate_1),
-            train_peak_fraction: gflops(rate) / cpu.peak_gflops(train_s.threads),
-            train_peak_fraction_1_thread: gflops(rate_1) / cpu.peak_gflops(1),
+            train_gflops_1_thread: rate_1.map(gflops),
+            train_peak_fraction: cpu
+                .as_ref()
+                .map(|c| gflops(rate) / c.peak_gflops(train_s.threads)),
+            train_peak_fraction_1_thread: cpu
+                .as_ref()
+                .zip(rate_1)
+                .map(|(c, r)| gflops(r) / c.peak_gflops(1)),
             cpu,
         }
     }
 }
 
-/// Runs the PyTorch peer on the same config. `Ok(None)` when Python or torch is missing.
+/// Runs the PyTorch peer on the same config and device kind (`cuda` for either GPU backend: the
+/// peer has no wgpu). `Ok(None)` when Python or torch is missing.
 pub fn run_torch_peer(
     cfg: &PolicyConfig,
+    device: ComputeDevice,
     train_batch: usize,
     iters: usize,
     work_dir: &Path,
@@ -338,9 +382,15 @@ pub fn run_torch_peer(
     let (batch, iters) = (train_batch.to_string(), iters.max(1).to_string());
     // The peer gets as many threads as burn's pool has.
     let threads = rayon::current_num_threads().to_string();
-    let args: [&std::ffi::OsStr; 10] = [
+    let torch_device = match device {
+        ComputeDevice::Cpu => "cpu",
+        ComputeDevice::Cuda | ComputeDevice::Wgpu => "cuda",
+    };
+    let args: [&std::ffi::OsStr; 12] = [
         "--config".as_ref(),
         config.as_os_str(),
+        "--device".as_ref(),
+        torch_device.as_ref(),
         "--threads".as_ref(),
         threads.as_ref(),
         "--train-batch".as_ref(),
@@ -357,15 +407,15 @@ pub fn run_torch_peer(
 /// random crops and states (ResNet18-GN encoder, U-Net, epsilon loss, AdamW), then batch-1
 /// inference with two frames encoded (`infer_ms`, the peer's work) and through `DpPolicy` as
 /// evaluation runs it (`infer_cached_ms`).
-pub fn run_dp(
+pub fn run_dp<B: AutodiffBackend>(
     profile: &str,
     cfg: &DpConfig,
     train_batch: usize,
     iters: usize,
+    on: Device<B>,
 ) -> Result<PolicyBench, BenchError> {
     cfg.validate()?;
-    type B = Autodiff<Flex>;
-    let device = Default::default();
+    let device = on.device.clone();
     let mut rng = Rng::new(0);
     let b = train_batch.max(1);
     let (frames, crop) = (b * cfg.n_obs_steps, cfg.input_size());
@@ -392,9 +442,9 @@ pub fn run_dp(
     );
     let params = burn::module::Module::num_params(&DpModel::<B>::new_seeded(cfg, &device, 0));
     let sched = cfg.scheduler();
-    let train_s = train_step_s_by_threads(&mut rng, |rng| {
+    let train_s = train_step_s_by_threads(&on, &mut rng, |rng| {
         let model = DpModel::<B>::new_seeded(cfg, &device, 0);
-        median_training_step_s(model, b, iters, rng, |model, s, rng| {
+        median_training_step_s(model, &device, b, iters, rng, |model, s, rng| {
             let (n, obs) = (s.len(), cfg.n_obs_steps);
             let cond = model
                 .encode_frames(
@@ -412,7 +462,7 @@ pub fn run_dp(
         })
     })?;
 
-    let infer_model = DpModel::<Flex>::new_seeded(cfg, &device, 0);
+    let infer_model = DpModel::<B::InnerBackend>::new_seeded(cfg, &device, 0);
     let mut uncached = Vec::new();
     for _ in 0..iters.max(1) + 1 {
         // The random frames are drawn before the clock starts: only the policy's work is timed.
@@ -445,7 +495,7 @@ pub fn run_dp(
         cfg.clone(),
         Normalizer::identity(cfg.action_dim),
         Normalizer::identity(cfg.state_dim),
-        device,
+        device.clone(),
         0,
     )?;
     let frames: Vec<Observation> = (0..iters.max(1) + 1)
@@ -454,6 +504,7 @@ pub fn run_dp(
     let cached = cached_chunk_ms(&mut policy, &frames, cfg.n_obs_steps)?;
     Ok(PolicyBench::new(
         profile,
+        on.kind,
         params,
         b,
         train_s,
@@ -466,20 +517,48 @@ pub fn run_dp(
     ))
 }
 
-/// `idp3 bench policy`: [`run`] (or [`run_dp`]) for `cfg` and, with `peer`, PyTorch on the same
+/// [`run`] or [`run_dp`] for `cfg` on backend `B`'s default device of kind `kind`.
+fn bench_on<B: AutodiffBackend>(
+    cfg: &PolicyConfig,
+    profile: &str,
+    kind: ComputeDevice,
+    train_batch: usize,
+    iters: usize,
+) -> Result<PolicyBench, BenchError> {
+    let on = Device::<B> {
+        kind,
+        device: Default::default(),
+    };
+    match cfg {
+        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => run(profile, c, train_batch, iters, on),
+        PolicyConfig::Dp(c) => run_dp(profile, c, train_batch, iters, on),
+    }
+}
+
+/// `idp3 bench policy`: [`run`] (or [`run_dp`]) for `cfg` on `device` and, with `peer`, PyTorch on the same
 /// network and shapes: its rates, whether its parameter count equals ours, and the ratios
 /// (above 1: burn is faster). `profile` names the sizes in the report; `log` hears what runs.
 pub fn benchmark(
     cfg: &PolicyConfig,
     profile: &str,
+    device: ComputeDevice,
     train_batch: usize,
     iters: usize,
     peer: bool,
     mut log: impl FnMut(&str),
 ) -> Result<serde_json::Value, BenchError> {
-    let bench = match cfg {
-        PolicyConfig::Idp3(c) | PolicyConfig::Dp3(c) => run(profile, c, train_batch, iters),
-        PolicyConfig::Dp(c) => run_dp(profile, c, train_batch, iters),
+    device.check()?;
+    let bench = match device {
+        #[cfg(feature = "cuda")]
+        ComputeDevice::Cuda => {
+            bench_on::<Autodiff<burn::backend::Cuda>>(cfg, profile, device, train_batch, iters)
+        }
+        #[cfg(feature = "wgpu")]
+        ComputeDevice::Wgpu => {
+            bench_on::<Autodiff<burn::backend::Wgpu>>(cfg, profile, device, train_batch, iters)
+        }
+        // `check` refused the devices this build lacks.
+        _ => bench_on::<Autodiff<Flex>>(cfg, profile, ComputeDevice::Cpu, train_batch, iters),
     }?;
     let mut out = serde_json::to_value(&bench)?;
     out["benchmark"] = serde_json::json!("policy");
@@ -489,7 +568,7 @@ pub fn benchmark(
     }
     log("running the PyTorch peer");
     let dir = PeerDir::new("policy")?;
-    match run_torch_peer(cfg, train_batch, iters, dir.path()) {
+    match run_torch_peer(cfg, device, train_batch, iters, dir.path()) {
         Ok(Some(peer)) => {
             let tt = peer_f64(&peer, "torch_train_samples_per_s");
             let ti = peer_f64(&peer, "torch_infer_ms");
@@ -506,8 +585,10 @@ pub fn benchmark(
             // The peer's rate on the same counted FLOPs and the same peak.
             let torch_gflops = tt * bench.flops.train_flops as f64 / 1e9;
             out["torch_train_gflops"] = serde_json::json!(torch_gflops);
-            out["torch_train_peak_fraction"] =
-                serde_json::json!(torch_gflops / bench.cpu.peak_gflops(bench.threads));
+            if let Some(cpu) = &bench.cpu {
+                out["torch_train_peak_fraction"] =
+                    serde_json::json!(torch_gflops / cpu.peak_gflops(bench.threads));
+            }
             out["torch"] = peer;
         }
         Ok(None) => {

@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 use serde_json::Value;
 
-use idp3::policy::Method;
+use idp3::policy::{ComputeDevice, Method};
 
 use super::{load_scene, policy_config, sim_config, ProfileArg};
 
@@ -68,6 +68,10 @@ pub(crate) struct BenchPolicyArgs {
     /// Timed iterations (the median is reported).
     #[arg(long, default_value_t = 3)]
     iters: usize,
+    /// The compute device: `cpu`, or `cuda` / `wgpu` in a build with that feature (the PyTorch
+    /// peer runs on the same kind: CUDA for either GPU backend).
+    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
+    device: ComputeDevice,
     #[arg(long)]
     no_peer: bool,
     #[arg(long)]
@@ -185,27 +189,43 @@ pub(crate) fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
     let json = a.json;
     if !json {
         eprintln!(
-            "burn (flex): {} training batch {} and inference, {name} profile",
+            "burn ({}): {} training batch {} and inference, {name} profile",
+            a.device.name(),
             cfg.method().name(),
             a.batch
         );
     }
-    let out = idp3::bench::policy::benchmark(&cfg, name, a.batch, a.iters, !a.no_peer, |line| {
-        if !json {
-            eprintln!("{line}");
-        }
-    })?;
+    let out = idp3::bench::policy::benchmark(
+        &cfg,
+        name,
+        a.device,
+        a.batch,
+        a.iters,
+        !a.no_peer,
+        |line| {
+            if !json {
+                eprintln!("{line}");
+            }
+        },
+    )?;
     if json {
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
     let (train, infer) = (num(&out, "train_samples_per_s"), num(&out, "infer_ms"));
+    let on = if a.device == ComputeDevice::Cpu {
+        format!(
+            "on {} threads; {:.2} train samples/s on 1 ({:.2}x)",
+            out["threads"],
+            num(&out, "train_samples_per_s_1_thread"),
+            num(&out, "train_thread_scaling")
+        )
+    } else {
+        format!("on {}", a.device.name())
+    };
     println!(
-        "burn    {train:>8.2} train samples/s   {infer:>8.1} ms inference ({:.1} ms with the frame cache) on {} threads; {:.2} train samples/s on 1 ({:.2}x)",
+        "burn    {train:>8.2} train samples/s   {infer:>8.1} ms inference ({:.1} ms with the frame cache) {on}",
         num(&out, "infer_cached_ms"),
-        out["threads"],
-        num(&out, "train_samples_per_s_1_thread"),
-        num(&out, "train_thread_scaling")
     );
     match (
         out.get("torch_train_samples_per_s").and_then(Value::as_f64),
@@ -220,6 +240,14 @@ pub(crate) fn cmd_bench_policy(a: BenchPolicyArgs) -> Result<()> {
     }
     let flops = &out["flops"];
     let cpu = &out["cpu"];
+    if cpu.is_null() {
+        println!(
+            "flops   {:.0} MFLOP per training sample: {:.1} GFLOP/s",
+            num(flops, "train_flops") / 1e6,
+            num(&out, "train_gflops")
+        );
+        return Ok(());
+    }
     println!(
         "flops   {:.0} MFLOP per training sample (encoder {:.0} M MACs, U-Net {:.0} M MACs per sample): {:.1} GFLOP/s, {:.1} % of the {:.0} GFLOP/s peak of {} cores ({}; {})",
         num(flops, "train_flops") / 1e6,
