@@ -34,7 +34,7 @@ use crate::record::EpisodeMeta;
 use crate::robot::{JointLayout, RobotModel};
 use crate::rollout::{EpisodeRecorder, EventHook, Rollout, RolloutError, Until};
 use crate::scene::Scene;
-use crate::sensor::{L515Mode, NoiseConfig, SimCamera, View};
+use crate::sensor::{CameraSpec, L515Mode, NoiseConfig, SimCamera, View};
 use crate::sim::{SimConfig, Simulator};
 use crate::util::rng::Rng;
 use crate::util::InvalidConfig;
@@ -75,6 +75,7 @@ python = "python3"
 width = 640
 height = 480
 fps = 30
+first_frame_timeout = 3.0   # s; the first frame's intrinsics must match the policy's camera
 
 [watchdog]
 state_max_age = 0.2
@@ -190,6 +191,12 @@ pub enum DeployError {
     Setup { context: String, message: String },
     #[error("recording {file}: {message}")]
     Record { file: String, message: String },
+    #[error("the policy was trained through a {trained} camera; this run's camera is {live} ({why}): the policy would see another cloud than its demonstrations showed")]
+    Camera {
+        trained: String,
+        live: String,
+        why: String,
+    },
 }
 
 impl DeployConfig {
@@ -347,7 +354,42 @@ pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployE
             cfg.method().name()
         )));
     }
-    crate::policy::load_policy(run_dir, seed).map_err(|e| bad(e.to_string()))
+    let policy = crate::policy::load_policy(run_dir, seed).map_err(|e| bad(e.to_string()))?;
+    if policy.camera().is_none() {
+        return Err(bad(format!(
+            "the checkpoint records no camera ({}): it was trained from a zarr store or before \
+             cameras were stored, so nothing says the robot's camera shows it what it was trained \
+             on; train from MCAP demonstrations, or write that file for the camera its data came \
+             from",
+            crate::run_dir::CheckpointDir(&crate::policy::factory::checkpoint_dir(run_dir))
+                .camera()
+                .display()
+        )));
+    }
+    Ok(policy)
+}
+
+/// Refuses a camera that would not show a policy trained through `trained` the cloud it was
+/// trained on: `live` (described by `source`) within `tolerance` of it
+/// ([`crate::sensor::camera::INTRINSICS_TOLERANCE`] for a calibrated L515, 0 for the simulated
+/// one). [`load_policy`] has already refused a policy that records no camera.
+pub fn check_camera(
+    trained: Option<&CameraSpec>,
+    live: &CameraSpec,
+    source: &str,
+    tolerance: f32,
+) -> Result<(), DeployError> {
+    let Some(trained) = trained else {
+        return Ok(());
+    };
+    match trained.mismatch(live, tolerance) {
+        Some(why) => Err(DeployError::Camera {
+            trained: trained.to_string(),
+            live: format!("{source}: {live}"),
+            why,
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Linear ramps from the measured pose through `waypoints`, the ticks shared equally.
@@ -461,7 +503,31 @@ pub fn deploy(
                 )
                 .map_err(|e| setup("dry-run output", e))?;
             }
-            let camera = realsense::open_l515(&cfg.camera, &cfg.realsense)?;
+            // The policy and its camera before the camera, hands and body are opened.
+            let mut policy = load_policy(&opts.checkpoint, opts.seed)?;
+            let rs = &cfg.realsense;
+            if let Some(trained) = policy.camera() {
+                let i = &trained.intrinsics;
+                if (i.width, i.height) != (rs.width, rs.height) {
+                    return Err(DeployError::Camera {
+                        trained: trained.to_string(),
+                        live: format!("[realsense] width = {}, height = {}", rs.width, rs.height),
+                        why: format!("set [realsense] width = {}, height = {}", i.width, i.height),
+                    });
+                }
+            }
+            let camera = realsense::open_l515(&cfg.camera, rs)?;
+            let header = camera
+                .first_header(std::time::Duration::from_secs_f64(
+                    rs.first_frame_timeout.max(0.0),
+                ))
+                .map_err(|e| setup("camera", e))?;
+            check_camera(
+                policy.camera(),
+                &CameraSpec::with_intrinsics(header.intrinsics()),
+                "the L515's first frame",
+                crate::sensor::camera::INTRINSICS_TOLERANCE,
+            )?;
             let hands = gr1::InspireHands::open(&cfg.hands)?;
             let body = gr1::Gr1Backend::connect(
                 transport,
@@ -473,7 +539,6 @@ pub fn deploy(
                 inner: body,
                 camera,
             };
-            let mut policy = load_policy(&opts.checkpoint, opts.seed)?;
             if opts.dry_run {
                 drive(DryRun::new(backend, out), policy.as_mut(), opts, stop)
             } else {
@@ -482,6 +547,12 @@ pub fn deploy(
         }
         BackendKind::Sim => {
             let mut policy = load_policy(&opts.checkpoint, opts.seed)?;
+            check_camera(
+                policy.camera(),
+                &CameraSpec::simulated(cfg.sim.camera_mode),
+                "[sim] camera_mode",
+                0.0,
+            )?;
             let backend = sim_backend(cfg)?;
             if opts.dry_run {
                 drive(DryRun::new(backend, out), policy.as_mut(), opts, stop)

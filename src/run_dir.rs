@@ -69,6 +69,8 @@ impl<'a> CheckpointDir<'a> {
     pub const OPTIMIZER: &'static str = "optimizer";
     /// The training loop's step, RNG and wall time.
     pub const STATE: &'static str = "state.json";
+    /// The camera the policy was trained through ([`crate::sensor::CameraSpec`]).
+    pub const CAMERA: &'static str = "camera.json";
 
     pub fn policy(self) -> PathBuf {
         self.0.join(Self::POLICY)
@@ -96,6 +98,10 @@ impl<'a> CheckpointDir<'a> {
 
     pub fn optimizer(self) -> PathBuf {
         self.0.join(Self::OPTIMIZER)
+    }
+
+    pub fn camera(self) -> PathBuf {
+        self.0.join(Self::CAMERA)
     }
 
     pub fn state(self) -> PathBuf {

@@ -8,9 +8,11 @@ use std::process::Command;
 
 use burn::backend::Flex;
 use idp3::deploy::DeployConfig;
+use idp3::policy::common::checkpoint::save_camera;
 use idp3::policy::common::normalizer::Normalizer;
 use idp3::policy::idp3::save_checkpoint;
 use idp3::policy::idp3::{Idp3Config, Idp3Model};
+use idp3::sensor::{CameraSpec, L515Mode};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("idp3-deploy-{name}-{}", std::process::id()));
@@ -46,6 +48,14 @@ fn tiny_checkpoint(run: &Path) {
         &run.join("checkpoint"),
     )
     .unwrap();
+    // Trained, as demonstrations record it, through the simulated L515 in its default mode.
+    camera_checkpoint(run, Some(L515Mode::Qvga));
+}
+
+/// Records the camera the checkpoint in `run` was trained through (`None`: no record).
+fn camera_checkpoint(run: &Path, mode: Option<L515Mode>) {
+    let ckpt = run.join("checkpoint");
+    save_camera(mode.map(CameraSpec::simulated).as_ref(), &ckpt).unwrap();
 }
 
 fn idp3(args: &[&str]) -> std::process::Output {
@@ -200,6 +210,50 @@ fn sim_deploy_args(dir: &Path, cfg: &Path, steps: u64) -> Vec<String> {
     ]
     .map(String::from)
     .to_vec()
+}
+
+/// A checkpoint that records no camera, or another camera than the run's, is refused before the
+/// backend starts: the message names the file or both cameras.
+#[test]
+fn deploy_refuses_a_camera_the_policy_was_not_trained_through() {
+    let dir = temp("camera");
+    let cfg = sim_run_dir(&dir, "startup_seconds = 0.2\n");
+    let args = sim_deploy_args(&dir, &cfg, 2);
+    let run = |args: &[String]| {
+        let out = idp3(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    // The positive case: the simulated camera the policy was trained through.
+    let (ok, stderr) = run(&args);
+    assert!(ok, "{stderr}");
+    // Trained through the VGA mode, deployed on QVGA.
+    camera_checkpoint(&dir, Some(L515Mode::Vga));
+    let (ok, stderr) = run(&args);
+    assert!(!ok);
+    assert!(
+        stderr.contains("640x480") && stderr.contains("320x240") && stderr.contains("camera_mode"),
+        "{stderr}"
+    );
+    // ... and deployed on VGA: accepted.
+    std::fs::write(
+        &cfg,
+        "startup_seconds = 0.2\n[sim]\ncamera_mode = \"vga\"\n",
+    )
+    .unwrap();
+    let (ok, stderr) = run(&args);
+    assert!(ok, "{stderr}");
+    // No camera recorded at all.
+    camera_checkpoint(&dir, None);
+    let (ok, stderr) = run(&args);
+    assert!(!ok);
+    assert!(
+        stderr.contains("records no camera") && stderr.contains("camera.json"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

@@ -7,7 +7,7 @@ use idp3::demos::{generate_one, DemoConfig};
 use idp3::eval::{evaluate, EvalConfig};
 use idp3::policy::{Observation, Policy, PolicyError};
 use idp3::scene::Scene;
-use idp3::sensor::View;
+use idp3::sensor::{CameraSpec, L515Mode, View};
 use idp3::sim::task::TaskKind;
 use idp3::util::rng::Rng;
 
@@ -216,6 +216,33 @@ fn every_method_trains_on_demonstrations_and_evaluates() {
         train_policy(&cfg, &tc, &data, &run, false, |_, _| true).unwrap();
         let mut policy = load_policy(&run, 0).unwrap();
         assert_eq!(policy.inputs(), inputs);
+        // The demonstrations' camera travels with the policy, and an evaluation through another
+        // camera is refused before it starts, naming both.
+        let qvga = CameraSpec::simulated(L515Mode::Qvga);
+        assert_eq!(data.camera.as_ref(), Some(&qvga));
+        assert_eq!(policy.camera(), Some(&qvga), "{:?}", cfg.method());
+        let refused = evaluate(
+            policy.as_mut(),
+            &scene,
+            TaskKind::PickPlace,
+            View::Third,
+            3,
+            &EvalConfig {
+                episodes: 1,
+                steps: 16,
+                camera_mode: L515Mode::Vga,
+                ..EvalConfig::default()
+            },
+            &run.join("eval-vga"),
+            |_, _, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            refused.contains("320x240") && refused.contains("640x480"),
+            "{refused}"
+        );
+        assert!(!run.join("eval-vga").exists(), "nothing is written");
         let s = evaluate(
             policy.as_mut(),
             &scene,

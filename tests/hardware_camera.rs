@@ -118,6 +118,58 @@ fn corrupt_streams_are_named() {
     ));
 }
 
+/// Deployment reads the L515's first frame before anything moves and refuses intrinsics that
+/// are not the camera the policy was trained through; a stream that ends before its first frame
+/// is an error, not a wait forever.
+#[test]
+fn the_first_frame_decides_whether_the_camera_is_the_trained_one() {
+    use idp3::sensor::{CameraSpec, Intrinsics, L515Mode};
+    use std::time::Duration;
+    // A calibrated L515 at 640 x 480 (within a percent of the nominal field of view).
+    let calibrated = Intrinsics {
+        width: 640,
+        height: 480,
+        fx: 460.2,
+        fy: 460.4,
+        cx: 322.6,
+        cy: 244.9,
+    };
+    let raw = RawFrame {
+        header: realsense::FrameHeader {
+            width: calibrated.width,
+            height: calibrated.height,
+            fx: calibrated.fx,
+            fy: calibrated.fy,
+            cx: calibrated.cx,
+            cy: calibrated.cy,
+            depth_scale: L515_DEPTH_SCALE,
+            has_color: false,
+        },
+        depth: vec![2000; calibrated.pixels()],
+        color: None,
+    };
+    let mut s = Vec::new();
+    realsense::write_frame(&mut s, &raw).unwrap();
+    let camera = StreamCamera::from_reader("ego", Cursor::new(s));
+    let header = camera.first_header(Duration::from_secs(5)).unwrap();
+    assert_eq!(header.intrinsics(), calibrated);
+    let live = CameraSpec::with_intrinsics(header.intrinsics());
+    let tolerance = idp3::sensor::camera::INTRINSICS_TOLERANCE;
+    let vga = CameraSpec::simulated(L515Mode::Vga);
+    deploy::check_camera(Some(&vga), &live, "the first frame", tolerance).unwrap();
+    let qvga = CameraSpec::simulated(L515Mode::Qvga);
+    let err = deploy::check_camera(Some(&qvga), &live, "the first frame", tolerance)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("320x240") && err.contains("640x480") && err.contains("first frame"),
+        "{err}"
+    );
+    let silent = StreamCamera::from_reader("ego", Cursor::new(Vec::new()));
+    let err = silent.first_header(Duration::from_secs(5)).unwrap_err();
+    assert!(err.to_string().contains("no frame"), "{err}");
+}
+
 #[test]
 fn discovery_without_an_l515() {
     let e = pick_l515(r#"{"ok": true, "devices": []}"#, None).unwrap_err();

@@ -85,6 +85,7 @@ fn data() -> EpisodeData {
                 .collect(),
         ),
         image_size: IMG,
+        camera: None,
     }
 }
 
@@ -639,6 +640,7 @@ fn measure_cpu_profiles() {
                 .collect(),
         ),
         image_size: s,
+        camera: None,
     };
     let batch = 32;
     for method in [Method::Idp3, Method::Dp3, Method::Dp] {

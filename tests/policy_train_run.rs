@@ -36,6 +36,7 @@ fn data(cfg: &Idp3Config) -> EpisodeData {
         episode_ends: vec![25, 40],
         images: None,
         image_size: 0,
+        camera: None,
     }
 }
 

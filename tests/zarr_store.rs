@@ -30,6 +30,7 @@ fn episodes(frames: usize, ppf: usize) -> EpisodeData {
         episode_ends: vec![frames / 2, frames],
         images: None,
         image_size: 0,
+        camera: None,
     }
 }
 

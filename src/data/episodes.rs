@@ -4,10 +4,11 @@
 
 use serde::{Deserialize, Serialize};
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::record::{Dataset, FrameRecord};
 use crate::sensor::pointcloud::Point;
+use crate::sensor::{CameraSpec, L515Mode};
 
 /// What is wrong with training data: the field, and for recorded data the file and frame.
 #[derive(Debug, thiserror::Error)]
@@ -40,6 +41,9 @@ pub struct EpisodeData {
     pub images: Option<Vec<u8>>,
     /// Side of the square images (0 without images).
     pub image_size: usize,
+    /// The camera the frames were observed through, when the data says (MCAP demonstrations
+    /// record it; a zarr store in iDP3's layout does not). Stored with the trained policy.
+    pub camera: Option<CameraSpec>,
 }
 
 impl EpisodeData {
@@ -205,6 +209,44 @@ pub struct PolicyInputs {
     pub num_points: usize,
 }
 
+/// The camera every episode of `ds` was recorded through (the simulated L515 in the
+/// demonstration's `camera_mode`); `None` when a recording does not say. Episodes recorded through different
+/// cameras are an error naming two of them: one policy is trained through one camera.
+pub fn recorded_camera(ds: &Dataset) -> Result<Option<CameraSpec>, DatasetError> {
+    let mut seen: Option<(CameraSpec, &Path)> = None;
+    for ep in ds.episodes() {
+        // `idp3 demos` stores its `DemoConfig` under `demo`; other recordings (evaluation,
+        // deployment) do not say which camera made them.
+        let Some(mode) = ep
+            .meta
+            .config
+            .get("demo")
+            .and_then(|d| d.get("camera_mode"))
+        else {
+            return Ok(None);
+        };
+        let mode: L515Mode =
+            serde_json::from_value(mode.clone()).map_err(|e| DatasetError::Frame {
+                file: ep.path.clone(),
+                frame: 0,
+                message: format!("camera_mode {mode}: {e}"),
+            })?;
+        let spec = CameraSpec::simulated(mode);
+        match &seen {
+            Some((first, file)) if *first != spec => {
+                return Err(DatasetError::Invalid(format!(
+                "{} was recorded through a {first} camera, {} through {spec}: train on one camera",
+                file.display(),
+                ep.path.display()
+            )))
+            }
+            Some(_) => {}
+            None => seen = Some((spec, &ep.path)),
+        }
+    }
+    Ok(seen.map(|(spec, _)| spec))
+}
+
 /// Training data from loaded demonstrations with the cloud and image `inputs` name: the
 /// camera-frame cloud of the recorded view (`ego_cloud`, or `third_cloud` for third-person
 /// recordings), DP3's `world_cloud`, or the 224 x 224 `rgb`. A frame without what is needed is
@@ -221,6 +263,7 @@ pub fn episode_data_from_dataset(
         episode_ends: ds.episode_ends(),
         images: inputs.image.then(Vec::new),
         image_size: 0,
+        camera: recorded_camera(ds)?,
     };
     let mut first_frame = true;
     for ep in ds.episodes() {

@@ -777,5 +777,7 @@ pub fn read_episodes(root: &Path) -> Result<EpisodeData, ZarrError> {
         episode_ends: ends.into_iter().map(|e| e as usize).collect(),
         images,
         image_size,
+        // iDP3's layout has no camera; a policy trained on it records none.
+        camera: None,
     })
 }

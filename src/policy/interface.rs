@@ -2,7 +2,7 @@
 //! the [`PolicyError`] every method returns.
 
 use crate::data::{CloudFrame, PolicyInputs};
-use crate::sensor::RgbImage;
+use crate::sensor::{CameraSpec, RgbImage};
 use crate::util::rng::Rng;
 
 /// What can be wrong with a pretrained weight file; every variant names the file.
@@ -129,6 +129,11 @@ pub trait Policy {
     fn num_points(&self) -> usize;
     /// The next `n_action_steps` actions (absolute joint targets), each `action_dim` wide.
     fn act(&mut self, obs: &Observation) -> Result<Vec<Vec<f32>>, PolicyError>;
+    /// The camera the policy was trained through, when its checkpoint records one: evaluation
+    /// and deployment refuse a camera that would show it a different observation.
+    fn camera(&self) -> Option<&CameraSpec> {
+        None
+    }
     /// Which observation the policy reads (default: iDP3's camera-frame cloud), so evaluation
     /// renders only what is needed.
     fn inputs(&self) -> PolicyInputs {

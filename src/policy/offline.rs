@@ -140,6 +140,7 @@ mod tests {
             episode_ends: vec![35, 60],
             images: None,
             image_size: 0,
+            camera: None,
         }
     }
 

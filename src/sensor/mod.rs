@@ -21,7 +21,7 @@ pub mod snapshot;
 use rapier3d::math::{Pose, Vector};
 use serde::{Deserialize, Serialize};
 
-pub use camera::{Intrinsics, L515Mode};
+pub use camera::{CameraSpec, Intrinsics, L515Mode};
 pub use geometry::SceneGeometry;
 pub use image::RgbImage;
 pub use noise::NoiseConfig;

@@ -70,6 +70,20 @@ pub struct RawFrame {
     pub color: Option<Vec<[u8; 3]>>,
 }
 
+impl FrameHeader {
+    /// The depth intrinsics the frame was streamed with.
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics {
+            width: self.width,
+            height: self.height,
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+        }
+    }
+}
+
 impl RawFrame {
     /// From a frame in metres (a simulated one, for recordings and tests): depth quantised to
     /// `depth_scale` units as the L515 does.
@@ -100,14 +114,7 @@ impl RawFrame {
         let h = &self.header;
         let n = (h.width * h.height) as usize;
         DepthFrame {
-            intrinsics: Intrinsics {
-                width: h.width,
-                height: h.height,
-                fx: h.fx,
-                fy: h.fy,
-                cx: h.cx,
-                cy: h.cy,
-            },
+            intrinsics: h.intrinsics(),
             depth: self
                 .depth
                 .iter()
@@ -312,6 +319,30 @@ impl StreamCamera {
         self.latest.lock().map(|s| s.frames).unwrap_or(0)
     }
 
+    /// Waits up to `timeout` for the first frame and returns its header (the intrinsics the
+    /// camera streams), so a run can check its camera before anything moves.
+    pub fn first_header(&self, timeout: std::time::Duration) -> Result<FrameHeader, CameraError> {
+        let start = Instant::now();
+        loop {
+            match self.latest() {
+                Ok((f, _)) => return Ok(f.header),
+                Err(e) if start.elapsed() >= timeout => {
+                    return Err(CameraError::Stream(format!(
+                        "no frame within {:.1} s: {e}",
+                        timeout.as_secs_f64()
+                    )))
+                }
+                Err(_) => {
+                    let ended = self.latest.lock().map(|s| s.end.is_some()).unwrap_or(true);
+                    if ended {
+                        return self.latest().map(|(f, _)| f.header);
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(5));
+                }
+            }
+        }
+    }
+
     /// The newest frame and its age (s). A stream that ended is an error only once no frame was
     /// ever received; otherwise the last frame keeps ageing and the watchdog decides.
     pub fn latest(&self) -> Result<(RawFrame, f64), CameraError> {
@@ -347,6 +378,9 @@ pub struct RealSenseConfig {
     pub width: u32,
     pub height: u32,
     pub fps: u32,
+    /// Seconds to wait for the first frame, whose intrinsics are checked against the policy's
+    /// camera before the robot moves.
+    pub first_frame_timeout: f64,
 }
 
 impl Default for RealSenseConfig {
@@ -357,6 +391,7 @@ impl Default for RealSenseConfig {
             width: 640,
             height: 480,
             fps: 30,
+            first_frame_timeout: 3.0,
         }
     }
 }

@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use super::normalizer::ObsNormalizer;
 use crate::policy::PolicyError;
+use crate::sensor::CameraSpec;
 
 pub fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
     PolicyError::Io {
@@ -46,6 +47,26 @@ pub fn load_obs_normalizer(dir: &Path) -> Result<Option<ObsNormalizer>, PolicyEr
             file: path.display().to_string(),
             message: e.to_string(),
         })
+}
+
+/// Writes `camera.json`, the camera the policy was trained through (or removes a stale one when the
+/// data did not say).
+pub fn save_camera(camera: Option<&CameraSpec>, dir: &Path) -> Result<(), PolicyError> {
+    let path = CheckpointDir(dir).camera();
+    match camera {
+        Some(c) => c.save(&path).map_err(|e| io(&path, e)),
+        None if path.exists() => std::fs::remove_file(&path).map_err(|e| io(&path, e)),
+        None => Ok(()),
+    }
+}
+
+/// Reads `camera.json` when the checkpoint has one.
+pub fn load_camera(dir: &Path) -> Result<Option<CameraSpec>, PolicyError> {
+    let path = CheckpointDir(dir).camera();
+    CameraSpec::load(&path).map_err(|e| PolicyError::Checkpoint {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    })
 }
 
 /// Writes `dir/model.mpk` (burn's named MessagePack record) atomically.

@@ -12,13 +12,14 @@ use super::image::{resize_square, Augment, ImagePipeline};
 use super::model::DpModel;
 use crate::data::PolicyInputs;
 use crate::policy::common::checkpoint::{
-    load_obs_normalizer, load_weights, read_json, read_tagged, save_obs_normalizer, save_weights,
-    write_json,
+    load_camera, load_obs_normalizer, load_weights, read_json, read_tagged, save_obs_normalizer,
+    save_weights, write_json,
 };
 use crate::policy::common::diffusion::ChunkSampler;
 use crate::policy::common::history::push_filled;
 use crate::policy::common::normalizer::{Normalizer, ObsNormalizer};
 use crate::policy::interface::{check_state, Observation, Policy, PolicyError};
+use crate::sensor::CameraSpec;
 use crate::util::rng::Rng;
 
 /// Writes `model.mpk`, `policy.json` (the tagged config), `normalizer.json` (action) and
@@ -98,6 +99,7 @@ pub struct DpPolicy<B: Backend> {
     history: VecDeque<Tensor<B, 2>>,
     /// `Reference`: the last frames as images at `image_size` and normalised states.
     frames: VecDeque<(Vec<u8>, Vec<f32>)>,
+    camera: Option<CameraSpec>,
 }
 
 impl<B: Backend> DpPolicy<B> {
@@ -128,12 +130,15 @@ impl<B: Backend> DpPolicy<B> {
             augment_rng: Rng::derive(seed, "policy-augment"),
             history: VecDeque::new(),
             frames: VecDeque::new(),
+            camera: None,
         })
     }
 
     pub fn load(dir: &Path, device: B::Device, seed: u64) -> Result<Self, PolicyError> {
         let (model, cfg, norm, state) = load_dp_checkpoint::<B>(dir, &device)?;
-        Self::new(model, cfg, norm, state, device, seed)
+        let mut policy = Self::new(model, cfg, norm, state, device, seed)?;
+        policy.camera = load_camera(dir)?;
+        Ok(policy)
     }
 
     /// The frame as the encoder takes it: the image at `image_size`, the normalised state.
@@ -187,6 +192,10 @@ impl<B: Backend> DpPolicy<B> {
 }
 
 impl<B: Backend> Policy for DpPolicy<B> {
+    fn camera(&self) -> Option<&CameraSpec> {
+        self.camera.as_ref()
+    }
+
     fn reset(&mut self) {
         self.history.clear();
         self.frames.clear();

@@ -159,7 +159,8 @@ impl<B: AutodiffBackend> TrainTask<B> for DpTask<'_> {
     }
 
     fn save(&self, ema: &DpModel<B::InnerBackend>, dir: &Path) -> Result<(), PolicyError> {
-        save_dp_checkpoint(ema, &self.tagged, &self.normalizer, &self.state_norm, dir)
+        save_dp_checkpoint(ema, &self.tagged, &self.normalizer, &self.state_norm, dir)?;
+        crate::policy::common::checkpoint::save_camera(self.data.camera.as_ref(), dir)
     }
 
     fn load(

@@ -12,12 +12,14 @@ use super::config::Idp3Config;
 use super::model::Idp3Model;
 use crate::data::{CloudFrame, PolicyInputs};
 use crate::policy::common::checkpoint::{
-    io, load_obs_normalizer, load_weights, save_obs_normalizer, save_weights, stored_type,
+    io, load_camera, load_obs_normalizer, load_weights, save_obs_normalizer, save_weights,
+    stored_type,
 };
 use crate::policy::common::diffusion::ChunkSampler;
 use crate::policy::common::history::push_filled;
 use crate::policy::common::normalizer::{Normalizer, ObsNormalizer};
 use crate::policy::interface::{check_state, Observation, Policy, PolicyError};
+use crate::sensor::CameraSpec;
 
 /// iDP3 at inference time. The encoder is deterministic, so the previous frame's features are
 /// kept and only the new frame is encoded per call.
@@ -29,6 +31,7 @@ pub struct Idp3Policy<B: Backend> {
     history: VecDeque<Tensor<B, 2>>,
     obs_norm: Option<ObsNormalizer>,
     cloud: CloudFrame,
+    camera: Option<CameraSpec>,
 }
 
 impl<B: Backend> Idp3Policy<B> {
@@ -49,6 +52,7 @@ impl<B: Backend> Idp3Policy<B> {
             history: VecDeque::new(),
             obs_norm: None,
             cloud: CloudFrame::Camera,
+            camera: None,
         })
     }
 
@@ -137,11 +141,18 @@ impl<B: Backend> Idp3Policy<B> {
             Some("dp3") => CloudFrame::World,
             _ => CloudFrame::Camera,
         };
-        Self::new(model, config, normalizer, device, seed)?.with_observation(obs, frame)
+        let mut policy =
+            Self::new(model, config, normalizer, device, seed)?.with_observation(obs, frame)?;
+        policy.camera = load_camera(dir)?;
+        Ok(policy)
     }
 }
 
 impl<B: Backend> Policy for Idp3Policy<B> {
+    fn camera(&self) -> Option<&CameraSpec> {
+        self.camera.as_ref()
+    }
+
     fn reset(&mut self) {
         self.history.clear();
         self.sampler.reset();

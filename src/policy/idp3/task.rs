@@ -12,7 +12,7 @@ use super::config::Idp3Config;
 use super::model::Idp3Model;
 use super::policy::{load_checkpoint, save_checkpoint};
 use crate::data::EpisodeData;
-use crate::policy::common::checkpoint::{save_obs_normalizer, write_json};
+use crate::policy::common::checkpoint::{save_camera, save_obs_normalizer, write_json};
 use crate::policy::common::normalizer::{Normalizer, ObsNormalizer};
 use crate::policy::common::sampler::{window_frames, windows, Window};
 use crate::policy::common::scheduler::DdimScheduler;
@@ -156,6 +156,7 @@ impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
     fn save(&self, ema: &Idp3Model<B::InnerBackend>, dir: &Path) -> Result<(), PolicyError> {
         save_checkpoint(ema, self.cfg, &self.normalizer, dir)?;
         save_obs_normalizer(self.obs_norm.as_ref(), dir)?;
+        save_camera(self.data.camera.as_ref(), dir)?;
         if let Some(t) = &self.tagged {
             write_json(&CheckpointDir(dir).policy(), t)?;
         }
