@@ -3,9 +3,11 @@
 #
 # The GPU machine has no Rust toolchain and no network, so the check comes in halves:
 #
-#   bench/gpu_check.sh build [DIR]        here: `cargo build --release --features cuda`, the binary
-#                                         (stripped) copied to DIR (default .gpu, git-ignored) to
-#                                         travel with the working tree
+#   bench/gpu_check.sh build [DIR]        here: `cargo build --release --features cuda` (in
+#                                         $CARGO_TARGET_DIR, default target/cuda), the binary
+#                                         stripped and gzipped into DIR/idp3.gz (default .gpu,
+#                                         git-ignored; 71 MB stripped, 18 MB gzipped: a device run
+#                                         carries at most 64 MiB) to travel with the working tree
 #   bench/gpu_check.sh run [DIR] [OUT]    on the GPU machine: DIR/idp3 on the GPU, with the PyTorch
 #                                         peer on the same card; every result into OUT (default
 #                                         $OUT, else gpu-check-out)
@@ -34,14 +36,20 @@ die() {
 build() {
     local dir=${1:-.gpu}
     cd "$here" || die "cannot enter $here"
-    cargo build --release --features cuda || die "cargo build --release --features cuda failed"
+    # Its own target directory: switching features in target/ would rebuild everything twice.
+    local target=${CARGO_TARGET_DIR:-target/cuda}
+    CARGO_TARGET_DIR=$target cargo build --release --features cuda ||
+        die "cargo build --release --features cuda failed"
     mkdir -p "$dir" || die "cannot create $dir"
-    cp target/release/idp3 "$dir/idp3" || die "cannot copy the binary into $dir"
-    strip "$dir/idp3" 2>/dev/null || true
+    local tmp="$dir/idp3.stripped"
+    strip -o "$tmp" "$target/release/idp3" 2>/dev/null || cp "$target/release/idp3" "$tmp" ||
+        die "cannot copy the binary into $dir"
+    gzip -9 -c "$tmp" >"$dir/idp3.gz" || die "cannot compress the binary into $dir"
+    rm -f "$tmp"
     git rev-parse HEAD >"$dir/commit" 2>/dev/null || true
     local size
-    size=$(du -m "$dir/idp3" | cut -f1)
-    echo "gpu_check: $dir/idp3 (${size} MiB, commit $(cat "$dir/commit" 2>/dev/null)) built with --features cuda"
+    size=$(du -m "$dir/idp3.gz" | cut -f1)
+    echo "gpu_check: $dir/idp3.gz (${size} MiB, commit $(cat "$dir/commit" 2>/dev/null)) built with --features cuda"
     echo "gpu_check: add '$dir' to .git/info/exclude, name it in the device run's carry, and run: bench/gpu_check.sh run $dir"
 }
 
@@ -123,8 +131,10 @@ build)
     ;;
 run)
     dir=${2:-.gpu}
-    bin=$dir/idp3
     out=${3:-${OUT:-gpu-check-out}}
+    [ -f "$dir/idp3.gz" ] || die "$dir/idp3.gz is missing (run: bench/gpu_check.sh build)"
+    bin=$(mktemp -d)/idp3
+    gunzip -c "$dir/idp3.gz" >"$bin" && chmod +x "$bin" || die "cannot unpack $dir/idp3.gz"
     profile=paper train_steps=200 train_batch=64 eval_steps=200
     # The device runs one command for at most 600 s; leave the transfers their share.
     budget=${GPU_CHECK_BUDGET_S:-540} limit_bench=150 limit_train=180

@@ -25,9 +25,9 @@ use crate::hardware::gr1::{self, Gr1Config, HandsConfig};
 use crate::hardware::realsense::{self, RealSenseConfig};
 use crate::hardware::watchdog::{TripReason, WatchdogEvent};
 use crate::hardware::{
-    ControlLoop, Controller, ControllerError, DepthCamera, GroundTruth, HalError, JointState,
-    MotorPower, RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock, Watchdog,
-    WatchdogConfig,
+    ControlLoop, Controller, ControllerError, DepthCamera, Diagnostics, GroundTruth, HalError,
+    JointState, MotorPower, RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock,
+    Watchdog, WatchdogConfig,
 };
 use crate::policy::Policy;
 use crate::record::EpisodeMeta;
@@ -68,6 +68,7 @@ max_consecutive_failures = 5   # failed exchanges in a row before the run ends (
 startup_timeout_ms = 100       # clear errors, presets, error/status read
 # speed = [1000, 1000, 1000, 1000, 1000, 1000]   # written at start-up when given (0..=1000)
 # force = [500, 500, 500, 500, 500, 500]
+health_every_ticks = 15        # ERROR and STATUS re-read in turn (0: at start-up only)
 command_order = "by-side"      # "idp3": the command's first hand block to `right`, as iDP3 sends
 
 [realsense]        # the L515 through the pyrealsense2 helper
@@ -330,6 +331,10 @@ pub struct DeployReport {
     /// Why the run stopped early (a trip: held, then escalated as configured), if it did.
     pub stopped: Option<String>,
     pub record: Option<PathBuf>,
+    /// The backend's link counters over the run (the GR1: each hand's requests, retries,
+    /// failures, stale datagrams, I/O time per tick, last ERROR and STATUS registers).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub links: Option<serde_json::Value>,
 }
 
 /// Loads the policy of a run directory (its `checkpoint/`) or a checkpoint directory. One small
@@ -590,7 +595,7 @@ pub fn sim_backend(cfg: &DeployConfig) -> Result<SimBackend, DeployError> {
 /// The deployment loop on any backend with a camera and motor power: the start-up ramp through
 /// the control loop, then the policy through the rollout engine (the same sensing, safety layer
 /// and recorder as evaluation).
-pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
+pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth + Diagnostics>(
     backend: B,
     policy: &mut dyn Policy,
     opts: &DeployOptions,
@@ -646,6 +651,8 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
 
     // The policy phase; its recording starts here, with the events that come after the ramp.
     let mut seen = (safe.events().len(), safe.inner().events().len());
+    // Device health (the hands' ERROR and STATUS registers) is recorded when it changes.
+    let mut last_health: Option<serde_json::Value> = None;
     let events: EventHook<Watchdog<B>> = Box::new(move |s: &SafetyLayer<Watchdog<B>>| {
         let mut out: Vec<serde_json::Value> = s.events()[seen.0.min(s.events().len())..]
             .iter()
@@ -653,6 +660,11 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth>(
             .collect();
         out.extend(s.inner().events_since(seen.1).iter().map(encode_event));
         seen = (s.events().len(), s.inner().events().len());
+        let health = s.health();
+        if health.is_some() && health != last_health {
+            out.push(serde_json::json!({ "event": "device_health", "health": health }));
+            last_health = health;
+        }
         out
     });
     let mut rollout = Rollout::new(safe, cfg.control_period, &action_layout)
@@ -743,11 +755,12 @@ fn stop_on_fault<B: RobotBackend + MotorPower>(
 }
 
 /// The report's counts from the backend stack once the run is over.
-fn finish_report<B: RobotBackend + MotorPower>(
+fn finish_report<B: RobotBackend + MotorPower + Diagnostics>(
     mut report: DeployReport,
     safe: &SafetyLayer<Watchdog<B>>,
     record: Option<PathBuf>,
 ) -> DeployReport {
+    report.links = safe.link_stats();
     report.safety_events = safe.events().len();
     report.watchdog_events = safe.inner().events().to_vec();
     report.record = record;

@@ -521,7 +521,9 @@ fn a_lost_datagram_is_retried_within_the_tick() {
     let dropped = log.lock().unwrap().dropped as u64;
     assert!(dropped >= 10, "{dropped}");
     assert_eq!(stats.failures, 0, "{stats:?}");
-    assert_eq!(stats.retries, dropped, "{stats:?}");
+    // A lost health read (ERROR / STATUS, every 15 ticks) is counted, not retried.
+    assert_eq!(stats.health_reads, 1, "{stats:?}");
+    assert_eq!(stats.retries + stats.health_misses, dropped, "{stats:?}");
 }
 
 #[test]
@@ -719,6 +721,17 @@ fn the_deploy_loop_with_answering_hands_runs_300_ticks_without_a_trip() {
     assert_eq!(report.stopped, None, "{report:?}");
     assert_eq!(report.policy_ticks, 300);
     assert!(report.watchdog_events.is_empty(), "{report:?}");
+    // The report carries each hand's link counters, and the health registers were read again
+    // about every 15 ticks during the run, all answered.
+    let links = report.links.as_ref().expect("the GR1 reports its hands");
+    for hand in ["left_hand", "right_hand"] {
+        let h = &links[hand];
+        assert_eq!(h["failures"], 0, "{links}");
+        let reads = h["health_reads"].as_u64().unwrap();
+        assert!((18..=25).contains(&reads), "{hand}: {reads} health reads");
+        assert_eq!(h["health_misses"], 0, "{links}");
+        assert_eq!(h["errors"].as_array().unwrap().len(), 6, "{links}");
+    }
 }
 
 #[test]
@@ -731,6 +744,18 @@ fn one_lost_hand_datagram_in_fifty_holds_nothing() {
     assert_eq!(report.stopped, None, "{report:?}");
     assert_eq!(report.policy_ticks, 300);
     assert!(report.watchdog_events.is_empty(), "{report:?}");
+    // Each lost datagram shows in the report as a retry (or, past the tick's share, a failure).
+    let links = report.links.as_ref().expect("the GR1 reports its hands");
+    let counted: u64 = ["left_hand", "right_hand"]
+        .iter()
+        .map(|h| {
+            links[h]["retries"].as_u64().unwrap() + links[h]["health_misses"].as_u64().unwrap()
+        })
+        .sum();
+    assert!(
+        counted >= dropped as u64 / 2,
+        "{counted} retries for {dropped} drops: {links}"
+    );
 }
 
 /// Drops the stand-in's link after `after` state reads.
@@ -767,6 +792,8 @@ impl idp3::hardware::Clock for DropAfter {
 }
 
 impl idp3::hardware::GroundTruth for DropAfter {}
+
+impl idp3::hardware::Diagnostics for DropAfter {}
 
 impl idp3::hardware::RobotBackend for DropAfter {
     fn name(&self) -> &str {

@@ -116,6 +116,8 @@ impl Clock for FaultySim {
 /// A faulty backend of the deployment tests: it offers no ground truth, as a real robot.
 impl idp3::hardware::GroundTruth for FaultySim {}
 
+impl idp3::hardware::Diagnostics for FaultySim {}
+
 impl RobotBackend for FaultySim {
     fn name(&self) -> &str {
         "faulty-sim"

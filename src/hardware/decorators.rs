@@ -248,12 +248,30 @@ impl<B: super::GroundTruth> super::GroundTruth for Recording<B> {
     }
 }
 
+impl<B: super::Diagnostics> super::Diagnostics for Recording<B> {
+    fn health(&self) -> Option<serde_json::Value> {
+        self.inner.health()
+    }
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        self.inner.link_stats()
+    }
+}
+
 impl<B: super::GroundTruth> super::GroundTruth for DryRun<B> {
     fn ground_truth(&self) -> Option<&crate::sim::Simulator> {
         self.inner.ground_truth()
     }
     fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
         self.inner.ground_truth_mut()
+    }
+}
+
+impl<B: super::Diagnostics> super::Diagnostics for DryRun<B> {
+    fn health(&self) -> Option<serde_json::Value> {
+        self.inner.health()
+    }
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        self.inner.link_stats()
     }
 }
 
@@ -347,5 +365,14 @@ impl<B: super::GroundTruth, C> super::GroundTruth for WithCamera<B, C> {
     }
     fn ground_truth_mut(&mut self) -> Option<&mut crate::sim::Simulator> {
         self.inner.ground_truth_mut()
+    }
+}
+
+impl<B: super::Diagnostics, C> super::Diagnostics for WithCamera<B, C> {
+    fn health(&self) -> Option<serde_json::Value> {
+        self.inner.health()
+    }
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        self.inner.link_stats()
     }
 }

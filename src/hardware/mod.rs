@@ -133,6 +133,19 @@ pub trait GroundTruth {
     }
 }
 
+/// What a backend can report about its own devices beyond the joint state (the GR1: its hands'
+/// health registers and link counters); nothing by default. Decorators pass it through.
+pub trait Diagnostics {
+    /// Device health as last read; deployment records it whenever it changes.
+    fn health(&self) -> Option<serde_json::Value> {
+        None
+    }
+    /// Counters of the backend's links over the run, for the deployment report.
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        None
+    }
+}
+
 /// A complete robot backend.
 pub trait RobotBackend: JointStateReader + JointCommander + Clock {
     fn name(&self) -> &str;

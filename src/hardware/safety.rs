@@ -472,6 +472,15 @@ impl<B: super::GroundTruth> super::GroundTruth for SafetyLayer<B> {
     }
 }
 
+impl<B: super::Diagnostics> super::Diagnostics for SafetyLayer<B> {
+    fn health(&self) -> Option<serde_json::Value> {
+        self.inner.health()
+    }
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        self.inner.link_stats()
+    }
+}
+
 /// Replaces `value` by `sent` where they differ, recording the change as `event(channel,
 /// requested, sent)`.
 fn apply(

@@ -134,6 +134,9 @@ impl GroundTruth for SimBackend {
     }
 }
 
+/// The simulator has no devices of its own to report on.
+impl super::Diagnostics for SimBackend {}
+
 impl RobotBackend for SimBackend {
     fn name(&self) -> &str {
         "sim"

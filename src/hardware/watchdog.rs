@@ -679,6 +679,15 @@ impl<B: super::GroundTruth> super::GroundTruth for Watchdog<B> {
     }
 }
 
+impl<B: super::Diagnostics> super::Diagnostics for Watchdog<B> {
+    fn health(&self) -> Option<serde_json::Value> {
+        self.inner.health()
+    }
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        self.inner.link_stats()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -36,15 +36,47 @@ impl ComputeDevice {
         }
     }
 
-    /// An error naming the cargo feature when this build lacks the device's backend.
+    /// An error naming the cargo feature when this build lacks the device's backend, or naming
+    /// the driver library when the machine lacks it (burn's CUDA backend would panic on first
+    /// use instead).
     pub fn check(self) -> Result<(), PolicyError> {
-        if self.is_built() {
-            Ok(())
-        } else {
-            Err(PolicyError::Config(format!(
+        if !self.is_built() {
+            return Err(PolicyError::Config(format!(
                 "device {0}: this build has no {0} backend; build with `cargo build --release --features {0}`",
                 self.name()
-            )))
+            )));
         }
+        if self == ComputeDevice::Cuda && !cuda_driver_present() {
+            return Err(PolicyError::Config(
+                "device cuda: no CUDA driver on this machine (libcuda.so.1 cannot be loaded; \
+                 is there an NVIDIA GPU and its driver, and is the library on LD_LIBRARY_PATH?)"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Whether the CUDA driver library can be loaded (what burn's CUDA backend loads at first use).
+fn cuda_driver_present() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        ["libcuda.so.1", "libcuda.so"].iter().any(|name| {
+            let name = std::ffi::CString::new(*name).expect("no NUL in a library name");
+            // SAFETY: dlopen with a valid C string; the handle is closed at once. Loading the
+            // driver library runs no code of ours.
+            unsafe {
+                let handle = libc::dlopen(name.as_ptr(), libc::RTLD_LAZY | libc::RTLD_LOCAL);
+                if handle.is_null() {
+                    return false;
+                }
+                libc::dlclose(handle);
+                true
+            }
+        })
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        true
     }
 }

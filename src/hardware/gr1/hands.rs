@@ -16,7 +16,10 @@
 //!   would. What it cost is measured per hand ([`HandStats`]).
 //! - **Start-up** clears latched errors (CLEAR_ERROR), writes the speed and force presets when
 //!   configured (SPEED_SET, FORCE_SET) and reads the ERROR and STATUS registers, which the
-//!   deployment logs.
+//!   deployment logs. During the run one of the two is read again every
+//!   [`HandsConfig::health_every_ticks`] ticks (ERROR and STATUS in turn), inside the reads'
+//!   share of the tick budget and only when the share has room; the deployment records every
+//!   change. A health read that goes unanswered is counted, never a fault.
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -54,6 +57,9 @@ pub struct HandsConfig {
     pub speed: Option<[u16; DOF]>,
     /// Force limit per DoF (0..=1000) written at start-up; `None` keeps the hand's.
     pub force: Option<[u16; DOF]>,
+    /// Every this many ticks one hand register of ERROR and STATUS (in turn) is read again;
+    /// 0 reads them only at start-up.
+    pub health_every_ticks: u64,
     /// Which hand each command block drives. `by-side` (default): the state's and the command's
     /// left block both belong to `left`. `idp3`: as iDP3's deploy and teleoperation send them
     /// (`send_hand_cmd(hand[6:], hand[:6])` with the signature `(left, right)`), the command's
@@ -84,6 +90,7 @@ impl Default for HandsConfig {
             startup_timeout_ms: 100,
             speed: None,
             force: None,
+            health_every_ticks: 15,
             command_order: HandOrder::BySide,
         }
     }
@@ -144,9 +151,12 @@ pub struct HandStats {
     pub io_ms_max: f64,
     pub io_ms_total: f64,
     pub ticks: u64,
-    /// The ERROR and STATUS registers (6 bytes each) as read at start-up.
+    /// The ERROR and STATUS registers (6 bytes each, one per DoF) as last read.
     pub errors: Vec<u8>,
     pub status: Vec<u8>,
+    /// Health reads during the run, and those that got no valid reply in the tick's time.
+    pub health_reads: u64,
+    pub health_misses: u64,
 }
 
 struct Slot {
@@ -357,17 +367,28 @@ impl InspireHands {
         let id = self.config.id;
         let turn = self.turn();
         let frame = inspire::angle_read_frame(id);
+        let every = self.config.health_every_ticks;
         for s in self.slots.iter_mut().flatten() {
             let t0 = Instant::now();
             let got = turn.exchange(s, &frame, |b| inspire::parse_angle_reply(b, id));
-            s.tick_ms = t0.elapsed().as_secs_f64() * 1e3;
             match got {
                 Ok(units) => {
                     s.openings = inspire::units_to_openings(&units);
                     s.consecutive = 0;
                 }
-                Err(e) => failed(s, "read", e, turn.max_failures)?,
+                Err(e) => {
+                    s.tick_ms = t0.elapsed().as_secs_f64() * 1e3;
+                    failed(s, "read", e, turn.max_failures)?;
+                    continue;
+                }
             }
+            let due = every > 0 && s.stats.ticks % every == every - 1;
+            // Only with room left for one more try in this tick's share: health never delays
+            // the other hand's read.
+            if due && turn.deadline > Instant::now() + turn.timeout * 2 {
+                read_health(s, id, &turn);
+            }
+            s.tick_ms = t0.elapsed().as_secs_f64() * 1e3;
         }
         Ok(())
     }
@@ -406,6 +427,7 @@ impl InspireHands {
 }
 
 /// One direction's share of a tick (see [`InspireHands::turn`]).
+#[derive(Clone, Copy)]
 struct Turn {
     deadline: Instant,
     tries: u32,
@@ -439,6 +461,29 @@ impl Turn {
             &mut s.stats,
             parse,
         )
+    }
+}
+
+/// Reads ERROR or STATUS (in turn) once, without retries; a miss is counted, not a fault.
+fn read_health(s: &mut Slot, id: u8, turn: &Turn) {
+    let register = match s.stats.health_reads % 2 {
+        0 => inspire::ERROR,
+        _ => inspire::STATUS,
+    };
+    s.stats.health_reads += 1;
+    let frame = inspire::read_frame(id, register, DOF as u8);
+    let once = Turn { tries: 1, ..*turn };
+    match once.exchange(s, &frame, |b| {
+        inspire::parse_read_reply(b, id, register, DOF)
+    }) {
+        Ok(bytes) if register == inspire::ERROR => {
+            if bytes != s.stats.errors {
+                tracing::warn!(hand = s.name, errors = ?bytes, "inspire hand error register changed");
+            }
+            s.stats.errors = bytes;
+        }
+        Ok(bytes) => s.stats.status = bytes,
+        Err(_) => s.stats.health_misses += 1,
     }
 }
 

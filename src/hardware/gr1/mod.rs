@@ -448,3 +448,18 @@ impl<T, C> Drop for Gr1Backend<T, C> {
 
 /// The real robot has no ground truth.
 impl<T: Gr1Transport, C: Clock> super::GroundTruth for Gr1Backend<T, C> {}
+
+/// The hands' ERROR and STATUS registers as last read, and their exchange counters.
+impl<T: Gr1Transport, C: Clock> super::Diagnostics for Gr1Backend<T, C> {
+    fn health(&self) -> Option<serde_json::Value> {
+        let [l, r] = self.hands.stats();
+        let regs = |s: Option<HandStats>| {
+            s.map(|s| serde_json::json!({ "errors": s.errors, "status": s.status }))
+        };
+        Some(serde_json::json!({ "left_hand": regs(l), "right_hand": regs(r) }))
+    }
+    fn link_stats(&self) -> Option<serde_json::Value> {
+        let [l, r] = self.hands.stats();
+        Some(serde_json::json!({ "left_hand": l, "right_hand": r }))
+    }
+}
