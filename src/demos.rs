@@ -100,8 +100,10 @@ pub struct DemoSummary {
     pub wall_seconds: f64,
     /// CPU seconds the generation used (all threads), where the platform tells.
     pub cpu_seconds: f64,
-    /// Simulated seconds of demonstration per CPU second: real-time factor per core.
-    pub realtime_per_core: f64,
+    /// Simulated seconds of demonstration generated per CPU second: real-time factor per core;
+    /// `None` when nothing was generated (every demonstration was found on disk), rather than a
+    /// rate of 0.
+    pub realtime_per_core: Option<f64>,
     /// Where the wall time of generated demonstrations went (seconds per stage).
     pub stage_seconds: StageTimes,
     pub files: Vec<PathBuf>,
@@ -239,11 +241,9 @@ pub fn generate(
         // Without a CPU clock, count the wall time as one core's.
         _ => summary.wall_seconds,
     };
-    summary.realtime_per_core = if summary.cpu_seconds > 0.0 {
-        generated_sim / summary.cpu_seconds
-    } else {
-        0.0
-    };
+    let generated = summary.files.len() - summary.resumed;
+    summary.realtime_per_core =
+        (generated > 0 && summary.cpu_seconds > 0.0).then(|| generated_sim / summary.cpu_seconds);
     Ok(summary)
 }
 

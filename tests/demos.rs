@@ -102,6 +102,9 @@ fn same_seed_gives_a_byte_identical_recording_and_runs_resume() {
         .unwrap();
         assert_eq!(again.resumed, 1);
         assert_eq!(again.successes, s.successes);
+        // A run that generated nothing has no rate (it printed 0.0 before); one that did has.
+        assert_eq!(again.realtime_per_core, None);
+        assert!(s.realtime_per_core.is_some_and(|r| r > 0.0), "{s:?}");
         if k == 1 {
             // The recording exports to iDP3's zarr layout.
             let zarr = out.join("train.zarr");

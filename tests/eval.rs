@@ -221,43 +221,33 @@ fn every_method_trains_on_demonstrations_and_evaluates() {
         let qvga = CameraSpec::simulated(L515Mode::Qvga);
         assert_eq!(data.camera.as_ref(), Some(&qvga));
         assert_eq!(policy.camera(), Some(&qvga), "{:?}", cfg.method());
-        let refused = evaluate(
-            policy.as_mut(),
-            &scene,
-            TaskKind::PickPlace,
-            View::Third,
-            3,
-            &EvalConfig {
-                episodes: 1,
-                steps: 16,
-                camera_mode: L515Mode::Vga,
-                ..EvalConfig::default()
-            },
-            &run.join("eval-vga"),
-            |_, _, _| {},
-        )
-        .unwrap_err()
-        .to_string();
+        // One episode of 16 ticks through the camera of `mode`, into `run/name`.
+        let mut eval_through = |mode: L515Mode, name: &str| {
+            evaluate(
+                policy.as_mut(),
+                &scene,
+                TaskKind::PickPlace,
+                View::Third,
+                3,
+                &EvalConfig {
+                    episodes: 1,
+                    steps: 16,
+                    camera_mode: mode,
+                    ..EvalConfig::default()
+                },
+                &run.join(name),
+                |_, _, _| {},
+            )
+        };
+        let refused = eval_through(L515Mode::Vga, "eval-vga")
+            .unwrap_err()
+            .to_string();
         assert!(
             refused.contains("320x240") && refused.contains("640x480"),
             "{refused}"
         );
         assert!(!run.join("eval-vga").exists(), "nothing is written");
-        let s = evaluate(
-            policy.as_mut(),
-            &scene,
-            TaskKind::PickPlace,
-            View::Third,
-            3,
-            &EvalConfig {
-                episodes: 1,
-                steps: 16,
-                ..EvalConfig::default()
-            },
-            &run.join("eval"),
-            |_, _, _| {},
-        )
-        .unwrap();
+        let s = eval_through(L515Mode::Qvga, "eval").unwrap();
         assert_eq!(s.episodes[0].policy_calls, 3, "{:?}", cfg.method());
     }
     // The same through the command line: `train --demos` and `eval` of the stored config.

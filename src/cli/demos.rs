@@ -92,7 +92,7 @@ pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "{} demonstrations in {}: {} rounds, {} successful / {} attempts, mean round score {:.2}, {:.1} s simulated in {:.1} s ({:.2}x real time per core){}",
+            "{} demonstrations in {}: {} rounds, {} successful / {} attempts, mean round score {:.2}, {:.1} s simulated in {:.1} s ({}){}",
             summary.files.len(),
             a.out.display(),
             summary.rounds,
@@ -101,7 +101,10 @@ pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
             summary.mean_score,
             summary.sim_seconds,
             summary.wall_seconds,
-            summary.realtime_per_core,
+            match summary.realtime_per_core {
+                Some(r) => format!("{r:.2}x real time per core"),
+                None => "resumed, nothing generated".into(),
+            },
             if summary.resumed > 0 { format!(", {} resumed from disk", summary.resumed) } else { String::new() }
         );
     }

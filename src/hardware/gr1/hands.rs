@@ -383,8 +383,8 @@ impl InspireHands {
                 }
             }
             let due = every > 0 && s.stats.ticks % every == every - 1;
-            // Only with room left for one more try in this tick's share: health never delays
-            // the other hand's read.
+            // Only with room in this tick's share for its one try and still one for the other
+            // hand's read after it.
             if due && turn.deadline > Instant::now() + turn.timeout * 2 {
                 read_health(s, id, &turn);
             }
