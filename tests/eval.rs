@@ -300,3 +300,45 @@ fn every_method_trains_on_demonstrations_and_evaluates() {
     assert_eq!(v["episodes"][0]["policy_calls"], 1);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Demonstrations recorded through different cameras cannot train one policy: loading them names
+/// both recordings and both cameras.
+#[test]
+fn demonstrations_of_two_cameras_are_refused_naming_both() {
+    use idp3::data::episode_data_from_dataset;
+    use idp3::policy::{Method, PolicyConfig, Profile};
+    let scene = Scene::lab();
+    let dir = std::env::temp_dir().join(format!("idp3-eval-cameras-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    for (index, mode) in [L515Mode::Qvga, L515Mode::Vga].into_iter().enumerate() {
+        let config = DemoConfig {
+            rounds: 1,
+            max_seconds: 60.0,
+            points: 64,
+            camera_mode: mode,
+            ..DemoConfig::default()
+        };
+        generate_one(
+            &scene,
+            "lab",
+            TaskKind::PickPlace,
+            View::Ego,
+            index as u64,
+            index,
+            &config,
+            &dir.join(format!("demo-{index:03}.mcap")),
+            &mut |_, _| {},
+        )
+        .unwrap();
+    }
+    let ds = idp3::record::Dataset::load(&dir).unwrap();
+    let inputs = PolicyConfig::profile(Method::Idp3, Profile::Cpu).inputs();
+    let err = episode_data_from_dataset(&ds, &inputs)
+        .unwrap_err()
+        .to_string();
+    for needle in ["demo-000.mcap", "demo-001.mcap", "320x240", "640x480"] {
+        assert!(err.contains(needle), "{needle} not in: {err}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
