@@ -38,18 +38,14 @@ impl Intrinsics {
 
     /// Reads a calibration file (TOML with `width height fx fy cx cy`, e.g. from `rs-enumerate-devices -c`).
     pub fn load(path: &Path) -> Result<Self, SensorError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| SensorError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
-        let i: Intrinsics = toml::from_str(&text).map_err(|e| SensorError::Config {
-            file: file.clone(),
-            message: e.to_string().trim_end().to_string(),
-        })?;
-        i.validate()
-            .map_err(|source| SensorError::Invalid { file, source })?;
-        Ok(i)
+        read_checked(
+            path,
+            |bytes| {
+                let text = std::str::from_utf8(bytes).map_err(|e| e.to_string())?;
+                toml::from_str(text).map_err(|e| e.to_string().trim_end().to_string())
+            },
+            Intrinsics::validate,
+        )
     }
 
     pub fn validate(&self) -> Result<(), InvalidConfig> {
@@ -85,6 +81,25 @@ impl Intrinsics {
             1.0,
         )
     }
+}
+
+/// Reads a camera file with `parse`, then `validate`s it; every error names the file.
+fn read_checked<T>(
+    path: &Path,
+    parse: impl FnOnce(&[u8]) -> Result<T, String>,
+    validate: impl FnOnce(&T) -> Result<(), InvalidConfig>,
+) -> Result<T, SensorError> {
+    let file = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| SensorError::Io {
+        file: file.clone(),
+        message: e.to_string(),
+    })?;
+    let value = parse(&bytes).map_err(|message| SensorError::Config {
+        file: file.clone(),
+        message,
+    })?;
+    validate(&value).map_err(|source| SensorError::Invalid { file, source })?;
+    Ok(value)
 }
 
 /// L515 depth modes (reference section 4.1): all at 30 Hz, 70 x 55 degree field of view.
@@ -229,19 +244,12 @@ impl CameraSpec {
         if !path.exists() {
             return Ok(None);
         }
-        let file = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|e| SensorError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
-        let spec: CameraSpec = serde_json::from_slice(&bytes).map_err(|e| SensorError::Config {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
-        spec.intrinsics
-            .validate()
-            .map_err(|source| SensorError::Invalid { file, source })?;
-        Ok(Some(spec))
+        read_checked(
+            path,
+            |bytes| serde_json::from_slice(bytes).map_err(|e| e.to_string()),
+            |spec: &CameraSpec| spec.intrinsics.validate(),
+        )
+        .map(Some)
     }
 
     /// Writes `camera.json` atomically.
