@@ -90,9 +90,9 @@ fn read_checked<T>(
     validate: impl FnOnce(&T) -> Result<(), InvalidConfig>,
 ) -> Result<T, SensorError> {
     let file = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| SensorError::Io {
-        file: file.clone(),
-        message: e.to_string(),
+    let bytes = std::fs::read(path).map_err(|source| SensorError::Io {
+        file: path.to_path_buf(),
+        source,
     })?;
     let value = parse(&bytes).map_err(|message| SensorError::Config {
         file: file.clone(),
@@ -254,12 +254,12 @@ impl CameraSpec {
 
     /// Writes `camera.json` atomically.
     pub fn save(&self, path: &Path) -> Result<(), SensorError> {
-        let io = |e: &dyn std::fmt::Display| SensorError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
+        let io = |source| SensorError::Io {
+            file: path.to_path_buf(),
+            source,
         };
-        let bytes = serde_json::to_vec_pretty(self).map_err(|e| io(&e))?;
-        crate::util::write_atomic(path, &bytes).map_err(|e| io(&e))
+        let bytes = serde_json::to_vec_pretty(self).map_err(|e| io(std::io::Error::other(e)))?;
+        crate::util::write_atomic(path, &bytes).map_err(io)
     }
 }
 

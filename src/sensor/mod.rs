@@ -32,8 +32,12 @@ use crate::sim::Simulator;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SensorError {
-    #[error("cannot write or read {file}: {message}")]
-    Io { file: String, message: String },
+    #[error("cannot write or read {}: {source}", file.display())]
+    Io {
+        file: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("invalid camera configuration {file}: {message}")]
     Config { file: String, message: String },
     #[error("invalid camera configuration {file}: {source}")]

@@ -6,10 +6,15 @@ use std::path::Path;
 use super::pointcloud::Point;
 use super::SensorError;
 
-fn io_err(path: &Path, e: impl std::fmt::Display) -> SensorError {
+/// A failed write of `path`; encoder errors travel as the I/O error's source.
+fn io_err(path: &Path, e: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> SensorError {
+    let boxed = e.into();
     SensorError::Io {
-        file: path.display().to_string(),
-        message: e.to_string(),
+        file: path.to_path_buf(),
+        source: match boxed.downcast::<std::io::Error>() {
+            Ok(io) => *io,
+            Err(other) => std::io::Error::other(other),
+        },
     }
 }
 

@@ -61,9 +61,9 @@ pub fn render_snapshot(
     let pose = cam.pose(&sim);
     let frame = cam.capture_geometry(&geo, pose);
     let intr = frame.intrinsics;
-    std::fs::create_dir_all(out).map_err(|e| SensorError::Io {
-        file: out.display().to_string(),
-        message: e.to_string(),
+    std::fs::create_dir_all(out).map_err(|source| SensorError::Io {
+        file: out.to_path_buf(),
+        source,
     })?;
     let mut files = Vec::new();
     let mut save = |name: &str, w: u32, h: u32, img: &[[u8; 3]]| -> Result<(), SensorError> {
