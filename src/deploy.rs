@@ -34,6 +34,7 @@ use crate::record::EpisodeMeta;
 use crate::robot::{JointLayout, RobotModel};
 use crate::rollout::{EpisodeRecorder, EventHook, Rollout, RolloutError, Until};
 use crate::scene::Scene;
+use crate::sensor::camera::CameraMismatch;
 use crate::sensor::{CameraSpec, L515Mode, NoiseConfig, SimCamera, View};
 use crate::sim::{SimConfig, Simulator};
 use crate::util::rng::Rng;
@@ -192,12 +193,8 @@ pub enum DeployError {
     Setup { context: String, message: String },
     #[error("recording {file}: {message}")]
     Record { file: String, message: String },
-    #[error("the policy was trained through a {trained} camera; this run's camera is {live} ({why}): the policy would see another cloud than its demonstrations showed")]
-    Camera {
-        trained: String,
-        live: String,
-        why: String,
-    },
+    #[error("{0}: the policy would see another cloud than its demonstrations showed")]
+    Camera(#[from] CameraMismatch),
 }
 
 impl DeployConfig {
@@ -374,27 +371,16 @@ pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployE
     Ok(policy)
 }
 
-/// Refuses a camera that would not show a policy trained through `trained` the cloud it was
-/// trained on: `live` (described by `source`) within `tolerance` of it
-/// ([`crate::sensor::camera::INTRINSICS_TOLERANCE`] for a calibrated L515, 0 for the simulated
-/// one). [`load_policy`] has already refused a policy that records no camera.
+/// [`CameraSpec::check`] for a deployment: a calibrated L515 within
+/// [`crate::sensor::camera::INTRINSICS_TOLERANCE`], the simulated one exactly. [`load_policy`]
+/// has already refused a policy that records no camera.
 pub fn check_camera(
     trained: Option<&CameraSpec>,
     live: &CameraSpec,
     source: &str,
     tolerance: f32,
 ) -> Result<(), DeployError> {
-    let Some(trained) = trained else {
-        return Ok(());
-    };
-    match trained.mismatch(live, tolerance) {
-        Some(why) => Err(DeployError::Camera {
-            trained: trained.to_string(),
-            live: format!("{source}: {live}"),
-            why,
-        }),
-        None => Ok(()),
-    }
+    Ok(CameraSpec::check(trained, live, source, tolerance)?)
 }
 
 /// Linear ramps from the measured pose through `waypoints`, the ticks shared equally.
@@ -514,11 +500,11 @@ pub fn deploy(
             if let Some(trained) = policy.camera() {
                 let i = &trained.intrinsics;
                 if (i.width, i.height) != (rs.width, rs.height) {
-                    return Err(DeployError::Camera {
+                    return Err(DeployError::Camera(CameraMismatch {
                         trained: trained.to_string(),
                         live: format!("[realsense] width = {}, height = {}", rs.width, rs.height),
                         why: format!("set [realsense] width = {}, height = {}", i.width, i.height),
-                    });
+                    }));
                 }
             }
             let camera = realsense::open_l515(&cfg.camera, rs)?;

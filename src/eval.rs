@@ -22,6 +22,7 @@ use crate::record::EpisodeMeta;
 use crate::robot::JointLayout;
 use crate::rollout::{EpisodeRecorder, Rollout, Until};
 use crate::scene::Scene;
+use crate::sensor::camera::CameraMismatch;
 use crate::sensor::snapshot::workspace_box;
 use crate::sensor::{CameraSpec, L515Mode, NoiseConfig, SimCamera, View};
 use crate::sim::task::{self, TaskKind, TaskStats};
@@ -133,12 +134,8 @@ pub enum EvalError {
     Teleop(#[from] crate::teleop::TeleopError),
     #[error("cannot encode the evaluation summary: {0}")]
     Encode(#[source] serde_json::Error),
-    #[error("the policy was trained through a {trained} camera, the evaluation's is {eval} ({why}): set the evaluation's camera_mode to the demonstrations'")]
-    Camera {
-        trained: String,
-        eval: String,
-        why: String,
-    },
+    #[error("{0}: set the evaluation's camera_mode to the demonstrations'")]
+    Camera(#[source] CameraMismatch),
 }
 
 /// What drives the robot in an evaluation: a learned policy, or the scripted operator as the
@@ -221,23 +218,6 @@ impl EpisodeAgent<'_> {
     }
 }
 
-/// Refuses to evaluate a policy through a camera other than the one it was trained through (a
-/// policy whose checkpoint records none is evaluated as it is).
-pub fn check_camera(trained: Option<&CameraSpec>, mode: L515Mode) -> Result<(), EvalError> {
-    let Some(trained) = trained else {
-        return Ok(());
-    };
-    let here = CameraSpec::simulated(mode);
-    match trained.mismatch(&here, 0.0) {
-        Some(why) => Err(EvalError::Camera {
-            trained: trained.to_string(),
-            eval: here.to_string(),
-            why,
-        }),
-        None => Ok(()),
-    }
-}
-
 /// The seed of the decoy episode whose first frame a blind control of episode `ep_seed` sees.
 pub fn decoy_seed(ep_seed: u64) -> u64 {
     Rng::derive(ep_seed, "blind-decoy").next_u64()
@@ -285,7 +265,14 @@ pub fn evaluate_controller(
         source,
     };
     if let EvalController::Policy(p) | EvalController::Blind(p) = &controller {
-        check_camera(p.camera(), config.camera_mode)?;
+        // A policy is evaluated only through the camera it was trained through.
+        CameraSpec::check(
+            p.camera(),
+            &CameraSpec::simulated(config.camera_mode),
+            "the evaluation's camera_mode",
+            0.0,
+        )
+        .map_err(EvalError::Camera)?;
     }
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let records = EvalDir(out).episodes();

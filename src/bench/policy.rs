@@ -222,17 +222,15 @@ fn train_step_s_by_threads<B: Backend>(
     measure: impl Fn(&mut Rng) -> Result<f64, BenchError> + Sync,
 ) -> Result<TrainSeconds, BenchError> {
     let threads = rayon::current_num_threads();
+    let cpu = on.kind == ComputeDevice::Cpu;
     let mut one_rng = rng.clone();
-    let one = if on.kind != ComputeDevice::Cpu || threads == 1 {
-        None
-    } else {
-        Some(crate::util::with_threads(1, || measure(&mut one_rng))??)
+    let one = match cpu && threads > 1 {
+        true => Some(crate::util::with_threads(1, || measure(&mut one_rng))??),
+        false => None,
     };
     let all = measure(rng)?;
-    let one = match on.kind {
-        ComputeDevice::Cpu => Some(one.unwrap_or(all)),
-        _ => None,
-    };
+    // One thread is the whole pool when the pool has one.
+    let one = cpu.then(|| one.unwrap_or(all));
     Ok(TrainSeconds { threads, all, one })
 }
 

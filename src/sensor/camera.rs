@@ -176,6 +176,16 @@ pub struct CameraSpec {
     pub voxel: f32,
 }
 
+/// A camera that would show a policy another cloud than the one it was trained through.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("the policy was trained through a {trained} camera; {live} ({why})")]
+pub struct CameraMismatch {
+    pub trained: String,
+    /// Where the run's camera comes from and what it is.
+    pub live: String,
+    pub why: String,
+}
+
 /// How far a live camera's intrinsics may lie from the trained ones and still count as the same
 /// camera: 3 % in focal length (a calibrated L515 against its nominal field of view), 3 % of the
 /// image size in principal point. The resolution must match exactly.
@@ -236,6 +246,28 @@ impl CameraSpec {
             ));
         }
         (!why.is_empty()).then(|| why.join("; "))
+    }
+
+    /// The one check evaluation and deployment make: `live` (from `source`, named in the error)
+    /// must be `trained`'s camera within `tolerance`; a policy that records no camera passes
+    /// (deployment refuses those before it gets here).
+    pub fn check(
+        trained: Option<&Self>,
+        live: &Self,
+        source: &str,
+        tolerance: f32,
+    ) -> Result<(), CameraMismatch> {
+        let Some(trained) = trained else {
+            return Ok(());
+        };
+        match trained.mismatch(live, tolerance) {
+            Some(why) => Err(CameraMismatch {
+                trained: trained.to_string(),
+                live: format!("{source} gives {live}"),
+                why,
+            }),
+            None => Ok(()),
+        }
     }
 
     /// Reads `camera.json` from a checkpoint directory; `None` when the checkpoint has none (one

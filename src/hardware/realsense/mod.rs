@@ -324,22 +324,27 @@ impl StreamCamera {
     pub fn first_header(&self, timeout: std::time::Duration) -> Result<FrameHeader, CameraError> {
         let start = Instant::now();
         loop {
-            match self.latest() {
-                Ok((f, _)) => return Ok(f.header),
-                Err(e) if start.elapsed() >= timeout => {
-                    return Err(CameraError::Stream(format!(
-                        "no frame within {:.1} s: {e}",
-                        timeout.as_secs_f64()
-                    )))
-                }
-                Err(_) => {
-                    let ended = self.latest.lock().map(|s| s.end.is_some()).unwrap_or(true);
-                    if ended {
-                        return self.latest().map(|(f, _)| f.header);
+            {
+                // The header only: a polled frame is not copied.
+                let s = self
+                    .latest
+                    .lock()
+                    .map_err(|_| CameraError::Stream("reader thread panicked".into()))?;
+                match (&s.frame, &s.end) {
+                    (Some((f, _)), _) => return Ok(f.header.clone()),
+                    (None, Some(e)) => {
+                        return Err(CameraError::Stream(format!("no frame before: {e}")))
                     }
-                    std::thread::sleep(std::time::Duration::from_millis(5));
+                    (None, None) if start.elapsed() >= timeout => {
+                        return Err(CameraError::Stream(format!(
+                            "no frame within {:.1} s",
+                            timeout.as_secs_f64()
+                        )))
+                    }
+                    (None, None) => {}
                 }
             }
+            std::thread::sleep(std::time::Duration::from_millis(5));
         }
     }
 
