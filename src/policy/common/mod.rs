@@ -4,7 +4,8 @@
 //!   EMA schedules. `diffusion`: the training noise, the loss and the one DDIM sampling loop on
 //!   the U-Net, seeded initialisation, the executed part of a chunk.
 //! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
-//!   path re-lays out the weights on every call).
+//!   path re-lays out the weights on every call). `norm`: layer and group norm as one fused
+//!   autodiff node each on the CPU backend (burn records them as nine ops).
 //! - `normalizer`: per-dimension min-max. `sampler`: training windows with padding. `history`:
 //!   the observation history a policy conditions on. `ema`: the weight average that is evaluated
 //!   and deployed.
@@ -16,6 +17,7 @@ pub mod conv;
 pub mod diffusion;
 pub mod ema;
 pub mod history;
+pub mod norm;
 pub mod normalizer;
 pub mod sampler;
 pub mod scheduler;

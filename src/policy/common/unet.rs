@@ -9,7 +9,7 @@ use burn::tensor::activation::mish;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
-use super::conv;
+use super::{conv, norm};
 
 fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B> {
     Conv1dConfig::new(cin, cout, 1).init(device)
@@ -37,7 +37,10 @@ impl<B: Backend> Conv1dBlock<B> {
     }
 
     pub fn forward_concat(&self, parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
-        mish(self.norm.forward(conv::conv1d_concat(&self.conv, parts)))
+        mish(norm::group_norm(
+            &self.norm,
+            conv::conv1d_concat(&self.conv, parts),
+        ))
     }
 }
 

@@ -26,6 +26,8 @@ use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
+use crate::policy::common::norm::group_norm;
+
 pub use crate::policy::interface::PretrainedError;
 
 /// GroupNorm groups for `channels` (DP: `channels / 16`).
@@ -83,10 +85,10 @@ impl<B: Backend> BasicBlock<B> {
     }
 
     fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let h = relu(self.bn1.forward(self.conv1.forward(x.clone())));
-        let h = self.bn2.forward(self.conv2.forward(h));
+        let h = relu(group_norm(&self.bn1, self.conv1.forward(x.clone())));
+        let h = group_norm(&self.bn2, self.conv2.forward(h));
         let res = match &self.downsample {
-            Some(d) => d.norm.forward(d.conv.forward(x)),
+            Some(d) => group_norm(&d.norm, d.conv.forward(x)),
             None => x,
         };
         relu(h + res)
@@ -136,7 +138,7 @@ impl<B: Backend> ResNetGn<B> {
     pub fn forward(&self, images: Tensor<B, 4>) -> Tensor<B, 2> {
         let mut x = self
             .pool
-            .forward(relu(self.bn1.forward(self.conv1.forward(images))));
+            .forward(relu(group_norm(&self.bn1, self.conv1.forward(images))));
         for block in &self.blocks {
             x = block.forward(x);
         }

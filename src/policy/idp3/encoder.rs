@@ -8,6 +8,8 @@ use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
+use crate::policy::common::norm::layer_norm;
+
 /// `linear` applied to the concatenation of `parts` along the last axis, as a sum of one matrix
 /// product per part with the matching rows of the weight (the same map and parameters). It keeps
 /// every gradient contiguous: the backward of a concatenation hands each part a strided view,
@@ -167,7 +169,7 @@ impl<B: Backend> MlpPointEncoder<B> {
         let mut y = points_as_rows(points);
         let mut kept = Vec::new();
         for (layer, norm) in self.layers.iter().zip(&self.norms) {
-            y = relu(norm.forward(layer.forward(y)));
+            y = relu(layer_norm(norm, layer.forward(y)));
             if self.pyramid {
                 kept.push(y.clone());
             }
@@ -178,8 +180,10 @@ impl<B: Backend> MlpPointEncoder<B> {
             .into_iter()
             .map(|y| max_over_points(y, b, n))
             .collect();
-        self.projection_norm
-            .forward(self.projection.forward(Tensor::cat(pooled, 1)))
+        layer_norm(
+            &self.projection_norm,
+            self.projection.forward(Tensor::cat(pooled, 1)),
+        )
     }
 }
 

@@ -1,0 +1,617 @@
+//! Layer and group normalisation as one fused kernel each way on the CPU training backend.
+//!
+//! burn 0.21's autodiff records `LayerNorm` and `GroupNorm` as the tensor operations they are
+//! composed of (mean, subtract, square, mean, add, sqrt, divide, multiply, add): on the CPU that
+//! is nine passes over the activation forward, about twice as many backward, and an allocation
+//! for each, on every point of DP3's encoder and every feature map of the U-Net and of DP's
+//! ResNet. Here, on `Autodiff<Flex>`, a normalisation is one autodiff node: the forward is one
+//! kernel (each row's statistics, then the affine output, while the row is in cache) and so is
+//! the backward (the statistics recomputed from the saved input instead of stored, then the
+//! input, scale and shift gradients in one sweep). Inference on `Flex` gets the same forward
+//! kernel for group norm (burn-flex fuses layer norm itself).
+//!
+//! Every other backend (the GPU ones) runs burn's modules unchanged: Rust has no
+//! specialisation, so the CPU backend is recognised by its type at run time and the tensors are
+//! moved into its concrete type through `Any` (no unsafe code, no bound on the models' generic
+//! backend). The parameters are burn's own modules, so their names, initialisation and
+//! checkpoints are burn's; `tests` pin the fused outputs and gradients against burn's composed
+//! ones.
+//!
+//! Determinism: rows are split into fixed-size chunks whatever the thread count, and the
+//! per-chunk scale and shift gradients are summed in chunk order, so a seed gives the same
+//! weights on one core or many.
+
+use std::any::{Any, TypeId};
+
+use burn::backend::{Autodiff, Flex};
+use burn::nn::{GroupNorm, LayerNorm};
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::FloatTensor;
+use burn::tensor::{DType, Tensor, TensorData, TensorPrimitive};
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::NoCheckpointing;
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
+use burn_flex::FlexTensor;
+use rayon::prelude::*;
+
+/// The CPU training backend the fused path serves.
+type CpuAutodiff = Autodiff<Flex>;
+
+/// burn's `LayerNormConfig` default, which every `LayerNorm` of the crate is built with (burn
+/// keeps a module's epsilon private; `tests` pin the two equal).
+pub const LAYER_NORM_EPSILON: f64 = 1e-5;
+
+/// Elements per parallel task: chunks are whole rows of about this size, fixed so that the
+/// split, and with it the order of every floating-point sum, does not depend on the thread count.
+const CHUNK_ELEMS: usize = 16 * 1024;
+
+/// `norm.forward(x)`, fused on the CPU backends.
+pub fn layer_norm<B: Backend, const D: usize>(
+    norm: &LayerNorm<B>,
+    x: Tensor<B, D>,
+) -> Tensor<B, D> {
+    let Some(beta) = norm.beta.as_ref() else {
+        return norm.forward(x);
+    };
+    if !is::<B, CpuAutodiff>() || x.dtype() != DType::F32 {
+        return norm.forward(x);
+    }
+    let d = x.dims()[D - 1];
+    let geometry = Geometry {
+        groups: 1,
+        channels_per_group: d,
+        inner: 1,
+        epsilon: LAYER_NORM_EPSILON as f32,
+    };
+    fused_autodiff(x, norm.gamma.val(), beta.val(), geometry)
+}
+
+/// `norm.forward(x)` for `x` of shape `[batch, channels, ...]`, fused on the CPU backends.
+pub fn group_norm<B: Backend, const D: usize>(
+    norm: &GroupNorm<B>,
+    x: Tensor<B, D>,
+) -> Tensor<B, D> {
+    let (Some(gamma), Some(beta)) = (norm.gamma.as_ref(), norm.beta.as_ref()) else {
+        return norm.forward(x);
+    };
+    let dims = x.dims();
+    if D < 2 || x.dtype() != DType::F32 || dims[1] != norm.num_channels || !norm.affine {
+        // burn's module reports the shape error; other dtypes take the composed path.
+        return norm.forward(x);
+    }
+    let geometry = Geometry {
+        groups: norm.num_groups,
+        channels_per_group: norm.num_channels / norm.num_groups,
+        inner: dims[2..].iter().product(),
+        epsilon: norm.epsilon as f32,
+    };
+    if is::<B, CpuAutodiff>() {
+        fused_autodiff(x, gamma.val(), beta.val(), geometry)
+    } else if is::<B, Flex>() {
+        let out = forward(
+            &flex_primitive(cast::<_, Tensor<Flex, D>>(x)),
+            &flex_primitive(cast::<_, Tensor<Flex, 1>>(gamma.val())),
+            &flex_primitive(cast::<_, Tensor<Flex, 1>>(beta.val())),
+            geometry,
+        );
+        cast(Tensor::<Flex, D>::from_primitive(TensorPrimitive::Float(
+            out,
+        )))
+    } else {
+        norm.forward(x)
+    }
+}
+
+fn is<A: 'static, B: 'static>() -> bool {
+    TypeId::of::<A>() == TypeId::of::<B>()
+}
+
+/// Moves `value` into type `U`, which the caller has checked is `T` itself.
+fn cast<T: 'static, U: 'static>(value: T) -> U {
+    let mut slot = Some(value);
+    (&mut slot as &mut dyn Any)
+        .downcast_mut::<Option<U>>()
+        .and_then(Option::take)
+        .expect("cast between different types: the caller checks the TypeId first")
+}
+
+fn flex_primitive<const D: usize>(t: Tensor<Flex, D>) -> FlexTensor {
+    t.into_primitive().tensor()
+}
+
+fn fused_autodiff<B: Backend, const D: usize>(
+    x: Tensor<B, D>,
+    gamma: Tensor<B, 1>,
+    beta: Tensor<B, 1>,
+    geometry: Geometry,
+) -> Tensor<B, D> {
+    let x = cast::<_, Tensor<CpuAutodiff, D>>(x)
+        .into_primitive()
+        .tensor();
+    let gamma = cast::<_, Tensor<CpuAutodiff, 1>>(gamma)
+        .into_primitive()
+        .tensor();
+    let beta = cast::<_, Tensor<CpuAutodiff, 1>>(beta)
+        .into_primitive()
+        .tensor();
+    let out = normalize_tracked(x, gamma, beta, geometry);
+    cast(Tensor::<CpuAutodiff, D>::from_primitive(
+        TensorPrimitive::Float(out),
+    ))
+}
+
+/// How a tensor's elements group into normalised rows: `groups` consecutive row kinds per batch
+/// element, each row `channels_per_group` channels of `inner` consecutive elements; channel
+/// `g * channels_per_group + c` has its own scale and shift. Layer norm is one group of `d`
+/// channels of one element each.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    groups: usize,
+    channels_per_group: usize,
+    inner: usize,
+    epsilon: f32,
+}
+
+impl Geometry {
+    fn row_len(&self) -> usize {
+        self.channels_per_group * self.inner
+    }
+
+    fn channels(&self) -> usize {
+        self.groups * self.channels_per_group
+    }
+
+    /// Rows per parallel task: whole rows, about `CHUNK_ELEMS` elements, and whole batch
+    /// elements (a multiple of `groups`) so that each chunk starts at group 0.
+    fn chunk_rows(&self) -> usize {
+        let rows = (CHUNK_ELEMS / self.row_len().max(1)).max(1);
+        rows.div_ceil(self.groups) * self.groups
+    }
+}
+
+/// The autodiff node: the input and scale are kept for the backward.
+#[derive(Debug)]
+struct FusedNormBackward;
+
+impl Backward<Flex, 3> for FusedNormBackward {
+    type State = (FlexTensor, FlexTensor, Geometry);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        _checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        let (x, gamma, geometry) = ops.state;
+        let g = backward(&x, &gamma, &grad, geometry, node_x.is_some());
+        if let (Some(node), Some(dx)) = (node_x, g.dx) {
+            grads.register::<Flex>(node.id, dx);
+        }
+        if let Some(node) = node_gamma {
+            grads.register::<Flex>(node.id, g.dgamma);
+        }
+        if let Some(node) = node_beta {
+            grads.register::<Flex>(node.id, g.dbeta);
+        }
+    }
+}
+
+fn normalize_tracked(
+    x: FloatTensor<CpuAutodiff>,
+    gamma: FloatTensor<CpuAutodiff>,
+    beta: FloatTensor<CpuAutodiff>,
+    geometry: Geometry,
+) -> FloatTensor<CpuAutodiff> {
+    let out = forward(&x.primitive, &gamma.primitive, &beta.primitive, geometry);
+    match FusedNormBackward
+        .prepare::<NoCheckpointing>([x.node.clone(), gamma.node.clone(), beta.node.clone()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((x.primitive, gamma.primitive, geometry), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    }
+}
+
+fn contiguous_f32(t: &FlexTensor) -> FlexTensor {
+    t.to_contiguous()
+}
+
+fn from_vec(values: Vec<f32>, shape: burn::tensor::Shape) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// `(x - mean) / sqrt(var + eps) * gamma + beta` per row.
+fn forward(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, geo: Geometry) -> FlexTensor {
+    let x = contiguous_f32(x);
+    let gamma = contiguous_f32(gamma);
+    let beta = contiguous_f32(beta);
+    let (xs, gs, bs): (&[f32], &[f32], &[f32]) = (x.storage(), gamma.storage(), beta.storage());
+    assert_eq!(gs.len(), geo.channels(), "fused norm: scale length");
+    assert_eq!(bs.len(), geo.channels(), "fused norm: shift length");
+    let n = geo.row_len();
+    let mut out = vec![0.0f32; xs.len()];
+    if n > 0 {
+        let chunk = geo.chunk_rows() * n;
+        out.par_chunks_mut(chunk)
+            .zip(xs.par_chunks(chunk))
+            .for_each(|(o, i)| {
+                for (r, (orow, xrow)) in o.chunks_exact_mut(n).zip(i.chunks_exact(n)).enumerate() {
+                    let c0 = (r % geo.groups) * geo.channels_per_group;
+                    let cs = c0..c0 + geo.channels_per_group;
+                    forward_row(xrow, orow, &gs[cs.clone()], &bs[cs], geo);
+                }
+            });
+    }
+    from_vec(out, x.layout().shape().clone())
+}
+
+fn forward_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], geo: Geometry) {
+    let (mean, rstd) = row_stats(x, geo.epsilon);
+    if geo.inner == 1 {
+        for (((o, &v), &g), &b) in out.iter_mut().zip(x).zip(gamma).zip(beta) {
+            *o = (v - mean) * rstd * g + b;
+        }
+    } else {
+        for (c, (orun, xrun)) in out
+            .chunks_exact_mut(geo.inner)
+            .zip(x.chunks_exact(geo.inner))
+            .enumerate()
+        {
+            let scale = gamma[c] * rstd;
+            let shift = beta[c] - mean * scale;
+            for (o, &v) in orun.iter_mut().zip(xrun) {
+                *o = v * scale + shift;
+            }
+        }
+    }
+}
+
+/// Lane-parallel sum of `f(v)` over `xs`: eight independent accumulators, so the compiler keeps
+/// them in one vector register (a plain `sum` is a serial chain under strict float semantics).
+#[inline(always)]
+fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        for k in 0..8 {
+            acc[k] += f(c[k]);
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    acc.iter().sum::<f32>() + tail
+}
+
+/// The row's mean and `1 / sqrt(biased variance + eps)`, the variance from centred values.
+fn row_stats(x: &[f32], epsilon: f32) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = lane_sum(x, |v| v) / n;
+    let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / (var + epsilon).sqrt())
+}
+
+struct NormGrads {
+    dx: Option<FlexTensor>,
+    dgamma: FlexTensor,
+    dbeta: FlexTensor,
+}
+
+/// The gradients of `forward` for the output gradient `dy`: with `xh` the normalised input and
+/// `h = dy * gamma`, `dx = rstd * (h - mean(h) - xh * mean(h * xh))` per row, `dgamma = sum(dy *
+/// xh)` and `dbeta = sum(dy)` per channel.
+fn backward(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    dy: &FlexTensor,
+    geo: Geometry,
+    want_dx: bool,
+) -> NormGrads {
+    let x = contiguous_f32(x);
+    let gamma = contiguous_f32(gamma);
+    let dy = contiguous_f32(dy);
+    let (xs, gs, dys): (&[f32], &[f32], &[f32]) = (x.storage(), gamma.storage(), dy.storage());
+    assert_eq!(xs.len(), dys.len(), "fused norm: gradient shape");
+    let n = geo.row_len();
+    let channels = geo.channels();
+    let mut dx = if want_dx {
+        vec![0.0f32; xs.len()]
+    } else {
+        Vec::new()
+    };
+    let mut partials: Vec<Vec<f32>> = Vec::new();
+    if n > 0 {
+        let chunk = geo.chunk_rows() * n;
+        let task = |(o, (i, g)): (&mut [f32], (&[f32], &[f32]))| {
+            // [dgamma | dbeta] of this chunk's rows.
+            let mut acc = vec![0.0f32; 2 * channels];
+            let (dgamma, dbeta) = acc.split_at_mut(channels);
+            let rows = i.len() / n;
+            for r in 0..rows {
+                let span = r * n..(r + 1) * n;
+                let c0 = (r % geo.groups) * geo.channels_per_group;
+                let cs = c0..c0 + geo.channels_per_group;
+                let orow = if o.is_empty() {
+                    None
+                } else {
+                    Some(&mut o[span.clone()])
+                };
+                backward_row(
+                    &i[span.clone()],
+                    &g[span],
+                    &gs[cs.clone()],
+                    orow,
+                    &mut dgamma[cs.clone()],
+                    &mut dbeta[cs],
+                    geo,
+                );
+            }
+            acc
+        };
+        partials = if want_dx {
+            dx.par_chunks_mut(chunk)
+                .zip(xs.par_chunks(chunk).zip(dys.par_chunks(chunk)))
+                .map(task)
+                .collect()
+        } else {
+            xs.par_chunks(chunk)
+                .zip(dys.par_chunks(chunk))
+                .map(|ig| task((&mut [][..], ig)))
+                .collect()
+        };
+    }
+    // Chunk order, in f64: the same sum whatever the thread count.
+    let mut total = vec![0.0f64; 2 * channels];
+    for p in &partials {
+        for (t, &v) in total.iter_mut().zip(p) {
+            *t += v as f64;
+        }
+    }
+    let shape = burn::tensor::Shape::from(vec![channels]);
+    let dgamma = total[..channels].iter().map(|&v| v as f32).collect();
+    let dbeta = total[channels..].iter().map(|&v| v as f32).collect();
+    NormGrads {
+        dx: want_dx.then(|| from_vec(dx, x.layout().shape().clone())),
+        dgamma: from_vec(dgamma, shape.clone()),
+        dbeta: from_vec(dbeta, shape),
+    }
+}
+
+fn backward_row(
+    x: &[f32],
+    dy: &[f32],
+    gamma: &[f32],
+    dx: Option<&mut [f32]>,
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+    geo: Geometry,
+) {
+    let (mean, rstd) = row_stats(x, geo.epsilon);
+    // sum(h) and sum(h * xh) over the row, h = dy * gamma.
+    let (mut sum_h, mut sum_hx) = (0.0f32, 0.0f32);
+    if geo.inner == 1 {
+        let mut acc_h = [0.0f32; 8];
+        let mut acc_hx = [0.0f32; 8];
+        for (j, ((&v, &g), &w)) in x.iter().zip(dy).zip(gamma).enumerate() {
+            let xh = (v - mean) * rstd;
+            dgamma[j] += g * xh;
+            dbeta[j] += g;
+            acc_h[j % 8] += g * w;
+            acc_hx[j % 8] += g * w * xh;
+        }
+        sum_h = acc_h.iter().sum();
+        sum_hx = acc_hx.iter().sum();
+    } else {
+        for (c, (xrun, grun)) in x
+            .chunks_exact(geo.inner)
+            .zip(dy.chunks_exact(geo.inner))
+            .enumerate()
+        {
+            let s_dy = lane_sum(grun, |g| g);
+            let s_dyxh = rstd * centred_dot(grun, xrun, mean);
+            dgamma[c] += s_dyxh;
+            dbeta[c] += s_dy;
+            sum_h += gamma[c] * s_dy;
+            sum_hx += gamma[c] * s_dyxh;
+        }
+    }
+    let Some(dx) = dx else { return };
+    let n = x.len() as f32;
+    let (mean_h, mean_hx) = (sum_h / n, sum_hx / n);
+    if geo.inner == 1 {
+        for (((o, &v), &g), &w) in dx.iter_mut().zip(x).zip(dy).zip(gamma) {
+            let xh = (v - mean) * rstd;
+            *o = rstd * (g * w - mean_h - xh * mean_hx);
+        }
+    } else {
+        for (c, ((orun, xrun), grun)) in dx
+            .chunks_exact_mut(geo.inner)
+            .zip(x.chunks_exact(geo.inner))
+            .zip(dy.chunks_exact(geo.inner))
+            .enumerate()
+        {
+            let w = gamma[c];
+            for ((o, &v), &g) in orun.iter_mut().zip(xrun).zip(grun) {
+                let xh = (v - mean) * rstd;
+                *o = rstd * (g * w - mean_h - xh * mean_hx);
+            }
+        }
+    }
+}
+
+/// `sum(dy * (x - mean))` in eight lanes (centred before the product: no cancellation when the
+/// mean is large against the spread).
+#[inline(always)]
+fn centred_dot(dy: &[f32], x: &[f32], mean: f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut cd = dy.chunks_exact(8);
+    let mut cx = x.chunks_exact(8);
+    for (g, v) in (&mut cd).zip(&mut cx) {
+        for k in 0..8 {
+            acc[k] += g[k] * (v[k] - mean);
+        }
+    }
+    let tail: f32 = cd
+        .remainder()
+        .iter()
+        .zip(cx.remainder())
+        .map(|(g, v)| g * (v - mean))
+        .sum();
+    acc.iter().sum::<f32>() + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::{Module, Param};
+    use burn::nn::{GroupNormConfig, LayerNormConfig};
+    use burn::tensor::{Distribution, ElementConversion};
+
+    type A = Autodiff<Flex>;
+
+    fn random<B: Backend, const D: usize>(shape: [usize; D], seed: u64) -> Tensor<B, D> {
+        B::seed(&Default::default(), seed);
+        Tensor::random(shape, Distribution::Normal(0.3, 1.7), &Default::default())
+    }
+
+    fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
+        (a - b).abs().max().into_scalar().elem::<f32>()
+    }
+
+    /// Randomised scale and shift so that their gradients and effect are not trivially 1 and 0.
+    fn perturbed_layer_norm(d: usize) -> LayerNorm<A> {
+        let mut norm = LayerNormConfig::new(d).init::<A>(&Default::default());
+        norm.gamma = Param::from_tensor(random::<A, 1>([d], 7) + 1.0);
+        norm.beta = Some(Param::from_tensor(random::<A, 1>([d], 8)));
+        norm
+    }
+
+    fn perturbed_group_norm(groups: usize, channels: usize) -> GroupNorm<A> {
+        let mut norm = GroupNormConfig::new(groups, channels).init::<A>(&Default::default());
+        norm.gamma = Some(Param::from_tensor(random::<A, 1>([channels], 9) + 1.0));
+        norm.beta = Some(Param::from_tensor(random::<A, 1>([channels], 10)));
+        norm
+    }
+
+    #[test]
+    fn epsilon_is_burns_default() {
+        assert_eq!(LayerNormConfig::new(8).epsilon, LAYER_NORM_EPSILON);
+    }
+
+    #[test]
+    fn layer_norm_matches_burn_forward_and_gradients() {
+        // 37 rows of 70: a row length that is not a multiple of the lane width, and more rows
+        // than one chunk at d = 700 below.
+        for (rows, d) in [(37, 70), (50, 700), (3, 5)] {
+            let norm = perturbed_layer_norm(d);
+            // A transposed view: the fused path must read it in logical order.
+            let x0 = random::<A, 2>([d, rows], 11).transpose().require_grad();
+            let w = random::<A, 2>([rows, d], 12);
+            let fused = layer_norm(&norm, x0.clone());
+            let composed = norm.forward(x0.clone());
+            assert!(max_abs_diff(fused.clone(), composed.clone()) < 1e-4);
+            let gf = (fused * w.clone()).sum().backward();
+            let gc = (composed * w).sum().backward();
+            let dx = max_abs_diff(x0.grad(&gf).unwrap(), x0.grad(&gc).unwrap());
+            let dg = max_abs_diff(norm.gamma.grad(&gf).unwrap(), norm.gamma.grad(&gc).unwrap());
+            let beta = norm.beta.as_ref().unwrap();
+            let db = max_abs_diff(beta.grad(&gf).unwrap(), beta.grad(&gc).unwrap());
+            assert!(
+                dx < 1e-3 && dg < 1e-3 && db < 1e-3,
+                "{rows}x{d}: {dx} {dg} {db}"
+            );
+        }
+    }
+
+    #[test]
+    fn layer_norm_of_a_constant_row_is_its_shift() {
+        // Variance zero: the epsilon decides, and must be burn's.
+        let norm = perturbed_layer_norm(16);
+        let x = Tensor::<A, 2>::ones([4, 16], &Default::default()) * 3.0;
+        let fused = layer_norm(&norm, x.clone());
+        assert!(max_abs_diff(fused.clone(), norm.forward(x)) < 1e-5);
+        let beta = norm
+            .beta
+            .as_ref()
+            .unwrap()
+            .val()
+            .unsqueeze::<2>()
+            .repeat_dim(0, 4);
+        assert!(max_abs_diff(fused, beta) < 1e-5);
+    }
+
+    #[test]
+    fn group_norm_matches_burn_forward_and_gradients() {
+        // 1-D (the U-Net's [b, c, t]) and 2-D (the ResNet's [b, c, h, w]) feature maps, with
+        // inner runs shorter and longer than a lane.
+        let norm = perturbed_group_norm(4, 12);
+        let x = random::<A, 3>([5, 12, 6], 13).require_grad();
+        check_group_norm(&norm, x);
+        let norm = perturbed_group_norm(8, 32);
+        let x = random::<A, 4>([3, 32, 9, 11], 14).require_grad();
+        check_group_norm(&norm, x);
+    }
+
+    fn check_group_norm<const D: usize>(norm: &GroupNorm<A>, x: Tensor<A, D>) {
+        let w = random::<A, D>(x.dims(), 15);
+        let fused = group_norm(norm, x.clone());
+        let composed = norm.forward(x.clone());
+        assert!(max_abs_diff(fused.clone(), composed.clone()) < 1e-4);
+        let gf = (fused * w.clone()).sum().backward();
+        let gc = (composed * w).sum().backward();
+        let dx = max_abs_diff(x.grad(&gf).unwrap(), x.grad(&gc).unwrap());
+        let (gamma, beta) = (norm.gamma.as_ref().unwrap(), norm.beta.as_ref().unwrap());
+        let dg = max_abs_diff(gamma.grad(&gf).unwrap(), gamma.grad(&gc).unwrap());
+        let db = max_abs_diff(beta.grad(&gf).unwrap(), beta.grad(&gc).unwrap());
+        assert!(
+            dx < 1e-3 && dg < 1e-3 && db < 1e-3,
+            "{:?}: {dx} {dg} {db}",
+            x.dims()
+        );
+    }
+
+    #[test]
+    fn group_norm_inference_on_flex_matches_burn() {
+        let norm = GroupNormConfig::new(2, 6).init::<Flex>(&Default::default());
+        let x = random::<Flex, 3>([3, 6, 10], 16);
+        assert!(max_abs_diff(group_norm(&norm, x.clone()), norm.forward(x)) < 1e-5);
+    }
+
+    #[test]
+    fn frozen_parameters_get_no_gradient_and_the_input_still_does() {
+        // A module whose scale and shift do not require gradients (a frozen encoder).
+        let norm = perturbed_layer_norm(9).no_grad();
+        let x = random::<A, 2>([6, 9], 17).require_grad();
+        let g = layer_norm(&norm, x.clone()).sum().backward();
+        assert!(norm.gamma.grad(&g).is_none());
+        let dx = x.grad(&g).unwrap();
+        // d/dx of sum(layer_norm(x)) with gamma: sum over a row of dx is zero (a mean-free
+        // direction), a property the composed gradient has too.
+        let row_sums = dx.sum_dim(1).abs().max().into_scalar().elem::<f32>();
+        assert!(row_sums < 1e-4, "{row_sums}");
+    }
+
+    #[test]
+    fn gradients_do_not_depend_on_the_thread_count() {
+        let norm = perturbed_group_norm(4, 64);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let x = random::<A, 3>([64, 64, 16], 18).require_grad();
+                let w = random::<A, 3>([64, 64, 16], 19);
+                let g = (group_norm(&norm, x.clone()) * w).sum().backward();
+                let gamma = norm.gamma.as_ref().unwrap();
+                (
+                    x.grad(&g).unwrap().into_data(),
+                    gamma.grad(&g).unwrap().into_data(),
+                )
+            })
+        };
+        assert_eq!(run(1), run(3));
+    }
+}
