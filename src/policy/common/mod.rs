@@ -14,6 +14,7 @@
 
 pub mod checkpoint;
 pub mod conv;
+pub mod conv2d;
 pub mod diffusion;
 pub mod ema;
 pub mod history;
@@ -21,5 +22,6 @@ pub mod norm;
 pub mod normalizer;
 pub mod sampler;
 pub mod scheduler;
+pub mod specialize;
 pub mod trainer;
 pub mod unet;

@@ -10,10 +10,7 @@
 //! input, scale and shift gradients in one sweep). Inference on `Flex` gets the same forward
 //! kernel for group norm (burn-flex fuses layer norm itself).
 //!
-//! Every other backend (the GPU ones) runs burn's modules unchanged: Rust has no
-//! specialisation, so the CPU backend is recognised by its type at run time and the tensors are
-//! moved into its concrete type through `Any` (no unsafe code, no bound on the models' generic
-//! backend). The parameters are burn's own modules, so their names, initialisation and
+//! Every other backend (the GPU ones) runs burn's modules unchanged (`specialize`). The parameters are burn's own modules, so their names, initialisation and
 //! checkpoints are burn's; `tests` pin the fused outputs and gradients against burn's composed
 //! ones.
 //!
@@ -21,9 +18,7 @@
 //! per-chunk scale and shift gradients are summed in chunk order, so a seed gives the same
 //! weights on one core or many.
 
-use std::any::{Any, TypeId};
-
-use burn::backend::{Autodiff, Flex};
+use burn::backend::Flex;
 use burn::nn::{GroupNorm, LayerNorm};
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::FloatTensor;
@@ -35,8 +30,7 @@ use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-/// The CPU training backend the fused path serves.
-type CpuAutodiff = Autodiff<Flex>;
+use super::specialize::{cast, is, CpuAutodiff};
 
 /// burn's `LayerNormConfig` default, which every `LayerNorm` of the crate is built with (burn
 /// keeps a module's epsilon private; `tests` pin the two equal).
@@ -101,19 +95,6 @@ pub fn group_norm<B: Backend, const D: usize>(
     } else {
         norm.forward(x)
     }
-}
-
-fn is<A: 'static, B: 'static>() -> bool {
-    TypeId::of::<A>() == TypeId::of::<B>()
-}
-
-/// Moves `value` into type `U`, which the caller has checked is `T` itself.
-fn cast<T: 'static, U: 'static>(value: T) -> U {
-    let mut slot = Some(value);
-    (&mut slot as &mut dyn Any)
-        .downcast_mut::<Option<U>>()
-        .and_then(Option::take)
-        .expect("cast between different types: the caller checks the TypeId first")
 }
 
 fn flex_primitive<const D: usize>(t: Tensor<Flex, D>) -> FlexTensor {
@@ -465,6 +446,7 @@ fn centred_dot(dy: &[f32], x: &[f32], mean: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::backend::Autodiff;
     use burn::module::{Module, Param};
     use burn::nn::{GroupNormConfig, LayerNormConfig};
     use burn::tensor::{Distribution, ElementConversion};

@@ -26,6 +26,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
+use crate::policy::common::conv2d::conv2d;
 use crate::policy::common::norm::group_norm;
 
 pub use crate::policy::interface::PretrainedError;
@@ -85,10 +86,10 @@ impl<B: Backend> BasicBlock<B> {
     }
 
     fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let h = relu(group_norm(&self.bn1, self.conv1.forward(x.clone())));
-        let h = group_norm(&self.bn2, self.conv2.forward(h));
+        let h = relu(group_norm(&self.bn1, conv2d(&self.conv1, x.clone())));
+        let h = group_norm(&self.bn2, conv2d(&self.conv2, h));
         let res = match &self.downsample {
-            Some(d) => group_norm(&d.norm, d.conv.forward(x)),
+            Some(d) => group_norm(&d.norm, conv2d(&d.conv, x)),
             None => x,
         };
         relu(h + res)
@@ -138,7 +139,7 @@ impl<B: Backend> ResNetGn<B> {
     pub fn forward(&self, images: Tensor<B, 4>) -> Tensor<B, 2> {
         let mut x = self
             .pool
-            .forward(relu(group_norm(&self.bn1, self.conv1.forward(images))));
+            .forward(relu(group_norm(&self.bn1, conv2d(&self.conv1, images))));
         for block in &self.blocks {
             x = block.forward(x);
         }

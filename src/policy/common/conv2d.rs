@@ -1,0 +1,425 @@
+//! DP's 2-D convolutions (the ResNet image encoder) as one unfolded matrix and one GEMM per
+//! pass on the CPU backends.
+//!
+//! burn-flex 0.21 convolves each batch element's output in tiles of 512 pixels, gathering every
+//! tile's columns from a channels-last copy of the input pixel by pixel; for the ResNet's narrow
+//! layers (3 to 128 channels) that gather, not the arithmetic, is most of the time (22 % of a DP
+//! training step's samples, against 13 % in the GEMM kernel). Its backward runs the weight
+//! gradient as a convolution with the output gradient as a huge kernel and the input gradient as
+//! a transposed convolution. Here, on `Flex` and `Autodiff<Flex>`, the input is unfolded once
+//! into a `[c_in * kh * kw, batch * oh * ow]` matrix (row by row: one kernel tap of one channel
+//! for every output pixel, a strided copy of input rows), and the three products are whole-batch
+//! GEMMs: `y = W cols`, `dW = dy colsᵀ`, `dcols = Wᵀ dy`, the last folded back onto the input
+//! (each input plane summed by one task, in a fixed order). The backward unfolds the input again
+//! rather than keeping the matrix (the first layer's is 80 MB at batch 32).
+//!
+//! One group, dilation 1, explicit or valid padding and no bias, which is every convolution of
+//! the ResNet; anything else, and every other backend, runs burn's `Conv2d::forward`.
+
+use burn::backend::Flex;
+use burn::nn::conv::Conv2d;
+use burn::nn::PaddingConfig2d;
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::{FloatTensor, FloatTensorOps};
+use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::NoCheckpointing;
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
+use burn_flex::FlexTensor;
+use rayon::prelude::*;
+
+use super::specialize::{cast, is, CpuAutodiff};
+
+/// `conv.forward(x)` for `x` of shape `[batch, c_in, h, w]`, one GEMM per pass on the CPU.
+pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    let Some(geo) = Geometry::of(conv, x.dims()) else {
+        return conv.forward(x);
+    };
+    if x.dtype() != DType::F32 {
+        return conv.forward(x);
+    }
+    if is::<B, CpuAutodiff>() {
+        let x = cast::<_, Tensor<CpuAutodiff, 4>>(x)
+            .into_primitive()
+            .tensor();
+        let w = cast::<_, Tensor<CpuAutodiff, 4>>(conv.weight.val())
+            .into_primitive()
+            .tensor();
+        let out = conv_tracked(x, w, geo);
+        cast(Tensor::<CpuAutodiff, 4>::from_primitive(
+            TensorPrimitive::Float(out),
+        ))
+    } else if is::<B, Flex>() {
+        let x = cast::<_, Tensor<Flex, 4>>(x).into_primitive().tensor();
+        let w = cast::<_, Tensor<Flex, 4>>(conv.weight.val())
+            .into_primitive()
+            .tensor();
+        let out = forward(&x, &w, geo);
+        cast(Tensor::<Flex, 4>::from_primitive(TensorPrimitive::Float(
+            out,
+        )))
+    } else {
+        conv.forward(x)
+    }
+}
+
+/// The sizes of one convolution call.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    batch: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    kh: usize,
+    kw: usize,
+    stride: [usize; 2],
+    /// Padding above and left of the input (below and right only shorten the output).
+    pad: [usize; 2],
+    oh: usize,
+    ow: usize,
+}
+
+impl Geometry {
+    /// `None` for what the fused path does not cover (burn's forward handles it).
+    fn of<B: Backend>(conv: &Conv2d<B>, [batch, c_in, h, w]: [usize; 4]) -> Option<Self> {
+        if conv.groups != 1 || conv.dilation != [1, 1] || conv.bias.is_some() {
+            return None;
+        }
+        let (top, left, bottom, right) = match conv.padding {
+            PaddingConfig2d::Explicit(top, left, bottom, right) => (top, left, bottom, right),
+            PaddingConfig2d::Valid => (0, 0, 0, 0),
+            PaddingConfig2d::Same => return None,
+        };
+        let [c_out, wc_in, kh, kw] = conv.weight.shape().dims();
+        let [sh, sw] = conv.stride;
+        if wc_in != c_in || sh == 0 || sw == 0 || h + top + bottom < kh || w + left + right < kw {
+            // burn's forward reports the mismatch.
+            return None;
+        }
+        Some(Self {
+            batch,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh,
+            kw,
+            stride: [sh, sw],
+            pad: [top, left],
+            oh: (h + top + bottom - kh) / sh + 1,
+            ow: (w + left + right - kw) / sw + 1,
+        })
+    }
+
+    /// Rows of the unfolded matrix: one per (input channel, kernel row, kernel column).
+    fn taps(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+
+    /// Output pixels of one image.
+    fn pixels(&self) -> usize {
+        self.oh * self.ow
+    }
+
+    /// Columns of the unfolded matrix: every output pixel of the batch.
+    fn columns(&self) -> usize {
+        self.batch * self.pixels()
+    }
+
+    /// Input row of output row `o` under kernel row `k`, if inside the image.
+    fn input_row(&self, o: usize, k: usize) -> Option<usize> {
+        (o * self.stride[0] + k)
+            .checked_sub(self.pad[0])
+            .filter(|&i| i < self.h)
+    }
+
+    /// The output columns `lo..hi` whose input column under kernel column `k` is inside the
+    /// image; output column `o` reads input column `o * stride + k - pad`.
+    fn valid_columns(&self, k: usize) -> (usize, usize) {
+        let (s, p) = (self.stride[1], self.pad[1]);
+        let lo = p.saturating_sub(k).div_ceil(s);
+        let hi = if self.w + p > k {
+            (self.w + p - k).div_ceil(s).min(self.ow)
+        } else {
+            0
+        };
+        (lo.min(hi), hi)
+    }
+}
+
+fn from_vec(values: Vec<f32>, dims: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, Shape::from(dims.to_vec())))
+}
+
+/// `[c_in * kh * kw, batch * oh * ow]`: row `(c, i, j)` holds, for every output pixel, the input
+/// pixel kernel tap `(i, j)` of channel `c` reads (zero in the padding).
+fn unfold(x: &[f32], g: &Geometry) -> Vec<f32> {
+    let n = g.columns();
+    let mut cols = vec![0.0f32; g.taps() * n];
+    cols.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
+        let (c, i, j) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
+        let (lo, hi) = g.valid_columns(j);
+        for b in 0..g.batch {
+            let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
+            for o in 0..g.oh {
+                let Some(ih) = g.input_row(o, i) else {
+                    continue;
+                };
+                if lo == hi {
+                    continue;
+                }
+                let src = &plane[ih * g.w..][..g.w];
+                let dst = &mut row[(b * g.oh + o) * g.ow..][..g.ow];
+                let first = lo * g.stride[1] + j - g.pad[1];
+                if g.stride[1] == 1 {
+                    dst[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
+                } else {
+                    for (d, s) in dst[lo..hi]
+                        .iter_mut()
+                        .zip(src[first..].iter().step_by(g.stride[1]))
+                    {
+                        *d = *s;
+                    }
+                }
+            }
+        }
+    });
+    cols
+}
+
+/// The adjoint of [`unfold`]: each input pixel summed over the taps that read it. One task per
+/// input plane, taps in order, so the sums do not depend on the thread count.
+fn fold(cols: &[f32], g: &Geometry) -> Vec<f32> {
+    let n = g.columns();
+    let plane_len = g.h * g.w;
+    let mut x = vec![0.0f32; g.batch * g.c_in * plane_len];
+    x.par_chunks_mut(plane_len)
+        .enumerate()
+        .for_each(|(bc, plane)| {
+            let (b, c) = (bc / g.c_in, bc % g.c_in);
+            for i in 0..g.kh {
+                for j in 0..g.kw {
+                    let row = &cols[((c * g.kh + i) * g.kw + j) * n..][..n];
+                    let (lo, hi) = g.valid_columns(j);
+                    for o in 0..g.oh {
+                        let Some(ih) = g.input_row(o, i) else {
+                            continue;
+                        };
+                        if lo == hi {
+                            continue;
+                        }
+                        let src = &row[(b * g.oh + o) * g.ow..][..g.ow];
+                        let first = lo * g.stride[1] + j - g.pad[1];
+                        let dst = &mut plane[ih * g.w + first..];
+                        for (k, s) in src[lo..hi].iter().enumerate() {
+                            dst[k * g.stride[1]] += *s;
+                        }
+                    }
+                }
+            }
+        });
+    x
+}
+
+/// `[c_out, batch * pixels]` (the GEMM's layout) <-> `[batch, c_out, pixels]` (NCHW).
+fn channels_to_batch_major(y: &[f32], g: &Geometry) -> Vec<f32> {
+    let p = g.pixels();
+    let mut out = vec![0.0f32; y.len()];
+    out.par_chunks_mut(p).enumerate().for_each(|(bo, dst)| {
+        let (b, o) = (bo / g.c_out, bo % g.c_out);
+        dst.copy_from_slice(&y[o * g.columns() + b * p..][..p]);
+    });
+    out
+}
+
+fn batch_to_channels_major(y: &[f32], g: &Geometry) -> Vec<f32> {
+    let p = g.pixels();
+    let mut out = vec![0.0f32; y.len()];
+    out.par_chunks_mut(g.columns())
+        .enumerate()
+        .for_each(|(o, dst)| {
+            for (b, d) in dst.chunks_exact_mut(p).enumerate() {
+                d.copy_from_slice(&y[(b * g.c_out + o) * p..][..p]);
+            }
+        });
+    out
+}
+
+fn matmul(a: FlexTensor, b: FlexTensor) -> FlexTensor {
+    <Flex as FloatTensorOps<Flex>>::float_matmul(a, b)
+}
+
+fn weight_matrix(w: &FlexTensor, g: &Geometry) -> FlexTensor {
+    w.to_contiguous()
+        .reshape(Shape::from(vec![g.c_out, g.taps()]))
+}
+
+fn forward(x: &FlexTensor, w: &FlexTensor, g: Geometry) -> FlexTensor {
+    let x = x.to_contiguous();
+    let cols = from_vec(unfold(x.storage(), &g), &[g.taps(), g.columns()]);
+    let y = matmul(weight_matrix(w, &g), cols).to_contiguous();
+    from_vec(
+        channels_to_batch_major(y.storage(), &g),
+        &[g.batch, g.c_out, g.oh, g.ow],
+    )
+}
+
+/// The autodiff node: the input and weight are kept; the unfolded matrix is rebuilt.
+#[derive(Debug)]
+struct Conv2dBackward;
+
+impl Backward<Flex, 2> for Conv2dBackward {
+    type State = (FlexTensor, FlexTensor, Geometry);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        _checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_w] = ops.parents;
+        let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x, w, g) = ops.state;
+        let dy = from_vec(
+            batch_to_channels_major(dy.storage(), &g),
+            &[g.c_out, g.columns()],
+        );
+        if let Some(node) = node_w {
+            let x = x.to_contiguous();
+            let cols = from_vec(unfold(x.storage(), &g), &[g.taps(), g.columns()]);
+            let dw = matmul(dy.clone(), cols.transpose(0, 1))
+                .to_contiguous()
+                .reshape(Shape::from(vec![g.c_out, g.c_in, g.kh, g.kw]));
+            grads.register::<Flex>(node.id, dw);
+        }
+        if let Some(node) = node_x {
+            let dcols = matmul(weight_matrix(&w, &g).transpose(0, 1), dy).to_contiguous();
+            let dx = from_vec(fold(dcols.storage(), &g), &[g.batch, g.c_in, g.h, g.w]);
+            grads.register::<Flex>(node.id, dx);
+        }
+    }
+}
+
+fn conv_tracked(
+    x: FloatTensor<CpuAutodiff>,
+    w: FloatTensor<CpuAutodiff>,
+    g: Geometry,
+) -> FloatTensor<CpuAutodiff> {
+    let out = forward(&x.primitive, &w.primitive, g);
+    match Conv2dBackward
+        .prepare::<NoCheckpointing>([x.node.clone(), w.node.clone()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((x.primitive, w.primitive, g), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::Autodiff;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::{Distribution, ElementConversion};
+
+    type A = Autodiff<Flex>;
+
+    fn random<B: Backend, const D: usize>(shape: [usize; D], seed: u64) -> Tensor<B, D> {
+        B::seed(&Default::default(), seed);
+        Tensor::random(shape, Distribution::Normal(0.2, 1.3), &Default::default())
+    }
+
+    fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
+        (a - b).abs().max().into_scalar().elem::<f32>()
+    }
+
+    fn layer(cin: usize, cout: usize, k: usize, stride: usize, pad: [usize; 4]) -> Conv2d<A> {
+        A::seed(&Default::default(), 21);
+        Conv2dConfig::new([cin, cout], [k, k])
+            .with_stride([stride, stride])
+            .with_padding(PaddingConfig2d::Explicit(pad[0], pad[1], pad[2], pad[3]))
+            .with_bias(false)
+            .init(&Default::default())
+    }
+
+    /// Output, input gradient and weight gradient against burn's own convolution.
+    fn check(conv: &Conv2d<A>, x: Tensor<A, 4>) {
+        let x = x.require_grad();
+        let fused = conv2d(conv, x.clone());
+        let reference = conv.forward(x.clone());
+        assert_eq!(fused.dims(), reference.dims());
+        let dy = max_abs_diff(fused.clone(), reference.clone());
+        let w = random::<A, 4>(reference.dims(), 22);
+        let gf = (fused * w.clone()).sum().backward();
+        let gr = (reference * w).sum().backward();
+        let dx = max_abs_diff(x.grad(&gf).unwrap(), x.grad(&gr).unwrap());
+        let dw = max_abs_diff(
+            conv.weight.grad(&gf).unwrap(),
+            conv.weight.grad(&gr).unwrap(),
+        );
+        assert!(
+            dy < 1e-3 && dx < 1e-3 && dw < 1e-2,
+            "{:?}: {dy} {dx} {dw}",
+            x.dims()
+        );
+    }
+
+    #[test]
+    fn matches_burn_for_every_resnet_layer_shape() {
+        // The stem (7x7, stride 2, 3 channels), 3x3 blocks at strides 1 and 2, the 1x1
+        // stride-2 projection, odd sizes (the cpu profile's 91-pixel crops).
+        check(&layer(3, 8, 7, 2, [3, 3, 3, 3]), random([2, 3, 19, 17], 1));
+        check(&layer(8, 8, 3, 1, [1, 1, 1, 1]), random([3, 8, 9, 11], 2));
+        check(&layer(8, 16, 3, 2, [1, 1, 1, 1]), random([2, 8, 9, 10], 3));
+        check(&layer(8, 16, 1, 2, [0, 0, 0, 0]), random([2, 8, 7, 7], 4));
+    }
+
+    #[test]
+    fn asymmetric_padding_and_a_kernel_wider_than_the_padded_border() {
+        check(&layer(2, 3, 3, 2, [0, 2, 1, 0]), random([1, 2, 6, 5], 5));
+        check(&layer(2, 3, 5, 3, [2, 0, 0, 2]), random([2, 2, 8, 9], 6));
+    }
+
+    #[test]
+    fn inference_on_flex_matches_burn() {
+        Flex::seed(&Default::default(), 7);
+        let conv = Conv2dConfig::new([4, 6], [3, 3])
+            .with_stride([2, 2])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .with_bias(false)
+            .init::<Flex>(&Default::default());
+        let x = random::<Flex, 4>([2, 4, 13, 12], 8);
+        assert!(max_abs_diff(conv2d(&conv, x.clone()), conv.forward(x)) < 1e-4);
+    }
+
+    #[test]
+    fn a_convolution_with_bias_takes_burns_path_and_agrees() {
+        let conv = Conv2dConfig::new([2, 3], [3, 3]).init::<A>(&Default::default());
+        assert!(Geometry::of(&conv, [1, 2, 5, 5]).is_none());
+        let x = random::<A, 4>([1, 2, 5, 5], 9);
+        assert!(max_abs_diff(conv2d(&conv, x.clone()), conv.forward(x)) < 1e-6);
+    }
+
+    #[test]
+    fn gradients_do_not_depend_on_the_thread_count() {
+        let conv = layer(4, 8, 3, 2, [1, 1, 1, 1]);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let x = random::<A, 4>([4, 4, 21, 21], 10).require_grad();
+                let g = conv2d(&conv, x.clone()).powf_scalar(2.0).sum().backward();
+                (
+                    x.grad(&g).unwrap().into_data(),
+                    conv.weight.grad(&g).unwrap().into_data(),
+                )
+            })
+        };
+        assert_eq!(run(1), run(3));
+    }
+}

@@ -1,0 +1,27 @@
+//! Run-time specialisation on the CPU backends, for the fused kernels (`norm`, `conv2d`).
+//!
+//! Rust has no specialisation, and the models are generic over any burn backend: a fused CPU
+//! kernel recognises burn-flex (with or without autodiff) by its type at run time and moves the
+//! tensors into that concrete type through `Any`. No unsafe code, and no extra bound on the
+//! models' backend; every other backend (the GPU ones) runs burn's own operations.
+
+use std::any::{Any, TypeId};
+
+use burn::backend::{Autodiff, Flex};
+
+/// The CPU training backend.
+pub type CpuAutodiff = Autodiff<Flex>;
+
+/// Whether `A` and `B` are the same type.
+pub fn is<A: 'static, B: 'static>() -> bool {
+    TypeId::of::<A>() == TypeId::of::<B>()
+}
+
+/// Moves `value` into type `U`, which the caller has checked (with [`is`]) is `T` itself.
+pub fn cast<T: 'static, U: 'static>(value: T) -> U {
+    let mut slot = Some(value);
+    (&mut slot as &mut dyn Any)
+        .downcast_mut::<Option<U>>()
+        .and_then(Option::take)
+        .expect("cast between different types: the caller checks `is` first")
+}
