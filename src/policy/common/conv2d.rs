@@ -153,36 +153,98 @@ fn from_vec(values: Vec<f32>, dims: &[usize]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, Shape::from(dims.to_vec())))
 }
 
+/// Each input row split into its column-stride phases, `[phase 0 | phase 1 | ...]` (phase `p`
+/// holds columns `p, p + s, p + 2s, ...`): output column `o` under kernel column `k` reads
+/// column `o * s + k - pad`, so a tap's run of output columns reads one contiguous run of one
+/// phase. With stride 1 it is the row itself.
+struct Phases {
+    stride: usize,
+    /// Offset of each phase in a split row.
+    offsets: Vec<usize>,
+}
+
+impl Phases {
+    fn new(g: &Geometry) -> Self {
+        let s = g.stride[1];
+        let mut offsets = Vec::with_capacity(s);
+        let mut at = 0;
+        for p in 0..s {
+            offsets.push(at);
+            at += (g.w.saturating_sub(p)).div_ceil(s);
+        }
+        Self { stride: s, offsets }
+    }
+
+    /// Where input column `col` and the `len` columns `col + s, col + 2s, ...` after it lie in
+    /// a split row.
+    fn run(&self, col: usize, len: usize) -> std::ops::Range<usize> {
+        let start = self.offsets[col % self.stride] + col / self.stride;
+        start..start + len
+    }
+
+    /// Splits every row of `x` (rows of `w` values).
+    fn split(&self, x: &[f32], w: usize) -> Vec<f32> {
+        if self.stride == 1 {
+            return x.to_vec();
+        }
+        let mut out = vec![0.0f32; x.len()];
+        out.par_chunks_mut(w)
+            .zip(x.par_chunks(w))
+            .for_each(|(dst, src)| {
+                for (p, &at) in self.offsets.iter().enumerate() {
+                    for (d, v) in dst[at..]
+                        .iter_mut()
+                        .zip(src[p..].iter().step_by(self.stride))
+                    {
+                        *d = *v;
+                    }
+                }
+            });
+        out
+    }
+
+    /// The inverse of [`Phases::split`].
+    fn merge(&self, x: Vec<f32>, w: usize) -> Vec<f32> {
+        if self.stride == 1 {
+            return x;
+        }
+        let mut out = vec![0.0f32; x.len()];
+        out.par_chunks_mut(w)
+            .zip(x.par_chunks(w))
+            .for_each(|(dst, src)| {
+                for (p, &at) in self.offsets.iter().enumerate() {
+                    for (d, v) in dst[p..].iter_mut().step_by(self.stride).zip(&src[at..]) {
+                        *d = *v;
+                    }
+                }
+            });
+        out
+    }
+}
+
 /// `[c_in * kh * kw, batch * oh * ow]`: row `(c, i, j)` holds, for every output pixel, the input
 /// pixel kernel tap `(i, j)` of channel `c` reads (zero in the padding).
 fn unfold(x: &[f32], g: &Geometry) -> Vec<f32> {
     let n = g.columns();
+    let phases = Phases::new(g);
+    let x = phases.split(x, g.w);
     let mut cols = vec![0.0f32; g.taps() * n];
     cols.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
         let (c, i, j) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
         let (lo, hi) = g.valid_columns(j);
+        if lo == hi {
+            return;
+        }
+        let run = phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo);
         for b in 0..g.batch {
             let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
             for o in 0..g.oh {
                 let Some(ih) = g.input_row(o, i) else {
                     continue;
                 };
-                if lo == hi {
-                    continue;
-                }
                 let src = &plane[ih * g.w..][..g.w];
                 let dst = &mut row[(b * g.oh + o) * g.ow..][..g.ow];
-                let first = lo * g.stride[1] + j - g.pad[1];
-                if g.stride[1] == 1 {
-                    dst[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
-                } else {
-                    for (d, s) in dst[lo..hi]
-                        .iter_mut()
-                        .zip(src[first..].iter().step_by(g.stride[1]))
-                    {
-                        *d = *s;
-                    }
-                }
+                dst[lo..hi].copy_from_slice(&src[run.clone()]);
             }
         }
     });
@@ -194,6 +256,7 @@ fn unfold(x: &[f32], g: &Geometry) -> Vec<f32> {
 fn fold(cols: &[f32], g: &Geometry) -> Vec<f32> {
     let n = g.columns();
     let plane_len = g.h * g.w;
+    let phases = Phases::new(g);
     let mut x = vec![0.0f32; g.batch * g.c_in * plane_len];
     x.par_chunks_mut(plane_len)
         .enumerate()
@@ -201,26 +264,26 @@ fn fold(cols: &[f32], g: &Geometry) -> Vec<f32> {
             let (b, c) = (bc / g.c_in, bc % g.c_in);
             for i in 0..g.kh {
                 for j in 0..g.kw {
-                    let row = &cols[((c * g.kh + i) * g.kw + j) * n..][..n];
                     let (lo, hi) = g.valid_columns(j);
+                    if lo == hi {
+                        continue;
+                    }
+                    let run = phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo);
+                    let row = &cols[((c * g.kh + i) * g.kw + j) * n..][..n];
                     for o in 0..g.oh {
                         let Some(ih) = g.input_row(o, i) else {
                             continue;
                         };
-                        if lo == hi {
-                            continue;
-                        }
-                        let src = &row[(b * g.oh + o) * g.ow..][..g.ow];
-                        let first = lo * g.stride[1] + j - g.pad[1];
-                        let dst = &mut plane[ih * g.w + first..];
-                        for (k, s) in src[lo..hi].iter().enumerate() {
-                            dst[k * g.stride[1]] += *s;
+                        let src = &row[(b * g.oh + o) * g.ow..][lo..hi];
+                        let dst = &mut plane[ih * g.w..][run.clone()];
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d += *s;
                         }
                     }
                 }
             }
         });
-    x
+    phases.merge(x, g.w)
 }
 
 /// `[c_out, batch * pixels]` (the GEMM's layout) <-> `[batch, c_out, pixels]` (NCHW).
