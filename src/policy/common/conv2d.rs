@@ -16,6 +16,8 @@
 //! One group, dilation 1, explicit or valid padding and no bias, which is every convolution of
 //! the ResNet; anything else, and every other backend, runs burn's `Conv2d::forward`.
 
+use std::borrow::Cow;
+
 use burn::backend::Flex;
 use burn::nn::conv::Conv2d;
 use burn::nn::PaddingConfig2d;
@@ -182,10 +184,10 @@ impl Phases {
         start..start + len
     }
 
-    /// Splits every row of `x` (rows of `w` values).
-    fn split(&self, x: &[f32], w: usize) -> Vec<f32> {
+    /// Splits every row of `x` (rows of `w` values); with stride 1, `x` itself.
+    fn split<'a>(&self, x: &'a [f32], w: usize) -> Cow<'a, [f32]> {
         if self.stride == 1 {
-            return x.to_vec();
+            return Cow::Borrowed(x);
         }
         let mut out = vec![0.0f32; x.len()];
         out.par_chunks_mut(w)
@@ -200,7 +202,7 @@ impl Phases {
                     }
                 }
             });
-        out
+        Cow::Owned(out)
     }
 
     /// The inverse of [`Phases::split`].
