@@ -91,10 +91,10 @@ impl Gr1Transport for StandIn {
         }
         let v = value.map(|b| msgpack::decode(b).unwrap());
         if key == "gr/control/enable" {
-            s.enabled = v == Some(Value::str("ON"));
+            s.enabled = v == Some(Value::from("ON"));
         }
         s.calls.push((key.into(), v));
-        Ok(msgpack::encode(&Value::str("OK")))
+        Ok(msgpack::encode(&Value::from("OK")))
     }
 }
 
@@ -243,7 +243,7 @@ fn enable_sets_modes_and_gains_then_holds_the_measured_pose() {
     assert_eq!(&modes[12..], &[9.0; 20]);
     let sent = Gains::decode("gains", &msgpack::encode(g.calls[2].1.as_ref().unwrap())).unwrap();
     assert_eq!(sent, gains);
-    assert_eq!(g.calls[3].1, Some(Value::str("ON")));
+    assert_eq!(g.calls[3].1, Some(Value::from("ON")));
     // Before enabling, the measured pose was published as the target: enabling moves nothing.
     assert_eq!(g.commands.len(), 1);
     for i in 12..32 {
@@ -275,7 +275,7 @@ fn commands_are_radians_with_the_legs_echoed() {
     b.disable().unwrap();
     assert_eq!(
         s.0.lock().unwrap().calls.last().unwrap().1,
-        Some(Value::str("OFF"))
+        Some(Value::from("OFF"))
     );
     assert!(matches!(
         b.command_positions(&t),

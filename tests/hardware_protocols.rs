@@ -21,24 +21,24 @@ fn hex(s: &str) -> Vec<u8> {
 fn msgpack_scalars_use_the_smallest_encoding() {
     let cases: &[(Value, &str)] = &[
         (Value::Nil, "c0"),
-        (Value::Bool(false), "c2"),
-        (Value::Bool(true), "c3"),
-        (Value::Int(0), "00"),
-        (Value::Int(127), "7f"),
-        (Value::Int(128), "cc 80"),
-        (Value::Int(300), "cd 01 2c"),
-        (Value::Int(70000), "ce 00 01 11 70"),
-        (Value::Int(-1), "ff"),
-        (Value::Int(-32), "e0"),
-        (Value::Int(-33), "d0 df"),
-        (Value::Int(-40), "d0 d8"),
-        (Value::Int(-200), "d1 ff 38"),
+        (Value::Boolean(false), "c2"),
+        (Value::Boolean(true), "c3"),
+        (Value::from(0), "00"),
+        (Value::from(127), "7f"),
+        (Value::from(128), "cc 80"),
+        (Value::from(300), "cd 01 2c"),
+        (Value::from(70000), "ce 00 01 11 70"),
+        (Value::from(-1), "ff"),
+        (Value::from(-32), "e0"),
+        (Value::from(-33), "d0 df"),
+        (Value::from(-40), "d0 d8"),
+        (Value::from(-200), "d1 ff 38"),
         (Value::F64(0.5), "cb 3f e0 00 00 00 00 00 00"),
         (Value::F32(1.5), "ca 3f c0 00 00"),
-        (Value::str("ON"), "a2 4f 4e"),
-        (Value::str("OFF"), "a3 4f 46 46"),
-        (Value::Bin(vec![]), "c4 00"),
-        (Value::Bin(vec![1, 2]), "c4 02 01 02"),
+        (Value::from("ON"), "a2 4f 4e"),
+        (Value::from("OFF"), "a3 4f 46 46"),
+        (Value::Binary(vec![]), "c4 00"),
+        (Value::Binary(vec![1, 2]), "c4 02 01 02"),
     ];
     for (v, h) in cases {
         assert_eq!(msgpack::encode(v), hex(h), "{v:?}");
@@ -46,23 +46,23 @@ fn msgpack_scalars_use_the_smallest_encoding() {
     }
     // str8 from 32 bytes on.
     let long = "x".repeat(32);
-    let enc = msgpack::encode(&Value::str(&long));
+    let enc = msgpack::encode(&Value::from(long.as_str()));
     assert_eq!(&enc[..2], &[0xd9, 32]);
-    assert_eq!(msgpack::decode(&enc).unwrap(), Value::str(&long));
+    assert_eq!(msgpack::decode(&enc).unwrap(), Value::from(long.as_str()));
 }
 
 #[test]
 fn msgpack_map_and_array_golden() {
     // {"position": [0.5, 1, -1, 300, -40, true, nil]} as msgpack.packb writes it.
     let v = Value::Map(vec![(
-        Value::str("position"),
+        Value::from("position"),
         Value::Array(vec![
             Value::F64(0.5),
-            Value::Int(1),
-            Value::Int(-1),
-            Value::Int(300),
-            Value::Int(-40),
-            Value::Bool(true),
+            Value::from(1),
+            Value::from(-1),
+            Value::from(300),
+            Value::from(-40),
+            Value::Boolean(true),
             Value::Nil,
         ]),
     )]);
@@ -76,27 +76,38 @@ fn msgpack_map_and_array_golden() {
 
 #[test]
 fn msgpack_errors_name_the_byte() {
-    assert_eq!(
-        msgpack::decode(&hex("cb 3f e0")),
-        Err(MsgpackError::Truncated { at: 3, needed: 6 })
-    );
-    assert_eq!(
-        msgpack::decode(&hex("92 01 c1")),
-        Err(MsgpackError::Unsupported { at: 2, byte: 0xc1 })
-    );
+    use std::error::Error as _;
+    // A float64 cut after two of its eight bytes: the decoder stops at the end of the input.
+    let e = msgpack::decode(&hex("cb 3f e0")).unwrap_err();
+    assert!(matches!(e, MsgpackError::Decode { at: 3, .. }), "{e:?}");
+    assert!(e.to_string().contains("byte 3"), "{e}");
+    assert!(e.source().is_some(), "the decoder's reason is kept");
+    // 0xc1, the one reserved type byte, reads as nil (as rmpv decodes it); a joint vector
+    // holding it is refused by the number check, naming the element.
+    let v = msgpack::decode(&hex("92 01 c1")).unwrap();
+    let e = msgpack::to_f64_vec(&v).unwrap_err();
+    assert!(e.to_string().contains("element 1 is nil"), "{e}");
     assert_eq!(
         msgpack::decode(&hex("01 02")),
         Err(MsgpackError::Trailing { at: 1, extra: 1 })
     );
     assert_eq!(
         msgpack::decode(&hex("a2 ff fe")),
-        Err(MsgpackError::BadUtf8 { at: 0 })
+        Err(MsgpackError::BadUtf8 { bytes: 2 })
     );
+    // Nesting beyond the limit is refused, not recursed into.
     let deep = vec![0x91u8; 100];
+    let e = msgpack::decode(&deep).unwrap_err();
     assert!(matches!(
-        msgpack::decode(&deep),
-        Err(MsgpackError::TooDeep(_))
+        e,
+        MsgpackError::Decode {
+            source: rmpv::decode::Error::DepthLimitExceeded,
+            ..
+        }
     ));
+    // Well beyond the server's two levels is still fine.
+    let ok = [vec![0x91u8; 8], vec![0xc0]].concat();
+    assert!(msgpack::decode(&ok).is_ok());
 }
 
 /// `msgpack.packb(np.array([1.5, -2.0]))` after `msgpack_numpy.patch()`: bin keys, "<f8" as str,

@@ -273,7 +273,7 @@ impl Gr1Command {
 
 /// The `control/enable` query value.
 pub fn encode_enable(on: bool) -> Vec<u8> {
-    msgpack::encode(&Value::str(if on { "ON" } else { "OFF" }))
+    msgpack::encode(&Value::from(if on { "ON" } else { "OFF" }))
 }
 
 /// PD gains for the `control/gains` set query: a map of 32-arrays.
@@ -288,11 +288,11 @@ impl Gains {
     pub fn encode(&self) -> Vec<u8> {
         msgpack::encode(&Value::Map(vec![
             (
-                Value::str("pd_control_kp"),
+                Value::from("pd_control_kp"),
                 msgpack::ndarray_f64(&self.pd_control_kp),
             ),
             (
-                Value::str("pd_control_kd"),
+                Value::from("pd_control_kd"),
                 msgpack::ndarray_f64(&self.pd_control_kd),
             ),
         ]))
@@ -305,7 +305,7 @@ impl Gains {
         };
         let v = msgpack::decode(payload).map_err(wrap)?;
         let field = |name: &str| -> Result<Vec<f64>, Gr1ProtocolError> {
-            let x = v.get(name).ok_or_else(|| Gr1ProtocolError::Reply {
+            let x = msgpack::get(&v, name).ok_or_else(|| Gr1ProtocolError::Reply {
                 service: service.into(),
                 reply: format!("no `{name}` in the gains map"),
             })?;
@@ -322,7 +322,7 @@ impl Gains {
 pub fn encode_modes(upper: ControlMode) -> Vec<u8> {
     let modes = (0..ROBOT_JOINTS)
         .map(|i| {
-            Value::Int(if is_leg(i) {
+            Value::from(if is_leg(i) {
                 ControlMode::None as i64
             } else {
                 upper as i64

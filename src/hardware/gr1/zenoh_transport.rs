@@ -187,11 +187,11 @@ impl StandInServer {
                         .and_then(|v| msgpack::decode(&v.payload.contiguous()).ok());
                     if let Ok(mut l) = log.lock() {
                         if k == enable_key {
-                            l.enabled = value == Some(Msg::str("ON"));
+                            l.enabled = value == Some(Msg::from("ON"));
                         }
                         l.calls.push((k.clone(), value));
                     }
-                    let reply = msgpack::encode(&Msg::str("OK"));
+                    let reply = msgpack::encode(&Msg::from("OK"));
                     let _ = query
                         .reply(Ok(Sample::new(query.key_expr().clone(), reply)))
                         .res();
