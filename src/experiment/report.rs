@@ -380,7 +380,8 @@ pub fn write_report(
             &groups_ref,
             &legend,
             1.0,
-        );
+        )
+        .map_err(|e| ExperimentError::file(&charts.join(&file), e))?;
         let path = charts.join(&file);
         std::fs::create_dir_all(&charts).map_err(|e| ExperimentError::file(&charts, e))?;
         crate::sensor::output::write_rgb_png(&path, w, h, &img)
@@ -531,15 +532,16 @@ pub fn write_report(
 /// (with its interval as light lines) against the samples its policies trained on; the control
 /// rows as horizontal lines across the range.
 fn learning_curve_chart(plan: &Plan, c: &Collected, path: &Path) -> Result<(), ExperimentError> {
-    use crate::util::chart::{line_chart, Series};
-    /// A polyline and its colour.
-    type Line = (Vec<(f64, f64)>, [u8; 3]);
-    /// One curve: the rate, its interval's lower and upper ends, and its colour.
+    use crate::util::chart::{line_chart, Axes, Series};
+    /// A polyline, its colour and its legend entry.
+    type Line = (Vec<(f64, f64)>, [u8; 3], Option<String>);
+    /// One curve: the rate, its interval's lower and upper ends, its colour and name.
     struct Curve {
         mean: Vec<(f64, f64)>,
         lo: Vec<(f64, f64)>,
         hi: Vec<(f64, f64)>,
         color: [u8; 3],
+        name: String,
     }
     /// A point: samples, rate and its interval.
     type Point = (f64, f64, Option<(f64, f64)>);
@@ -583,6 +585,7 @@ fn learning_curve_chart(plan: &Plan, c: &Collected, path: &Path) -> Result<(), E
                     .map(|p| (p.0, p.2.map_or(p.1, |i| i.1)))
                     .collect(),
                 color,
+                name: format!("{} {}", m.name, s.name),
             });
         }
     }
@@ -598,12 +601,13 @@ fn learning_curve_chart(plan: &Plan, c: &Collected, path: &Path) -> Result<(), E
         lo,
         hi,
         color,
+        name,
     } in curves
     {
         let light = color.map(|v| ((v as u16 + 2 * 255) / 3) as u8);
-        flat.push((lo, light));
-        flat.push((hi, light));
-        flat.push((mean, color));
+        flat.push((lo, light, None));
+        flat.push((hi, light, None));
+        flat.push((mean, color, Some(name)));
     }
     if x0.is_finite() {
         for e in c.entries.iter().filter(|e| e.control && e.finished > 0) {
@@ -612,23 +616,35 @@ fn learning_curve_chart(plan: &Plan, c: &Collected, path: &Path) -> Result<(), E
             } else {
                 [150, 150, 150]
             };
-            flat.push((vec![(x0, e.pooled_rate), (x1, e.pooled_rate)], color));
+            flat.push((
+                vec![(x0, e.pooled_rate), (x1, e.pooled_rate)],
+                color,
+                Some(format!("{} {}", e.method, e.setting)),
+            ));
         }
     }
     // Fixes the y axis to [0, 1].
     flat.push((
         vec![(x0.min(0.0), 0.0), (x0.min(0.0), 1.0)],
         [255, 255, 255],
+        None,
     ));
     let series: Vec<Series<'_>> = flat
         .iter()
-        .map(|(points, color)| Series {
+        .map(|(points, color, name)| Series {
             points,
             color: *color,
+            label: name.as_deref(),
         })
         .collect();
     let (w, h) = (900u32, 460u32);
-    let img = line_chart(w, h, &series, false);
+    let axes = Axes {
+        title: "success rate against training samples (light: 95 % interval)",
+        x: "training samples",
+        y: "success rate",
+        log_y: false,
+    };
+    let img = line_chart(w, h, &axes, &series).map_err(|e| ExperimentError::file(path, e))?;
     crate::sensor::output::write_rgb_png(path, w, h, &img)
         .map_err(|e| ExperimentError::file(path, e))
 }

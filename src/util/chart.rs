@@ -1,67 +1,19 @@
-//! Small PNG line charts (loss curves, success rates) drawn directly into an RGB buffer, with a
-//! 3x5 bitmap font for the axis numbers. Enough for a run directory's pictures without a plotting
-//! stack; the numbers in the JSON files stay the reference.
+//! The harness's PNG charts (loss curves, learning curves, success-rate bars), drawn with
+//! `plotters` into an RGB buffer that the caller writes with the project's PNG writer.
+//!
+//! Text is set in DejaVu Sans, embedded in the binary (`assets/fonts`, its licence beside it) and
+//! rendered by `ab_glyph`, so a chart looks the same on every machine and needs no system fonts.
+//! The numbers in the JSON and CSV files stay the reference; the charts are for reading.
 
-/// One curve: points (x, y) and its colour.
-pub struct Series<'a> {
-    pub points: &'a [(f64, f64)],
-    pub color: [u8; 3],
-}
+use std::sync::OnceLock;
 
-/// 3x5 glyphs for digits, '.', '-', 'e', each row 3 bits (MSB left).
-fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        'e' => [0, 7, 7, 4, 7],
-        'A' => [2, 5, 7, 5, 5],
-        'B' => [6, 5, 6, 5, 6],
-        'C' => [3, 4, 4, 4, 3],
-        'D' => [6, 5, 5, 5, 6],
-        'E' => [7, 4, 6, 4, 7],
-        'F' => [7, 4, 6, 4, 4],
-        'G' => [3, 4, 5, 5, 3],
-        'H' => [5, 5, 7, 5, 5],
-        'I' => [7, 2, 2, 2, 7],
-        'J' => [1, 1, 1, 5, 2],
-        'K' => [5, 5, 6, 5, 5],
-        'L' => [4, 4, 4, 4, 7],
-        'M' => [5, 7, 7, 5, 5],
-        'N' => [6, 5, 5, 5, 5],
-        'O' => [2, 5, 5, 5, 2],
-        'P' => [6, 5, 6, 4, 4],
-        'Q' => [2, 5, 5, 6, 3],
-        'R' => [6, 5, 6, 5, 5],
-        'S' => [3, 4, 2, 1, 6],
-        'T' => [7, 2, 2, 2, 2],
-        'U' => [5, 5, 5, 5, 7],
-        'V' => [5, 5, 5, 5, 2],
-        'W' => [5, 5, 7, 7, 5],
-        'X' => [5, 5, 2, 5, 5],
-        'Y' => [5, 5, 2, 2, 2],
-        'Z' => [7, 1, 2, 4, 7],
-        '/' => [1, 1, 2, 4, 4],
-        '(' => [2, 4, 4, 4, 2],
-        ')' => [2, 1, 1, 1, 2],
-        '+' => [0, 2, 7, 2, 0],
-        '&' => [2, 5, 2, 5, 3],
-        '_' => [0, 0, 0, 0, 7],
-        ':' => [0, 2, 0, 2, 0],
-        '%' => [5, 1, 2, 4, 5],
-        '=' => [0, 7, 0, 7, 0],
-        _ => return None,
-    })
-}
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::{register_font, FontStyle};
+
+/// The embedded font and the family name charts ask for.
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+const FAMILY: &str = "sans-serif";
 
 /// Distinct colours for bars and curves, in order.
 pub const PALETTE: [[u8; 3]; 8] = [
@@ -75,133 +27,191 @@ pub const PALETTE: [[u8; 3]; 8] = [
     [127, 127, 127],
 ];
 
-struct Canvas {
-    w: usize,
-    h: usize,
-    px: Vec<[u8; 3]>,
+#[derive(Debug, thiserror::Error)]
+pub enum ChartError {
+    #[error("chart: the embedded font does not load")]
+    Font,
+    #[error("chart: drawing failed")]
+    Draw(#[source] Box<dyn std::error::Error + Send + Sync>),
 }
 
-impl Canvas {
-    fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
-            self.px[y as usize * self.w + x as usize] = c;
-        }
-    }
+fn draw_err<E: std::error::Error + Send + Sync + 'static>(e: E) -> ChartError {
+    ChartError::Draw(Box::new(e))
+}
 
-    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3]) {
-        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
-        for i in 0..=n {
-            let t = i as f64 / n as f64;
-            let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
-            self.set(x.round() as i64, y.round() as i64, c);
-            self.set(x.round() as i64, y.round() as i64 + 1, c);
-        }
-    }
+fn font() -> Result<(), ChartError> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| register_font(FAMILY, FontStyle::Normal, FONT).is_ok())
+        .then_some(())
+        .ok_or(ChartError::Font)
+}
 
-    fn rect(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, c: [u8; 3]) {
-        for y in y0.min(y1).round() as i64..=y0.max(y1).round() as i64 {
-            for x in x0.min(x1).round() as i64..=x0.max(x1).round() as i64 {
-                self.set(x, y, c);
-            }
-        }
-    }
+/// plotters' flat RGB buffer as the pixel triples `sensor::output::write_rgb_png` takes.
+fn triples(buf: &[u8]) -> Vec<[u8; 3]> {
+    buf.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
+}
 
-    /// Text at scale 2 with its top-left corner at (x, y).
-    fn text(&mut self, x: i64, y: i64, s: &str, c: [u8; 3]) {
-        for (k, ch) in s.chars().enumerate() {
-            if let Some(g) = glyph(ch) {
-                for (r, bits) in g.iter().enumerate() {
-                    for col in 0..3 {
-                        if bits & (4 >> col) != 0 {
-                            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                                self.set(x + k as i64 * 8 + col * 2 + dx, y + r as i64 * 2 + dy, c);
-                            }
-                        }
-                    }
-                }
-            }
-        }
+fn rgb(c: [u8; 3]) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+/// The legend column's width: none without entries.
+fn legend_width(width: u32, entries: usize) -> u32 {
+    if entries == 0 {
+        0
+    } else {
+        220.min(width / 3)
     }
 }
 
-fn label(v: f64) -> String {
-    if v.fract() == 0.0 && v.abs() < 1e7 {
+fn legend_text<DB: DrawingBackend>(
+    side: &DrawingArea<DB, plotters::coord::Shift>,
+    name: &str,
+    y: i32,
+) -> Result<(), ChartError>
+where
+    DB::ErrorType: 'static,
+{
+    let style = (FAMILY, 13).into_font().color(&RGBColor(60, 60, 60));
+    side.draw(&Text::new(name.to_string(), (30, y - 1), style))
+        .map_err(draw_err)
+}
+
+/// An axis number, short: integers as they are, small or large values in exponent form.
+fn number(v: f64) -> String {
+    if v == 0.0 {
+        "0".into()
+    } else if v.fract() == 0.0 && v.abs() < 1e7 {
         format!("{v:.0}")
-    } else if v != 0.0 && (v.abs() < 1e-2 || v.abs() >= 1e4) {
+    } else if v.abs() < 1e-2 || v.abs() >= 1e5 {
         format!("{v:.1e}")
     } else if v.abs() >= 100.0 {
         format!("{v:.0}")
     } else {
-        format!("{v:.3}")
+        // At most three decimals, trailing zeros dropped (0.7, not 0.7000000001).
+        let s = format!("{v:.3}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
     }
 }
 
-/// Renders series into a `width` x `height` RGB image; `log_y` plots log10(y) (non-positive y
-/// are skipped). Axis ends are labelled with their values.
-pub fn line_chart(width: u32, height: u32, series: &[Series<'_>], log_y: bool) -> Vec<[u8; 3]> {
-    let (w, h) = (width as usize, height as usize);
-    let mut c = Canvas {
-        w,
-        h,
-        px: vec![[255, 255, 255]; w * h],
-    };
-    let tf = |y: f64| if log_y { y.log10() } else { y };
-    let pts: Vec<(f64, f64)> = series
+/// One curve: points (x, y), its colour, and its legend entry (none: not in the legend).
+pub struct Series<'a> {
+    pub points: &'a [(f64, f64)],
+    pub color: [u8; 3],
+    pub label: Option<&'a str>,
+}
+
+/// A line chart's title, axis names and scale.
+pub struct Axes<'a> {
+    pub title: &'a str,
+    pub x: &'a str,
+    pub y: &'a str,
+    /// A logarithmic y axis (non-positive y are left out).
+    pub log_y: bool,
+}
+
+/// Renders `series` into a `width` x `height` RGB image (row-major).
+/// Non-finite points are left out; with no point left the axes are drawn on [0, 1].
+pub fn line_chart(
+    width: u32,
+    height: u32,
+    axes: &Axes<'_>,
+    series: &[Series<'_>],
+) -> Result<Vec<[u8; 3]>, ChartError> {
+    font()?;
+    let keep = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!axes.log_y || y > 0.0);
+    let curves: Vec<(Vec<(f64, f64)>, &Series<'_>)> = series
         .iter()
-        .flat_map(|s| s.points.iter().copied())
-        .filter(|&(x, y)| x.is_finite() && y.is_finite() && (!log_y || y > 0.0))
+        .map(|s| (s.points.iter().copied().filter(keep).collect(), s))
         .collect();
-    let (l, r, t, b) = (70.0, w as f64 - 20.0, 20.0, h as f64 - 40.0);
-    let axis = [60, 60, 60];
-    c.line((l, b), (r, b), axis);
-    c.line((l, t), (l, b), axis);
-    if pts.is_empty() {
-        return c.px;
-    }
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in &pts {
-        x0 = x0.min(x);
-        x1 = x1.max(x);
-        y0 = y0.min(tf(y));
-        y1 = y1.max(tf(y));
+    let all = || curves.iter().flat_map(|(p, _)| p.iter());
+    let (mut x0, mut x1) = all().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (mut y0, mut y1) = all().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    if x0 > x1 {
+        (x0, x1, y0, y1) = (0.0, 1.0, if axes.log_y { 0.1 } else { 0.0 }, 1.0);
     }
     if x1 <= x0 {
         x1 = x0 + 1.0;
     }
-    if y1 <= y0 {
-        y1 = y0 + 1.0;
+    if axes.log_y {
+        // A decade's margin each side of a flat curve; otherwise a little headroom.
+        (y0, y1) = if y1 <= y0 {
+            (y0 / 10.0, y1 * 10.0)
+        } else {
+            (y0 / 1.2, y1 * 1.2)
+        };
+    } else {
+        let pad = if y1 > y0 { 0.05 * (y1 - y0) } else { 0.5 };
+        (y0, y1) = (y0 - pad, y1 + pad);
     }
-    let px = |x: f64| l + (x - x0) / (x1 - x0) * (r - l);
-    let py = |y: f64| b - (tf(y) - y0) / (y1 - y0) * (b - t);
-    for k in 1..5 {
-        let yy = t + (b - t) * k as f64 / 5.0;
-        c.line((l + 1.0, yy), (r, yy), [230, 230, 230]);
-    }
-    for s in series {
-        let good: Vec<(f64, f64)> = s
-            .points
-            .iter()
-            .copied()
-            .filter(|&(x, y)| x.is_finite() && y.is_finite() && (!log_y || y > 0.0))
-            .collect();
-        for p in good.windows(2) {
-            c.line((px(p[0].0), py(p[0].1)), (px(p[1].0), py(p[1].1)), s.color);
+    let names: Vec<(&str, RGBColor)> = curves
+        .iter()
+        .filter_map(|(_, s)| Some((s.label?, rgb(s.color))))
+        .collect();
+    let mut buf = vec![255u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        let body = root.titled(axes.title, (FAMILY, 18)).map_err(draw_err)?;
+        let (plot, side) = body.split_horizontally(width - legend_width(width, names.len()));
+        let mut builder = ChartBuilder::on(&plot);
+        builder
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(64);
+        macro_rules! draw {
+            ($chart:expr) => {{
+                let mut chart = $chart;
+                chart
+                    .configure_mesh()
+                    .x_desc(axes.x)
+                    .y_desc(axes.y)
+                    .x_label_formatter(&|v| number(*v))
+                    .y_label_formatter(&|v| number(*v))
+                    .label_style((FAMILY, 13))
+                    .light_line_style(WHITE)
+                    .draw()
+                    .map_err(draw_err)?;
+                for (points, s) in &curves {
+                    let color = rgb(s.color);
+                    if points.len() == 1 {
+                        chart.draw_series(std::iter::once(Circle::new(
+                            points[0],
+                            3,
+                            color.filled(),
+                        )))
+                    } else {
+                        chart.draw_series(LineSeries::new(
+                            points.iter().copied(),
+                            color.stroke_width(2),
+                        ))
+                    }
+                    .map_err(draw_err)?;
+                }
+            }};
         }
-        if good.len() == 1 {
-            c.line(
-                (px(good[0].0) - 2.0, py(good[0].1)),
-                (px(good[0].0) + 2.0, py(good[0].1)),
-                s.color,
-            );
+        if axes.log_y {
+            draw!(builder
+                .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+                .map_err(draw_err)?);
+        } else {
+            draw!(builder
+                .build_cartesian_2d(x0..x1, y0..y1)
+                .map_err(draw_err)?);
         }
+        for (i, (name, color)) in names.iter().enumerate() {
+            let y = 12 + 22 * i as i32;
+            side.draw(&PathElement::new(
+                vec![(6, y + 6), (24, y + 6)],
+                color.stroke_width(3),
+            ))
+            .map_err(draw_err)?;
+            legend_text(&side, name, y)?;
+        }
+        root.present().map_err(draw_err)?;
     }
-    let ylab = |v: f64| label(if log_y { 10f64.powf(v) } else { v });
-    c.text(4, t as i64 - 4, &ylab(y1), axis);
-    c.text(4, b as i64 - 8, &ylab(y0), axis);
-    c.text(l as i64, b as i64 + 10, &label(x0), axis);
-    let xl = label(x1);
-    c.text(r as i64 - 8 * xl.len() as i64, b as i64 + 10, &xl, axis);
-    c.px
+    Ok(triples(&buf))
 }
 
 /// One bar: a value, an optional interval drawn as a whisker, and an optional reference value
@@ -219,8 +229,8 @@ pub struct BarGroup<'a> {
     pub bars: Vec<Option<Bar>>,
 }
 
-/// A grouped bar chart on [0, `y_max`]: a title, one cluster per group, a legend with one colour
-/// per bar position (from [`PALETTE`]). Text is drawn upper-case with the bitmap font.
+/// A grouped bar chart on [0, `y_max`]: a title, one cluster per group, a legend to the right
+/// with one colour per bar position (from [`PALETTE`]); RGB, row-major.
 pub fn bar_chart(
     width: u32,
     height: u32,
@@ -228,69 +238,201 @@ pub fn bar_chart(
     groups: &[BarGroup<'_>],
     legend: &[&str],
     y_max: f64,
-) -> Vec<[u8; 3]> {
-    let (w, h) = (width as usize, height as usize);
-    let mut c = Canvas {
-        w,
-        h,
-        px: vec![[255, 255, 255]; w * h],
-    };
-    let axis = [60, 60, 60];
-    let legend_rows = legend.len().div_ceil(3).max(1) as f64;
-    let (l, r, t, b) = (
-        60.0,
-        w as f64 - 20.0,
-        40.0,
-        h as f64 - 40.0 - 18.0 * legend_rows,
-    );
-    c.text(l as i64, 10, &title.to_uppercase(), axis);
+) -> Result<Vec<[u8; 3]>, ChartError> {
+    font()?;
     let y_max = if y_max > 0.0 { y_max } else { 1.0 };
-    let py = |v: f64| b - (v.clamp(0.0, y_max) / y_max) * (b - t);
-    for k in 0..=4 {
-        let v = y_max * k as f64 / 4.0;
-        let yy = py(v);
-        if k > 0 {
-            c.line((l + 1.0, yy), (r, yy), [230, 230, 230]);
+    let n = groups.len().max(1);
+    let per_group = legend
+        .len()
+        .max(groups.iter().map(|g| g.bars.len()).max().unwrap_or(0))
+        .max(1);
+    // Bars share the middle 80 % of their group's unit interval [i, i + 1).
+    let bw = 0.8 / per_group as f64;
+    let axis = RGBColor(60, 60, 60);
+    let mut buf = vec![255u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        // The title across the whole image, the legend in a column right of the plot.
+        let body = root.titled(title, (FAMILY, 18)).map_err(draw_err)?;
+        let (plot, side) = body.split_horizontally(width - legend_width(width, legend.len()));
+        let mut chart = ChartBuilder::on(&plot)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..n as f64, 0.0..y_max)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_label_formatter(&|_| String::new())
+            .y_label_formatter(&|v| number(*v))
+            .light_line_style(WHITE)
+            .label_style((FAMILY, 13))
+            .y_desc("success rate")
+            .draw()
+            .map_err(draw_err)?;
+        // Group names under their groups' centres (a numeric axis has no category labels).
+        let label_style = (FAMILY, 13)
+            .into_font()
+            .color(&axis)
+            .pos(Pos::new(HPos::Center, VPos::Top));
+        for (gi, g) in groups.iter().enumerate() {
+            let (x, y) = chart.backend_coord(&(gi as f64 + 0.5, 0.0));
+            root.draw(&Text::new(
+                g.label.to_string(),
+                (x, y + 10),
+                label_style.clone(),
+            ))
+            .map_err(draw_err)?;
         }
-        c.text(4, yy as i64 - 5, &label(v), axis);
-    }
-    c.line((l, b), (r, b), axis);
-    c.line((l, t), (l, b), axis);
-    let n = groups.len().max(1) as f64;
-    let slot = (r - l) / n;
-    let bars = legend.len().max(1) as f64;
-    let bw = (slot * 0.8 / bars).max(1.0);
-    for (gi, g) in groups.iter().enumerate() {
-        let x0 = l + slot * gi as f64 + slot * 0.1;
-        for (bi, bar) in g.bars.iter().enumerate() {
-            let Some(bar) = bar else { continue };
-            let bx = x0 + bw * bi as f64;
-            let colour = PALETTE[bi % PALETTE.len()];
-            if bar.value > 0.0 {
-                c.rect(bx + 1.0, py(bar.value), bx + bw - 2.0, b - 1.0, colour);
-            } else {
-                c.rect(bx + 1.0, b - 2.0, bx + bw - 2.0, b - 1.0, colour);
-            }
-            let mid = bx + bw / 2.0 - 0.5;
-            if let Some((lo, hi)) = bar.interval {
-                c.line((mid, py(lo)), (mid, py(hi)), axis);
-                c.line((mid - 3.0, py(lo)), (mid + 3.0, py(lo)), axis);
-                c.line((mid - 3.0, py(hi)), (mid + 3.0, py(hi)), axis);
-            }
-            if let Some(v) = bar.reference {
-                c.rect(bx, py(v) - 1.0, bx + bw - 1.0, py(v) + 1.0, [0, 0, 0]);
+        // A zero-height bar keeps a sliver so that "measured, zero" differs from "not run".
+        let sliver = y_max / 150.0;
+        for (gi, g) in groups.iter().enumerate() {
+            for (bi, bar) in g.bars.iter().enumerate() {
+                let Some(bar) = bar else { continue };
+                let left = gi as f64 + 0.1 + bw * bi as f64;
+                let (l, r) = (left + bw * 0.06, left + bw * 0.94);
+                let colour = rgb(PALETTE[bi % PALETTE.len()]);
+                let top = bar.value.clamp(0.0, y_max).max(sliver);
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(l, 0.0), (r, top)],
+                        colour.filled(),
+                    )))
+                    .map_err(draw_err)?;
+                let (mid, cap) = ((l + r) / 2.0, bw * 0.2);
+                if let Some((lo, hi)) = bar.interval {
+                    let (lo, hi) = (lo.clamp(0.0, y_max), hi.clamp(0.0, y_max));
+                    let whisker = [
+                        vec![(mid, lo), (mid, hi)],
+                        vec![(mid - cap, lo), (mid + cap, lo)],
+                        vec![(mid - cap, hi), (mid + cap, hi)],
+                    ];
+                    chart
+                        .draw_series(whisker.into_iter().map(|p| PathElement::new(p, axis)))
+                        .map_err(draw_err)?;
+                }
+                if let Some(v) = bar.reference {
+                    let v = v.clamp(0.0, y_max);
+                    chart
+                        .draw_series(std::iter::once(PathElement::new(
+                            vec![(left, v), (left + bw, v)],
+                            BLACK.stroke_width(3),
+                        )))
+                        .map_err(draw_err)?;
+                }
             }
         }
-        let text = g.label.to_uppercase();
-        let tx = l + slot * (gi as f64 + 0.5) - 4.0 * text.len() as f64;
-        c.text(tx as i64, b as i64 + 8, &text, axis);
+        for (i, name) in legend.iter().enumerate() {
+            let y = 12 + 22 * i as i32;
+            let colour = rgb(PALETTE[i % PALETTE.len()]);
+            side.draw(&Rectangle::new([(8, y), (22, y + 12)], colour.filled()))
+                .map_err(draw_err)?;
+            legend_text(&side, name, y)?;
+        }
+        root.present().map_err(draw_err)?;
     }
-    for (i, name) in legend.iter().enumerate() {
-        let (col, row) = ((i % 3) as f64, (i / 3) as f64);
-        let x = l + col * (r - l) / 3.0;
-        let y = b + 30.0 + row * 18.0;
-        c.rect(x, y, x + 12.0, y + 10.0, PALETTE[i % PALETTE.len()]);
-        c.text(x as i64 + 18, y as i64, &name.to_uppercase(), axis);
+    Ok(triples(&buf))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const RED: [u8; 3] = [200, 40, 40];
+
+    /// Pixels of exactly colour `c`.
+    fn count(img: &[[u8; 3]], c: [u8; 3]) -> usize {
+        img.iter().filter(|p| **p == c).count()
     }
-    c.px
+
+    fn axes(log_y: bool) -> Axes<'static> {
+        Axes {
+            title: "loss",
+            x: "step",
+            y: "loss",
+            log_y,
+        }
+    }
+
+    #[test]
+    fn a_curve_is_drawn_in_its_colour_and_text_is_rendered() {
+        let points: Vec<(f64, f64)> = (1..50).map(|i| (i as f64, 1.0 / i as f64)).collect();
+        for log_y in [false, true] {
+            let s = [Series {
+                points: &points,
+                color: RED,
+                label: Some("loss"),
+            }];
+            let img = line_chart(400, 300, &axes(log_y), &s).unwrap();
+            assert_eq!(img.len(), 400 * 300);
+            assert!(count(&img, RED) > 200, "log_y {log_y}: the curve is drawn");
+            // Antialiased glyphs give grey levels that are neither white nor the axis colour.
+            let greys = img
+                .iter()
+                .filter(|p| p[0] == p[1] && p[1] == p[2] && p[0] > 40 && p[0] < 220)
+                .count();
+            assert!(greys > 50, "text is rendered");
+        }
+    }
+
+    #[test]
+    fn nothing_drawable_gives_empty_axes_not_an_error() {
+        let points = [(f64::NAN, 1.0), (1.0, -2.0)];
+        let s = [Series {
+            points: &points,
+            color: RED,
+            label: None,
+        }];
+        let img = line_chart(300, 200, &axes(true), &s).unwrap();
+        assert_eq!(count(&img, RED), 0);
+        let img = line_chart(300, 200, &axes(false), &[]).unwrap();
+        assert_eq!(img.len(), 300 * 200);
+    }
+
+    #[test]
+    fn bar_heights_follow_their_values() {
+        let bar = |value| {
+            Some(Bar {
+                value,
+                interval: Some((value * 0.5, (value * 1.5).min(1.0))),
+                reference: Some(0.5),
+            })
+        };
+        let groups = [
+            BarGroup {
+                label: "1st-1",
+                bars: vec![bar(1.0), bar(0.0)],
+            },
+            BarGroup {
+                label: "3rd-1",
+                bars: vec![bar(0.25), None],
+            },
+        ];
+        let img = bar_chart(600, 400, "success", &groups, &["iDP3", "DP"], 1.0).unwrap();
+        let blue = count(&img, PALETTE[0]);
+        let orange = count(&img, PALETTE[1]);
+        // The 1.0 and 0.25 bars of the first colour dwarf the zero-height one of the second
+        // (which keeps a sliver, and its legend swatch).
+        assert!(blue > 10 * orange, "{blue} vs {orange}");
+        assert!(orange > 0);
+        let tall_only = [BarGroup {
+            label: "a",
+            bars: vec![bar(1.0)],
+        }];
+        let short_only = [BarGroup {
+            label: "a",
+            bars: vec![bar(0.2)],
+        }];
+        let tall = count(
+            &bar_chart(600, 400, "t", &tall_only, &["x"], 1.0).unwrap(),
+            PALETTE[0],
+        );
+        let short = count(
+            &bar_chart(600, 400, "t", &short_only, &["x"], 1.0).unwrap(),
+            PALETTE[0],
+        );
+        assert!(tall > 3 * short, "{tall} vs {short}");
+    }
 }

@@ -409,15 +409,19 @@ pub fn write_loss_curve(metrics: &Path, png: &Path) -> Result<(), PolicyError> {
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .filter_map(|v| Some((v["step"].as_f64()?, v["loss"].as_f64()?)))
         .collect();
-    let img = crate::util::chart::line_chart(
-        640,
-        400,
-        &[crate::util::chart::Series {
-            points: &points,
-            color: [200, 40, 40],
-        }],
-        true,
-    );
+    use crate::util::chart::{line_chart, Axes, Series};
+    let axes = Axes {
+        title: "training loss",
+        x: "optimizer step",
+        y: "loss (log scale)",
+        log_y: true,
+    };
+    let series = [Series {
+        points: &points,
+        color: [200, 40, 40],
+        label: None,
+    }];
+    let img = line_chart(640, 400, &axes, &series).map_err(|e| io(png, e))?;
     crate::sensor::output::write_rgb_png(png, 640, 400, &img).map_err(|e| io(png, e))
 }
 
