@@ -175,6 +175,10 @@ impl Default for DeployConfig {
     }
 }
 
+/// The underlying error of a failed step, kept as the source (a sentence where the failure is a
+/// check of ours rather than another error).
+pub type Cause = Box<dyn std::error::Error + Send + Sync>;
+
 #[derive(Debug, thiserror::Error)]
 pub enum DeployError {
     #[error("deploy config {file}: {message}")]
@@ -185,14 +189,26 @@ pub enum DeployError {
         #[source]
         source: InvalidConfig,
     },
-    #[error("cannot load the policy from {dir}: {message}")]
-    Policy { dir: String, message: String },
+    #[error("cannot load the policy from {}: {source}", dir.display())]
+    Policy {
+        dir: PathBuf,
+        #[source]
+        source: Cause,
+    },
     #[error(transparent)]
     Hal(#[from] HalError),
-    #[error("{context}: {message}")]
-    Setup { context: String, message: String },
-    #[error("recording {file}: {message}")]
-    Record { file: String, message: String },
+    #[error("{context}: {source}")]
+    Setup {
+        context: String,
+        #[source]
+        source: Cause,
+    },
+    #[error("recording {file}: {source}")]
+    Record {
+        file: String,
+        #[source]
+        source: Cause,
+    },
     #[error("{0}: the policy would see another cloud than its demonstrations showed")]
     Camera(#[from] CameraMismatch),
 }
@@ -337,28 +353,29 @@ pub struct DeployReport {
 /// Loads the policy of a run directory (its `checkpoint/`) or a checkpoint directory. One small
 /// function so the loader can be swapped for a generic one.
 pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployError> {
-    let bad = |message: String| DeployError::Policy {
-        dir: run_dir.display().to_string(),
-        message,
+    let bad = |source: Cause| DeployError::Policy {
+        dir: run_dir.to_path_buf(),
+        source,
     };
-    let cfg = crate::policy::stored_config(run_dir).map_err(|e| bad(e.to_string()))?;
+    let bad_msg = |message: String| bad(message.into());
+    let cfg = crate::policy::stored_config(run_dir).map_err(|e| bad(e.into()))?;
     let (_, _, _, action_dim, state_dim) = cfg.shape();
     if state_dim != 32 || action_dim != 25 {
-        return Err(bad(format!(
+        return Err(bad_msg(format!(
             "the policy has state_dim {state_dim} and action_dim {action_dim}; the robot needs 32 and 25"
         )));
     }
     // The robot's camera path gives camera-frame clouds (iDP3's input); DP3 needs a calibrated
     // world frame and DP images, which deployment does not produce.
     if cfg.inputs().cloud != Some(crate::policy::CloudFrame::Camera) || cfg.inputs().image {
-        return Err(bad(format!(
+        return Err(bad_msg(format!(
             "deploy runs camera-frame point-cloud policies (iDP3); this is a {} policy",
             cfg.method().name()
         )));
     }
-    let policy = crate::policy::load_policy(run_dir, seed).map_err(|e| bad(e.to_string()))?;
+    let policy = crate::policy::load_policy(run_dir, seed).map_err(|e| bad(e.into()))?;
     if policy.camera().is_none() {
-        return Err(bad(format!(
+        return Err(bad_msg(format!(
             "the checkpoint records no camera ({}): it was trained from a zarr store or before \
              cameras were stored, so nothing says the robot's camera shows it what it was trained \
              on; train from MCAP demonstrations, or write that file for the camera its data came \
@@ -465,10 +482,10 @@ pub fn initial_pose(model: &RobotModel, layout: &JointLayout) -> Vec<f32> {
         .collect()
 }
 
-fn setup(context: &str, e: impl std::fmt::Display) -> DeployError {
+fn setup(context: &str, e: impl Into<Cause>) -> DeployError {
     DeployError::Setup {
         context: context.into(),
-        message: e.to_string(),
+        source: e.into(),
     }
 }
 
@@ -688,7 +705,7 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth + Diagnost
                 .as_ref()
                 .map(|p| p.display().to_string())
                 .unwrap_or_default(),
-            message: e.to_string(),
+            source: e.into(),
         })?;
     Ok(finish_report(report, rollout.backend(), record))
 }
@@ -776,7 +793,7 @@ fn open_recording(
     };
     EpisodeRecorder::create(path, &meta).map_err(|e| DeployError::Record {
         file: path.display().to_string(),
-        message: e.to_string(),
+        source: e.into(),
     })
 }
 

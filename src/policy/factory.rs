@@ -352,8 +352,8 @@ pub fn stored_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
     };
     let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
     let err = |e: serde_json::Error| PolicyError::Checkpoint {
-        file: path.display().to_string(),
-        message: e.to_string(),
+        file: path.to_path_buf(),
+        source: e.into(),
     };
     if legacy {
         Ok(PolicyConfig::Idp3(
@@ -407,8 +407,8 @@ where
             let p = Idp3Policy::<B>::load(&dir, device, seed)?;
             if p.config != c {
                 return Err(PolicyError::Checkpoint {
-                    file: CheckpointDir(&dir).policy().display().to_string(),
-                    message: "does not match config.json".into(),
+                    file: CheckpointDir(&dir).policy().to_path_buf(),
+                    source: "does not match config.json".into(),
                 });
             }
             Box::new(p)

@@ -35,10 +35,20 @@ pub enum PretrainedError {
 
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
-    #[error("cannot read or write {file}: {message}")]
-    Io { file: String, message: String },
-    #[error("checkpoint {file}: {message}")]
-    Checkpoint { file: String, message: String },
+    #[error("cannot read or write {}: {source}", file.display())]
+    Io {
+        file: std::path::PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// A checkpoint file is unreadable or does not fit (the cause, or what does not fit, is the
+    /// source).
+    #[error("checkpoint {}: {source}", file.display())]
+    Checkpoint {
+        file: std::path::PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error("observation: {0}")]
     Observation(String),
     #[error("invalid policy config: {0}")]

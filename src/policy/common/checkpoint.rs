@@ -14,10 +14,11 @@ use super::normalizer::ObsNormalizer;
 use crate::policy::PolicyError;
 use crate::sensor::CameraSpec;
 
-pub fn io(path: &Path, e: impl std::fmt::Display) -> PolicyError {
+/// A file's read or write failed; the cause is kept as the error's source.
+pub fn io(path: &Path, e: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> PolicyError {
     PolicyError::Io {
-        file: path.display().to_string(),
-        message: e.to_string(),
+        file: path.to_path_buf(),
+        source: e.into(),
     }
 }
 
@@ -44,8 +45,8 @@ pub fn load_obs_normalizer(dir: &Path) -> Result<Option<ObsNormalizer>, PolicyEr
     serde_json::from_slice(&bytes)
         .map(Some)
         .map_err(|e| PolicyError::Checkpoint {
-            file: path.display().to_string(),
-            message: e.to_string(),
+            file: path.to_path_buf(),
+            source: e.into(),
         })
 }
 
@@ -64,8 +65,8 @@ pub fn save_camera(camera: Option<&CameraSpec>, dir: &Path) -> Result<(), Policy
 pub fn load_camera(dir: &Path) -> Result<Option<CameraSpec>, PolicyError> {
     let path = CheckpointDir(dir).camera();
     CameraSpec::load(&path).map_err(|e| PolicyError::Checkpoint {
-        file: path.display().to_string(),
-        message: e.to_string(),
+        file: path.to_path_buf(),
+        source: e.into(),
     })
 }
 
@@ -78,7 +79,7 @@ pub fn save_weights<B: Backend, M: Module<B>>(model: &M, dir: &Path) -> Result<(
     model
         .clone()
         .save_file(&tmp, &recorder)
-        .map_err(|e| io(&tmp, format!("{e:?}")))?;
+        .map_err(|e| io(&tmp, e))?;
     let written = tmp.with_extension("mpk");
     std::fs::rename(&written, CheckpointDir(dir).weights()).map_err(|e| io(&written, e))
 }
@@ -98,8 +99,8 @@ pub fn load_weights<B: Backend, M: Module<B>>(
     let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
     let expected = param_shapes(&fresh);
     let mismatch = || PolicyError::Checkpoint {
-        file: weights.display().to_string(),
-        message: format!("the weights do not match {config_name} (different sizes)"),
+        file: weights.to_path_buf(),
+        source: format!("the weights do not match {config_name} (different sizes)").into(),
     };
     // burn takes the record's tensors as they are (or panics on a structural mismatch), so the
     // shapes are compared explicitly.
@@ -108,8 +109,8 @@ pub fn load_weights<B: Backend, M: Module<B>>(
     }))
     .map_err(|_| mismatch())?
     .map_err(|e| PolicyError::Checkpoint {
-        file: weights.display().to_string(),
-        message: format!("{e:?}"),
+        file: weights.to_path_buf(),
+        source: e.into(),
     })?;
     if param_shapes(&model) != expected {
         return Err(mismatch());
@@ -138,8 +139,8 @@ pub fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyError> {
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, PolicyError> {
     let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
     serde_json::from_slice(&bytes).map_err(|e| PolicyError::Checkpoint {
-        file: path.display().to_string(),
-        message: e.to_string(),
+        file: path.to_path_buf(),
+        source: e.into(),
     })
 }
 
@@ -151,8 +152,8 @@ pub fn read_tagged<T: serde::de::DeserializeOwned>(
 ) -> Result<T, PolicyError> {
     let mut value: serde_json::Value = read_json(path)?;
     let bad = |message: String| PolicyError::Checkpoint {
-        file: path.display().to_string(),
-        message,
+        file: path.to_path_buf(),
+        source: message.into(),
     };
     let tag = value.as_object_mut().and_then(|o| o.remove("type"));
     match tag.as_ref().and_then(|t| t.as_str()) {

@@ -457,10 +457,10 @@ fn write_checkpoint<B: AutodiffBackend, T: TrainTask<B>, O: Optimizer<T::Model, 
     let _ = std::fs::remove_dir_all(&tmp);
     task.save(ema, &tmp)?;
     burn::module::Module::save_file(model.clone(), CheckpointDir(&tmp).train_model(), recorder)
-        .map_err(|e| io(&tmp, format!("{e:?}")))?;
+        .map_err(|e| io(&tmp, e))?;
     recorder
         .record(optim.to_record(), CheckpointDir(&tmp).optimizer())
-        .map_err(|e| io(&tmp, format!("{e:?}")))?;
+        .map_err(|e| io(&tmp, e))?;
     write_json(&CheckpointDir(&tmp).state(), state)?;
     let old = parent.join(".checkpoint-old");
     let _ = std::fs::remove_dir_all(&old);

@@ -58,19 +58,20 @@ pub fn load_dp_checkpoint<B: Backend>(
         })?;
     let normalizer: Normalizer = read_json(&CheckpointDir(dir).normalizer())?;
     let obs = load_obs_normalizer(dir)?.ok_or_else(|| PolicyError::Checkpoint {
-        file: CheckpointDir(dir).obs_normalizer().display().to_string(),
-        message: "missing (a dp checkpoint stores its state normaliser)".into(),
+        file: CheckpointDir(dir).obs_normalizer().to_path_buf(),
+        source: "missing (a dp checkpoint stores its state normaliser)".into(),
     })?;
     if normalizer.dim() != cfg.action_dim || obs.state.dim() != cfg.state_dim {
         return Err(PolicyError::Checkpoint {
-            file: dir.display().to_string(),
-            message: format!(
+            file: dir.to_path_buf(),
+            source: format!(
                 "normalisers of width {} (action) and {} (state) for a config of {} and {}",
                 normalizer.dim(),
                 obs.state.dim(),
                 cfg.action_dim,
                 cfg.state_dim
-            ),
+            )
+            .into(),
         });
     }
     let model = load_weights(

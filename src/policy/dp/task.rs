@@ -171,8 +171,8 @@ impl<B: AutodiffBackend> TrainTask<B> for DpTask<'_> {
         let (model, cfg, _, _) = load_dp_checkpoint::<B::InnerBackend>(dir, device)?;
         if &cfg != self.cfg {
             return Err(PolicyError::Checkpoint {
-                file: CheckpointDir(dir).policy().display().to_string(),
-                message: "the run was started with another policy config".into(),
+                file: CheckpointDir(dir).policy().to_path_buf(),
+                source: "the run was started with another policy config".into(),
             });
         }
         Ok(model)

@@ -214,8 +214,8 @@ pub fn load_checkpoint<B: Backend>(
     let config: Idp3Config =
         serde_json::from_slice(&read(CheckpointDir::CONFIG)?).map_err(|e| {
             PolicyError::Checkpoint {
-                file: cfg_path.display().to_string(),
-                message: e.to_string(),
+                file: cfg_path.to_path_buf(),
+                source: e.into(),
             }
         })?;
     config
@@ -227,8 +227,8 @@ pub fn load_checkpoint<B: Backend>(
     let norm_path = CheckpointDir(dir).normalizer();
     let normalizer: Normalizer = serde_json::from_slice(&read(CheckpointDir::NORMALIZER)?)
         .map_err(|e| PolicyError::Checkpoint {
-            file: norm_path.display().to_string(),
-            message: e.to_string(),
+            file: norm_path.to_path_buf(),
+            source: e.into(),
         })?;
     let model = load_weights(
         Idp3Model::<B>::new(&config, device),

@@ -171,8 +171,8 @@ impl<B: AutodiffBackend> TrainTask<B> for PointTask<'_> {
         let (ema_model, saved_cfg, _) = load_checkpoint::<B::InnerBackend>(dir, device)?;
         if &saved_cfg != self.cfg {
             return Err(PolicyError::Checkpoint {
-                file: CheckpointDir(dir).config().display().to_string(),
-                message: "the run was started with another policy config".into(),
+                file: CheckpointDir(dir).config().to_path_buf(),
+                source: "the run was started with another policy config".into(),
             });
         }
         Ok(ema_model)
