@@ -386,19 +386,14 @@ fn conv_tracked(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::common::specialize::testing::{self, max_abs_diff, on_threads};
     use burn::backend::Autodiff;
     use burn::nn::conv::Conv2dConfig;
-    use burn::tensor::{Distribution, ElementConversion};
 
     type A = Autodiff<Flex>;
 
     fn random<B: Backend, const D: usize>(shape: [usize; D], seed: u64) -> Tensor<B, D> {
-        B::seed(&Default::default(), seed);
-        Tensor::random(shape, Distribution::Normal(0.2, 1.3), &Default::default())
-    }
-
-    fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
-        (a - b).abs().max().into_scalar().elem::<f32>()
+        testing::random(shape, seed, 0.2, 1.3)
     }
 
     fn layer(cin: usize, cout: usize, k: usize, stride: usize, pad: [usize; 4]) -> Conv2d<A> {
@@ -472,11 +467,7 @@ mod tests {
     fn gradients_do_not_depend_on_the_thread_count() {
         let conv = layer(4, 8, 3, 2, [1, 1, 1, 1]);
         let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
+            on_threads(threads, || {
                 let x = random::<A, 4>([4, 4, 21, 21], 10).require_grad();
                 let g = conv2d(&conv, x.clone()).powf_scalar(2.0).sum().backward();
                 (

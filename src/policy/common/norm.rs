@@ -446,20 +446,16 @@ fn centred_dot(dy: &[f32], x: &[f32], mean: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::common::specialize::testing::{self, max_abs_diff, on_threads};
     use burn::backend::Autodiff;
     use burn::module::{Module, Param};
     use burn::nn::{GroupNormConfig, LayerNormConfig};
-    use burn::tensor::{Distribution, ElementConversion};
+    use burn::tensor::ElementConversion;
 
     type A = Autodiff<Flex>;
 
     fn random<B: Backend, const D: usize>(shape: [usize; D], seed: u64) -> Tensor<B, D> {
-        B::seed(&Default::default(), seed);
-        Tensor::random(shape, Distribution::Normal(0.3, 1.7), &Default::default())
-    }
-
-    fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
-        (a - b).abs().max().into_scalar().elem::<f32>()
+        testing::random(shape, seed, 0.3, 1.7)
     }
 
     /// Randomised scale and shift so that their gradients and effect are not trivially 1 and 0.
@@ -579,11 +575,7 @@ mod tests {
     fn gradients_do_not_depend_on_the_thread_count() {
         let norm = perturbed_group_norm(4, 64);
         let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
+            on_threads(threads, || {
                 let x = random::<A, 3>([64, 64, 16], 18).require_grad();
                 let w = random::<A, 3>([64, 64, 16], 19);
                 let g = (group_norm(&norm, x.clone()) * w).sum().backward();

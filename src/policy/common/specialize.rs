@@ -25,3 +25,35 @@ pub fn cast<T: 'static, U: 'static>(value: T) -> U {
         .and_then(Option::take)
         .expect("cast between different types: the caller checks `is` first")
 }
+
+/// What the fused kernels' tests share: seeded inputs, the largest difference, a pool of N
+/// threads.
+#[cfg(test)]
+pub(crate) mod testing {
+    use burn::tensor::backend::Backend;
+    use burn::tensor::{Distribution, ElementConversion, Tensor};
+
+    /// A normal tensor from `B`'s seeded generator.
+    pub fn random<B: Backend, const D: usize>(
+        shape: [usize; D],
+        seed: u64,
+        mean: f64,
+        std: f64,
+    ) -> Tensor<B, D> {
+        B::seed(&Default::default(), seed);
+        Tensor::random(shape, Distribution::Normal(mean, std), &Default::default())
+    }
+
+    pub fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
+        (a - b).abs().max().into_scalar().elem::<f32>()
+    }
+
+    /// `f` on a fresh rayon pool of `threads` workers.
+    pub fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a test thread pool")
+            .install(f)
+    }
+}
