@@ -120,31 +120,30 @@ pub fn line_chart(
     series: &[Series<'_>],
 ) -> Result<Vec<[u8; 3]>, ChartError> {
     font()?;
+    // A log axis is a linear axis over log10(y), labelled with 10^v: ticks wherever the range
+    // lies (plotters' own log scale labels only whole decades, none within one).
+    let to_axis = |y: f64| if axes.log_y { y.log10() } else { y };
     let keep = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!axes.log_y || y > 0.0);
     let curves: Vec<(Vec<(f64, f64)>, &Series<'_>)> = series
         .iter()
-        .map(|s| (s.points.iter().copied().filter(keep).collect(), s))
+        .map(|s| {
+            let points = s.points.iter().filter(|p| keep(p));
+            (points.map(|&(x, y)| (x, to_axis(y))).collect(), s)
+        })
         .collect();
     let all = || curves.iter().flat_map(|(p, _)| p.iter());
     let (mut x0, mut x1) = all().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
     let (mut y0, mut y1) = all().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
     if x0 > x1 {
-        (x0, x1, y0, y1) = (0.0, 1.0, if axes.log_y { 0.1 } else { 0.0 }, 1.0);
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
     }
     if x1 <= x0 {
         x1 = x0 + 1.0;
     }
-    if axes.log_y {
-        // A decade's margin each side of a flat curve; otherwise a little headroom.
-        (y0, y1) = if y1 <= y0 {
-            (y0 / 10.0, y1 * 10.0)
-        } else {
-            (y0 / 1.2, y1 * 1.2)
-        };
-    } else {
-        let pad = if y1 > y0 { 0.05 * (y1 - y0) } else { 0.5 };
-        (y0, y1) = (y0 - pad, y1 + pad);
-    }
+    // A little headroom; a flat curve gets half a unit (a decade on a log axis) either side.
+    let pad = if y1 > y0 { 0.05 * (y1 - y0) } else { 0.5 };
+    (y0, y1) = (y0 - pad, y1 + pad);
+    let y_label = |v: &f64| number(if axes.log_y { 10f64.powf(*v) } else { *v });
     let names: Vec<(&str, RGBColor)> = curves
         .iter()
         .filter_map(|(_, s)| Some((s.label?, rgb(s.color))))
@@ -155,50 +154,33 @@ pub fn line_chart(
         root.fill(&WHITE).map_err(draw_err)?;
         let body = root.titled(axes.title, (FAMILY, 18)).map_err(draw_err)?;
         let (plot, side) = body.split_horizontally(width - legend_width(width, names.len()));
-        let mut builder = ChartBuilder::on(&plot);
-        builder
+        let mut chart = ChartBuilder::on(&plot)
             .margin(12)
             .x_label_area_size(40)
-            .y_label_area_size(64);
-        macro_rules! draw {
-            ($chart:expr) => {{
-                let mut chart = $chart;
-                chart
-                    .configure_mesh()
-                    .x_desc(axes.x)
-                    .y_desc(axes.y)
-                    .x_label_formatter(&|v| number(*v))
-                    .y_label_formatter(&|v| number(*v))
-                    .label_style((FAMILY, 13))
-                    .light_line_style(WHITE)
-                    .draw()
-                    .map_err(draw_err)?;
-                for (points, s) in &curves {
-                    let color = rgb(s.color);
-                    if points.len() == 1 {
-                        chart.draw_series(std::iter::once(Circle::new(
-                            points[0],
-                            3,
-                            color.filled(),
-                        )))
-                    } else {
-                        chart.draw_series(LineSeries::new(
-                            points.iter().copied(),
-                            color.stroke_width(2),
-                        ))
-                    }
-                    .map_err(draw_err)?;
-                }
-            }};
-        }
-        if axes.log_y {
-            draw!(builder
-                .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
-                .map_err(draw_err)?);
-        } else {
-            draw!(builder
-                .build_cartesian_2d(x0..x1, y0..y1)
-                .map_err(draw_err)?);
+            .y_label_area_size(64)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_desc(axes.x)
+            .y_desc(axes.y)
+            .x_label_formatter(&|v| number(*v))
+            .y_label_formatter(&y_label)
+            .label_style((FAMILY, 13))
+            .light_line_style(WHITE)
+            .draw()
+            .map_err(draw_err)?;
+        for (points, s) in &curves {
+            let color = rgb(s.color);
+            if points.len() == 1 {
+                chart.draw_series(std::iter::once(Circle::new(points[0], 3, color.filled())))
+            } else {
+                chart.draw_series(LineSeries::new(
+                    points.iter().copied(),
+                    color.stroke_width(2),
+                ))
+            }
+            .map_err(draw_err)?;
         }
         for (i, (name, color)) in names.iter().enumerate() {
             let y = 12 + 22 * i as i32;
@@ -375,6 +357,35 @@ mod tests {
                 .count();
             assert!(greys > 50, "text is rendered");
         }
+    }
+
+    #[test]
+    fn a_log_axis_within_one_decade_has_tick_labels() {
+        // Losses between 0.4 and 0.9: no power of ten in range, still labelled.
+        let points: Vec<(f64, f64)> = (0..60)
+            .map(|i| (i as f64, 0.9 - i as f64 / 150.0))
+            .collect();
+        let s = [Series {
+            points: &points,
+            color: RED,
+            label: None,
+        }];
+        let axes = Axes {
+            title: "",
+            x: "",
+            y: "",
+            log_y: true,
+        };
+        let img = line_chart(400, 300, &axes, &s).unwrap();
+        // Grey text pixels in the strip left of the plot, where only y tick labels are drawn.
+        let left_strip_text = (0..300)
+            .flat_map(|y| (0..60).map(move |x| y * 400 + x))
+            .filter(|&i| {
+                let p = img[i];
+                p[0] == p[1] && p[1] == p[2] && p[0] < 200
+            })
+            .count();
+        assert!(left_strip_text > 30, "{left_strip_text}");
     }
 
     #[test]
