@@ -53,8 +53,12 @@ pub enum ExperimentError {
     },
     #[error("sweep directory {dir}: {message}")]
     Sweep { dir: String, message: String },
-    #[error("cannot read or write {file}: {message}")]
-    File { file: String, message: String },
+    #[error("cannot read or write {}: {source}", file.display())]
+    File {
+        file: PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error("{0}")]
     Usage(String),
     #[error("cell {cell} ({what}): {message}")]
@@ -66,10 +70,14 @@ pub enum ExperimentError {
 }
 
 impl ExperimentError {
-    pub(crate) fn file(path: &Path, e: impl std::fmt::Display) -> Self {
+    /// A file's read or write failed; the cause is kept as the error's source.
+    pub(crate) fn file(
+        path: &Path,
+        e: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+    ) -> Self {
         Self::File {
-            file: path.display().to_string(),
-            message: e.to_string(),
+            file: path.to_path_buf(),
+            source: e.into(),
         }
     }
 }
