@@ -388,18 +388,6 @@ pub fn load_policy(run_dir: &Path, seed: u64) -> Result<Box<dyn Policy>, DeployE
     Ok(policy)
 }
 
-/// [`CameraSpec::check`] for a deployment: a calibrated L515 within
-/// [`crate::sensor::camera::INTRINSICS_TOLERANCE`], the simulated one exactly. [`load_policy`]
-/// has already refused a policy that records no camera.
-pub fn check_camera(
-    trained: Option<&CameraSpec>,
-    live: &CameraSpec,
-    source: &str,
-    tolerance: f32,
-) -> Result<(), DeployError> {
-    Ok(CameraSpec::check(trained, live, source, tolerance)?)
-}
-
 /// Linear ramps from the measured pose through `waypoints`, the ticks shared equally.
 struct StartupRamp {
     from: Vec<f32>,
@@ -530,7 +518,8 @@ pub fn deploy(
                     rs.first_frame_timeout.max(0.0),
                 ))
                 .map_err(|e| setup("camera", e))?;
-            check_camera(
+            // A calibrated L515 within the intrinsics tolerance.
+            CameraSpec::check(
                 policy.camera(),
                 &CameraSpec::with_intrinsics(header.intrinsics()),
                 "the L515's first frame",
@@ -555,7 +544,8 @@ pub fn deploy(
         }
         BackendKind::Sim => {
             let mut policy = load_policy(&opts.checkpoint, opts.seed)?;
-            check_camera(
+            // The simulated camera exactly.
+            CameraSpec::check(
                 policy.camera(),
                 &CameraSpec::simulated(cfg.sim.camera_mode),
                 "[sim] camera_mode",

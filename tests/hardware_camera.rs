@@ -156,9 +156,9 @@ fn the_first_frame_decides_whether_the_camera_is_the_trained_one() {
     let live = CameraSpec::with_intrinsics(header.intrinsics());
     let tolerance = idp3::sensor::camera::INTRINSICS_TOLERANCE;
     let vga = CameraSpec::simulated(L515Mode::Vga);
-    deploy::check_camera(Some(&vga), &live, "the first frame", tolerance).unwrap();
+    CameraSpec::check(Some(&vga), &live, "the first frame", tolerance).unwrap();
     let qvga = CameraSpec::simulated(L515Mode::Qvga);
-    let err = deploy::check_camera(Some(&qvga), &live, "the first frame", tolerance)
+    let err = CameraSpec::check(Some(&qvga), &live, "the first frame", tolerance)
         .unwrap_err()
         .to_string();
     assert!(

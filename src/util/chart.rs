@@ -47,35 +47,63 @@ fn font() -> Result<(), ChartError> {
         .ok_or(ChartError::Font)
 }
 
-/// plotters' flat RGB buffer as the pixel triples `sensor::output::write_rgb_png` takes.
-fn triples(buf: &[u8]) -> Vec<[u8; 3]> {
-    buf.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
-}
-
 fn rgb(c: [u8; 3]) -> RGBColor {
     RGBColor(c[0], c[1], c[2])
 }
 
-/// The legend column's width: none without entries.
-fn legend_width(width: u32, entries: usize) -> u32 {
-    if entries == 0 {
-        0
-    } else {
-        220.min(width / 3)
-    }
+/// How a legend entry shows its colour.
+#[derive(Clone, Copy)]
+enum Swatch {
+    /// A short thick line (a curve).
+    Line,
+    /// A filled square (a bar).
+    Block,
 }
 
-fn legend_text<DB: DrawingBackend>(
-    side: &DrawingArea<DB, plotters::coord::Shift>,
-    name: &str,
-    y: i32,
-) -> Result<(), ChartError>
-where
-    DB::ErrorType: 'static,
-{
-    let style = (FAMILY, 13).into_font().color(&RGBColor(60, 60, 60));
-    side.draw(&Text::new(name.to_string(), (30, y - 1), style))
-        .map_err(draw_err)
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A white `width` x `height` image with `title` across the top and, when `legend` has entries,
+/// a column right of the plot naming each in its colour; `draw` fills the plot area (it also gets
+/// the whole image, for text placed in absolute pixels).
+fn render(
+    width: u32,
+    height: u32,
+    title: &str,
+    legend: &[(&str, RGBColor)],
+    swatch: Swatch,
+    draw: impl FnOnce(&Area<'_>, &Area<'_>) -> Result<(), ChartError>,
+) -> Result<Vec<[u8; 3]>, ChartError> {
+    font()?;
+    let mut buf = vec![255u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        let body = root.titled(title, (FAMILY, 18)).map_err(draw_err)?;
+        let legend_width = if legend.is_empty() {
+            0
+        } else {
+            220.min(width / 3)
+        };
+        let (plot, side) = body.split_horizontally(width - legend_width);
+        draw(&root, &plot)?;
+        let text = (FAMILY, 13).into_font().color(&RGBColor(60, 60, 60));
+        for (i, (name, color)) in legend.iter().enumerate() {
+            let y = 12 + 22 * i as i32;
+            match swatch {
+                Swatch::Line => side.draw(&PathElement::new(
+                    vec![(6, y + 6), (24, y + 6)],
+                    color.stroke_width(3),
+                )),
+                Swatch::Block => side.draw(&Rectangle::new([(8, y), (22, y + 12)], color.filled())),
+            }
+            .map_err(draw_err)?;
+            side.draw(&Text::new(name.to_string(), (30, y - 1), text.clone()))
+                .map_err(draw_err)?;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    // plotters' flat RGB buffer as the pixel triples `sensor::output::write_rgb_png` takes.
+    Ok(buf.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
 }
 
 /// An axis number, short: integers as they are, small or large values in exponent form.
@@ -119,7 +147,6 @@ pub fn line_chart(
     axes: &Axes<'_>,
     series: &[Series<'_>],
 ) -> Result<Vec<[u8; 3]>, ChartError> {
-    font()?;
     // A log axis is a linear axis over log10(y), labelled with 10^v: ticks wherever the range
     // lies (plotters' own log scale labels only whole decades, none within one).
     let to_axis = |y: f64| if axes.log_y { y.log10() } else { y };
@@ -148,52 +175,44 @@ pub fn line_chart(
         .iter()
         .filter_map(|(_, s)| Some((s.label?, rgb(s.color))))
         .collect();
-    let mut buf = vec![255u8; width as usize * height as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(draw_err)?;
-        let body = root.titled(axes.title, (FAMILY, 18)).map_err(draw_err)?;
-        let (plot, side) = body.split_horizontally(width - legend_width(width, names.len()));
-        let mut chart = ChartBuilder::on(&plot)
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(64)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(draw_err)?;
-        chart
-            .configure_mesh()
-            .x_desc(axes.x)
-            .y_desc(axes.y)
-            .x_label_formatter(&|v| number(*v))
-            .y_label_formatter(&y_label)
-            .label_style((FAMILY, 13))
-            .light_line_style(WHITE)
-            .draw()
-            .map_err(draw_err)?;
-        for (points, s) in &curves {
-            let color = rgb(s.color);
-            if points.len() == 1 {
-                chart.draw_series(std::iter::once(Circle::new(points[0], 3, color.filled())))
-            } else {
-                chart.draw_series(LineSeries::new(
-                    points.iter().copied(),
-                    color.stroke_width(2),
-                ))
+    render(
+        width,
+        height,
+        axes.title,
+        &names,
+        Swatch::Line,
+        |_, plot| {
+            let mut chart = ChartBuilder::on(plot)
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(64)
+                .build_cartesian_2d(x0..x1, y0..y1)
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .x_desc(axes.x)
+                .y_desc(axes.y)
+                .x_label_formatter(&|v| number(*v))
+                .y_label_formatter(&y_label)
+                .label_style((FAMILY, 13))
+                .light_line_style(WHITE)
+                .draw()
+                .map_err(draw_err)?;
+            for (points, s) in &curves {
+                let color = rgb(s.color);
+                if points.len() == 1 {
+                    chart.draw_series(std::iter::once(Circle::new(points[0], 3, color.filled())))
+                } else {
+                    chart.draw_series(LineSeries::new(
+                        points.iter().copied(),
+                        color.stroke_width(2),
+                    ))
+                }
+                .map_err(draw_err)?;
             }
-            .map_err(draw_err)?;
-        }
-        for (i, (name, color)) in names.iter().enumerate() {
-            let y = 12 + 22 * i as i32;
-            side.draw(&PathElement::new(
-                vec![(6, y + 6), (24, y + 6)],
-                color.stroke_width(3),
-            ))
-            .map_err(draw_err)?;
-            legend_text(&side, name, y)?;
-        }
-        root.present().map_err(draw_err)?;
-    }
-    Ok(triples(&buf))
+            Ok(())
+        },
+    )
 }
 
 /// One bar: a value, an optional interval drawn as a whisker, and an optional reference value
@@ -221,7 +240,6 @@ pub fn bar_chart(
     legend: &[&str],
     y_max: f64,
 ) -> Result<Vec<[u8; 3]>, ChartError> {
-    font()?;
     let y_max = if y_max > 0.0 { y_max } else { 1.0 };
     let n = groups.len().max(1);
     let per_group = legend
@@ -231,14 +249,13 @@ pub fn bar_chart(
     // Bars share the middle 80 % of their group's unit interval [i, i + 1).
     let bw = 0.8 / per_group as f64;
     let axis = RGBColor(60, 60, 60);
-    let mut buf = vec![255u8; width as usize * height as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(draw_err)?;
-        // The title across the whole image, the legend in a column right of the plot.
-        let body = root.titled(title, (FAMILY, 18)).map_err(draw_err)?;
-        let (plot, side) = body.split_horizontally(width - legend_width(width, legend.len()));
-        let mut chart = ChartBuilder::on(&plot)
+    let names: Vec<(&str, RGBColor)> = legend
+        .iter()
+        .enumerate()
+        .map(|(i, name)| (*name, rgb(PALETTE[i % PALETTE.len()])))
+        .collect();
+    render(width, height, title, &names, Swatch::Block, |root, plot| {
+        let mut chart = ChartBuilder::on(plot)
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(56)
@@ -306,16 +323,8 @@ pub fn bar_chart(
                 }
             }
         }
-        for (i, name) in legend.iter().enumerate() {
-            let y = 12 + 22 * i as i32;
-            let colour = rgb(PALETTE[i % PALETTE.len()]);
-            side.draw(&Rectangle::new([(8, y), (22, y + 12)], colour.filled()))
-                .map_err(draw_err)?;
-            legend_text(&side, name, y)?;
-        }
-        root.present().map_err(draw_err)?;
-    }
-    Ok(triples(&buf))
+        Ok(())
+    })
 }
 
 #[cfg(test)]

@@ -23,7 +23,7 @@ use burn::nn::conv::Conv2d;
 use burn::nn::PaddingConfig2d;
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{FloatTensor, FloatTensorOps};
-use burn::tensor::{DType, Shape, Tensor, TensorData, TensorPrimitive};
+use burn::tensor::{DType, Shape, Tensor};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -31,7 +31,7 @@ use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-use super::specialize::{cast, is, CpuAutodiff};
+use super::specialize::{flex_tensor, is, primitive, tensor, CpuAutodiff};
 
 /// `conv.forward(x)` for `x` of shape `[batch, c_in, h, w]`, one GEMM per pass on the CPU.
 pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
@@ -42,25 +42,13 @@ pub fn conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>) -> Tensor<B, 4> {
         return conv.forward(x);
     }
     if is::<B, CpuAutodiff>() {
-        let x = cast::<_, Tensor<CpuAutodiff, 4>>(x)
-            .into_primitive()
-            .tensor();
-        let w = cast::<_, Tensor<CpuAutodiff, 4>>(conv.weight.val())
-            .into_primitive()
-            .tensor();
-        let out = conv_tracked(x, w, geo);
-        cast(Tensor::<CpuAutodiff, 4>::from_primitive(
-            TensorPrimitive::Float(out),
-        ))
+        let x = primitive::<CpuAutodiff, _, 4>(x);
+        let w = primitive::<CpuAutodiff, _, 4>(conv.weight.val());
+        tensor::<CpuAutodiff, _, 4>(conv_tracked(x, w, geo))
     } else if is::<B, Flex>() {
-        let x = cast::<_, Tensor<Flex, 4>>(x).into_primitive().tensor();
-        let w = cast::<_, Tensor<Flex, 4>>(conv.weight.val())
-            .into_primitive()
-            .tensor();
-        let out = forward(&x, &w, geo);
-        cast(Tensor::<Flex, 4>::from_primitive(TensorPrimitive::Float(
-            out,
-        )))
+        let x = primitive::<Flex, _, 4>(x);
+        let w = primitive::<Flex, _, 4>(conv.weight.val());
+        tensor::<Flex, _, 4>(forward(&x, &w, geo))
     } else {
         conv.forward(x)
     }
@@ -149,10 +137,6 @@ impl Geometry {
         };
         (lo.min(hi), hi)
     }
-}
-
-fn from_vec(values: Vec<f32>, dims: &[usize]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, Shape::from(dims.to_vec())))
 }
 
 /// Each input row split into its column-stride phases, `[phase 0 | phase 1 | ...]` (phase `p`
@@ -323,11 +307,11 @@ fn weight_matrix(w: &FlexTensor, g: &Geometry) -> FlexTensor {
 
 fn forward(x: &FlexTensor, w: &FlexTensor, g: Geometry) -> FlexTensor {
     let x = x.to_contiguous();
-    let cols = from_vec(unfold(x.storage(), &g), &[g.taps(), g.columns()]);
+    let cols = flex_tensor(unfold(x.storage(), &g), [g.taps(), g.columns()]);
     let y = matmul(weight_matrix(w, &g), cols).to_contiguous();
-    from_vec(
+    flex_tensor(
         channels_to_batch_major(y.storage(), &g),
-        &[g.batch, g.c_out, g.oh, g.ow],
+        [g.batch, g.c_out, g.oh, g.ow],
     )
 }
 
@@ -347,13 +331,13 @@ impl Backward<Flex, 2> for Conv2dBackward {
         let [node_x, node_w] = ops.parents;
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
         let (x, w, g) = ops.state;
-        let dy = from_vec(
+        let dy = flex_tensor(
             batch_to_channels_major(dy.storage(), &g),
-            &[g.c_out, g.columns()],
+            [g.c_out, g.columns()],
         );
         if let Some(node) = node_w {
             let x = x.to_contiguous();
-            let cols = from_vec(unfold(x.storage(), &g), &[g.taps(), g.columns()]);
+            let cols = flex_tensor(unfold(x.storage(), &g), [g.taps(), g.columns()]);
             let dw = matmul(dy.clone(), cols.transpose(0, 1))
                 .to_contiguous()
                 .reshape(Shape::from(vec![g.c_out, g.c_in, g.kh, g.kw]));
@@ -361,7 +345,7 @@ impl Backward<Flex, 2> for Conv2dBackward {
         }
         if let Some(node) = node_x {
             let dcols = matmul(weight_matrix(&w, &g).transpose(0, 1), dy).to_contiguous();
-            let dx = from_vec(fold(dcols.storage(), &g), &[g.batch, g.c_in, g.h, g.w]);
+            let dx = flex_tensor(fold(dcols.storage(), &g), [g.batch, g.c_in, g.h, g.w]);
             grads.register::<Flex>(node.id, dx);
         }
     }

@@ -10,9 +10,9 @@
 //! input, scale and shift gradients in one sweep). Inference on `Flex` gets the same forward
 //! kernel for group norm (burn-flex fuses layer norm itself).
 //!
-//! Every other backend (the GPU ones) runs burn's modules unchanged (`specialize`). The parameters are burn's own modules, so their names, initialisation and
-//! checkpoints are burn's; `tests` pin the fused outputs and gradients against burn's composed
-//! ones.
+//! Every other backend (the GPU ones) runs burn's modules unchanged (`specialize`). The
+//! parameters are burn's own modules, so their names, initialisation and checkpoints are burn's;
+//! `tests` pin the fused outputs and gradients against burn's composed ones.
 //!
 //! Determinism: rows are split into fixed-size chunks whatever the thread count, and the
 //! per-chunk scale and shift gradients are summed in chunk order, so a seed gives the same
@@ -22,7 +22,7 @@ use burn::backend::Flex;
 use burn::nn::{GroupNorm, LayerNorm};
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::FloatTensor;
-use burn::tensor::{DType, Tensor, TensorData, TensorPrimitive};
+use burn::tensor::{DType, Tensor};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -30,7 +30,7 @@ use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-use super::specialize::{cast, is, CpuAutodiff};
+use super::specialize::{flex_tensor, is, primitive, tensor, CpuAutodiff};
 
 /// burn's `LayerNormConfig` default, which every `LayerNorm` of the crate is built with (burn
 /// keeps a module's epsilon private; `tests` pin the two equal).
@@ -84,21 +84,15 @@ pub fn group_norm<B: Backend, const D: usize>(
         fused_autodiff(x, gamma.val(), beta.val(), geometry)
     } else if is::<B, Flex>() {
         let out = forward(
-            &flex_primitive(cast::<_, Tensor<Flex, D>>(x)),
-            &flex_primitive(cast::<_, Tensor<Flex, 1>>(gamma.val())),
-            &flex_primitive(cast::<_, Tensor<Flex, 1>>(beta.val())),
+            &primitive::<Flex, _, D>(x),
+            &primitive::<Flex, _, 1>(gamma.val()),
+            &primitive::<Flex, _, 1>(beta.val()),
             geometry,
         );
-        cast(Tensor::<Flex, D>::from_primitive(TensorPrimitive::Float(
-            out,
-        )))
+        tensor::<Flex, _, D>(out)
     } else {
         norm.forward(x)
     }
-}
-
-fn flex_primitive<const D: usize>(t: Tensor<Flex, D>) -> FlexTensor {
-    t.into_primitive().tensor()
 }
 
 fn fused_autodiff<B: Backend, const D: usize>(
@@ -107,19 +101,13 @@ fn fused_autodiff<B: Backend, const D: usize>(
     beta: Tensor<B, 1>,
     geometry: Geometry,
 ) -> Tensor<B, D> {
-    let x = cast::<_, Tensor<CpuAutodiff, D>>(x)
-        .into_primitive()
-        .tensor();
-    let gamma = cast::<_, Tensor<CpuAutodiff, 1>>(gamma)
-        .into_primitive()
-        .tensor();
-    let beta = cast::<_, Tensor<CpuAutodiff, 1>>(beta)
-        .into_primitive()
-        .tensor();
-    let out = normalize_tracked(x, gamma, beta, geometry);
-    cast(Tensor::<CpuAutodiff, D>::from_primitive(
-        TensorPrimitive::Float(out),
-    ))
+    let out = normalize_tracked(
+        primitive::<CpuAutodiff, _, D>(x),
+        primitive::<CpuAutodiff, _, 1>(gamma),
+        primitive::<CpuAutodiff, _, 1>(beta),
+        geometry,
+    );
+    tensor::<CpuAutodiff, _, D>(out)
 }
 
 /// How a tensor's elements group into normalised rows: `groups` consecutive row kinds per batch
@@ -197,19 +185,11 @@ fn normalize_tracked(
     }
 }
 
-fn contiguous_f32(t: &FlexTensor) -> FlexTensor {
-    t.to_contiguous()
-}
-
-fn from_vec(values: Vec<f32>, shape: burn::tensor::Shape) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape))
-}
-
 /// `(x - mean) / sqrt(var + eps) * gamma + beta` per row.
 fn forward(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, geo: Geometry) -> FlexTensor {
-    let x = contiguous_f32(x);
-    let gamma = contiguous_f32(gamma);
-    let beta = contiguous_f32(beta);
+    let x = x.to_contiguous();
+    let gamma = gamma.to_contiguous();
+    let beta = beta.to_contiguous();
     let (xs, gs, bs): (&[f32], &[f32], &[f32]) = (x.storage(), gamma.storage(), beta.storage());
     assert_eq!(gs.len(), geo.channels(), "fused norm: scale length");
     assert_eq!(bs.len(), geo.channels(), "fused norm: shift length");
@@ -227,7 +207,7 @@ fn forward(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, geo: Geometry)
                 }
             });
     }
-    from_vec(out, x.layout().shape().clone())
+    flex_tensor(out, x.layout().shape().clone())
 }
 
 fn forward_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], geo: Geometry) {
@@ -290,9 +270,9 @@ fn backward(
     geo: Geometry,
     want_dx: bool,
 ) -> NormGrads {
-    let x = contiguous_f32(x);
-    let gamma = contiguous_f32(gamma);
-    let dy = contiguous_f32(dy);
+    let x = x.to_contiguous();
+    let gamma = gamma.to_contiguous();
+    let dy = dy.to_contiguous();
     let (xs, gs, dys): (&[f32], &[f32], &[f32]) = (x.storage(), gamma.storage(), dy.storage());
     assert_eq!(xs.len(), dys.len(), "fused norm: gradient shape");
     let n = geo.row_len();
@@ -350,13 +330,13 @@ fn backward(
             *t += v as f64;
         }
     }
-    let shape = burn::tensor::Shape::from(vec![channels]);
+    let shape = [channels];
     let dgamma = total[..channels].iter().map(|&v| v as f32).collect();
     let dbeta = total[channels..].iter().map(|&v| v as f32).collect();
     NormGrads {
-        dx: want_dx.then(|| from_vec(dx, x.layout().shape().clone())),
-        dgamma: from_vec(dgamma, shape.clone()),
-        dbeta: from_vec(dbeta, shape),
+        dx: want_dx.then(|| flex_tensor(dx, x.layout().shape().clone())),
+        dgamma: flex_tensor(dgamma, shape),
+        dbeta: flex_tensor(dbeta, shape),
     }
 }
 

@@ -8,6 +8,10 @@
 use std::any::{Any, TypeId};
 
 use burn::backend::{Autodiff, Flex};
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::FloatTensor;
+use burn::tensor::{Shape, Tensor, TensorData, TensorPrimitive};
+use burn_flex::FlexTensor;
 
 /// The CPU training backend.
 pub type CpuAutodiff = Autodiff<Flex>;
@@ -24,6 +28,21 @@ pub fn cast<T: 'static, U: 'static>(value: T) -> U {
         .downcast_mut::<Option<U>>()
         .and_then(Option::take)
         .expect("cast between different types: the caller checks `is` first")
+}
+
+/// `t`'s float primitive as backend `K`'s, `K` being `B` itself (checked with [`is`]).
+pub fn primitive<K: Backend, B: Backend, const D: usize>(t: Tensor<B, D>) -> FloatTensor<K> {
+    cast::<_, Tensor<K, D>>(t).into_primitive().tensor()
+}
+
+/// The inverse of [`primitive`]: backend `K`'s float primitive as a tensor of `B` (the same type).
+pub fn tensor<K: Backend, B: Backend, const D: usize>(p: FloatTensor<K>) -> Tensor<B, D> {
+    cast(Tensor::<K, D>::from_primitive(TensorPrimitive::Float(p)))
+}
+
+/// A contiguous f32 CPU tensor of `shape` holding `values` (a kernel's output).
+pub fn flex_tensor(values: Vec<f32>, shape: impl Into<Shape>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.into()))
 }
 
 /// What the fused kernels' tests share: seeded inputs, the largest difference, a pool of N
