@@ -223,6 +223,20 @@ fn same_seed_and_commands_give_bit_identical_states() {
     assert_ne!(a, c, "a different seed moves the cup and cart");
 }
 
+/// The state after `run_commands(11)` as the unpatched Rapier 0.36.1 computes it (dense
+/// multibody mass matrices). The vendored Rapier restricts the mass-matrix products to each link's
+/// ancestor DoFs (`vendor/rapier3d/PATCHES.md`); it must stay bit-identical to the dense version.
+const DENSE_RAPIER_DIGEST: u64 = 0x3311_5241_0e03_43c6;
+
+#[test]
+fn the_patched_multibody_solver_is_bit_identical_to_rapiers_dense_one() {
+    let (digest, _) = run_commands(11);
+    assert_eq!(
+        digest, DENSE_RAPIER_DIGEST,
+        "the simulated state differs from unpatched Rapier's (digest {digest:#x})"
+    );
+}
+
 #[test]
 fn the_lift_sets_the_pelvis_height_and_the_cart_pose_places_the_robot() {
     let scene = Scene::lab();
