@@ -402,7 +402,9 @@ pub fn write_report(
             "\n## Training budget and offline action error\n\nPer row and setting, the mean over \
              finished replicates: optimizer steps, samples (steps x batch), epochs over the \
              setting's training frames, training wall time, and the action error (RMSE, rad) on \
-             held-out demonstrations beside what holding still scores there.\n\n\
+             held-out demonstrations beside what holding still scores there, both over the \
+             method's own prediction horizon (iDP3 and DP 16 actions, DP3 4: the hold-still figure \
+             grows with the horizon, so compare a row's error with its own).\n\n\
              | Row | Setting | steps | samples | epochs | training wall time | held-out action RMSE | hold-still RMSE |\n\
              |---|---|---|---|---|---|---|---|\n",
         );

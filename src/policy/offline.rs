@@ -25,7 +25,10 @@ pub struct ActionError {
     pub mae: f64,
     /// The same error for "hold the current state's targets" (each demonstrated action replaced
     /// by the one at `t`): what a policy that predicts no motion gets; a policy that learned
-    /// the demonstrations is below it.
+    /// the demonstrations is below it. It is taken over the same window as the policy's chunk,
+    /// and the demonstration moves further over a longer one, so it grows with the horizon
+    /// (about 0.024 rad over DP3's 4 actions, 0.096 over iDP3's 16 on the same data): compare a
+    /// policy's error with its own hold-still figure, not another horizon's.
     pub hold_rmse: f64,
     /// Predicted chunks compared.
     pub samples: usize,
@@ -149,6 +152,7 @@ mod tests {
     struct Fixed {
         oracle: Option<EpisodeData>,
         observed: usize,
+        chunk: usize,
     }
 
     impl Policy for Fixed {
@@ -172,7 +176,7 @@ mod tests {
                 "at most n_obs - 1 frames before the chunk"
             );
             let t = obs.state[0] as usize;
-            Ok((0..8)
+            Ok((0..self.chunk)
                 .map(|k| match &self.oracle {
                     Some(d) => {
                         let f = (t + k).min(d.frames() - 1);
@@ -190,6 +194,7 @@ mod tests {
         let mut oracle = Fixed {
             oracle: Some(d.clone()),
             observed: 0,
+            chunk: 8,
         };
         let good = action_error(&mut oracle, &d, 40, 3).unwrap();
         assert!(good.rmse < 1e-6, "{good:?}");
@@ -197,6 +202,7 @@ mod tests {
         let mut constant = Fixed {
             oracle: None,
             observed: 0,
+            chunk: 8,
         };
         let bad = action_error(&mut constant, &d, 40, 3).unwrap();
         assert!(bad.rmse > 3.0 && bad.rmse > bad.hold_rmse, "{bad:?}");
@@ -205,5 +211,23 @@ mod tests {
         let mut empty = d.clone();
         empty.episode_ends.clear();
         assert!(action_error(&mut constant, &empty, 40, 3).is_err());
+    }
+
+    #[test]
+    fn holding_still_is_scored_over_the_policys_own_horizon() {
+        let d = data();
+        let hold = |chunk| {
+            let mut oracle = Fixed {
+                oracle: Some(d.clone()),
+                observed: 0,
+                chunk,
+            };
+            action_error(&mut oracle, &d, 40, 3).unwrap().hold_rmse
+        };
+        let (short, long) = (hold(4), hold(16));
+        assert!(
+            short > 0.0 && long > 2.0 * short,
+            "4 actions: {short}, 16: {long}"
+        );
     }
 }
