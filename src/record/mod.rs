@@ -7,8 +7,8 @@
 //!   and byte-for-byte deterministically.
 //! - [`reader`]: [`read_episode`], which reconstructs exactly what was written, and [`Dataset`],
 //!   a directory of episodes with random access to frames.
-//! - [`foxglove`] and [`protobuf`]: the Foxglove schemas and the protobuf wire format, hand-written
-//!   so the byte layout is ours and no code generator is needed.
+//! - [`foxglove`]: the Foxglove schemas the recordings use, from Foxglove's SDK (message types,
+//!   protobuf encoding, descriptor sets).
 //!
 //! Topics of an episode file (log time = publish time = simulated time in ns, sequence = tick):
 //!
@@ -30,7 +30,6 @@ use std::path::PathBuf;
 
 pub mod foxglove;
 pub mod frame;
-pub mod protobuf;
 pub mod reader;
 pub mod writer;
 

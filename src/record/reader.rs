@@ -20,7 +20,9 @@ use mcap::McapError;
 use rayon::prelude::*;
 use serde_json::Value;
 
-use super::foxglove::{FrameTransforms, JointStates, NumericType, PointCloud, RawImage};
+use super::foxglove::{
+    self, FrameTransforms, JointStates, Message, NumericType, PointCloud, RawImage,
+};
 use super::frame::{EpisodeMeta, FrameRecord, RgbImage, WorldPose};
 use super::writer::{
     sequence_of, TickMessage, FORMAT, METADATA_NAME, POINT_FIELDS, TOPIC_ACTION, TOPIC_EGO_POINTS,
@@ -321,20 +323,16 @@ impl ReadState {
                 f.poses = tf
                     .transforms
                     .into_iter()
-                    .map(|t| WorldPose {
-                        name: t.child_frame_id,
-                        parent: t.parent_frame_id,
-                        translation: [
-                            t.translation.x as f32,
-                            t.translation.y as f32,
-                            t.translation.z as f32,
-                        ],
-                        rotation: [
-                            t.rotation.x as f32,
-                            t.rotation.y as f32,
-                            t.rotation.z as f32,
-                            t.rotation.w as f32,
-                        ],
+                    .map(|t| {
+                        // Absent sub-messages read as proto3 defaults (zeros).
+                        let v = t.translation.unwrap_or_default();
+                        let q = t.rotation.unwrap_or_default();
+                        WorldPose {
+                            name: t.child_frame_id,
+                            parent: t.parent_frame_id,
+                            translation: [v.x as f32, v.y as f32, v.z as f32],
+                            rotation: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
+                        }
                     })
                     .collect();
             }
@@ -519,7 +517,7 @@ fn decode_points(pc: &PointCloud) -> Result<Vec<Point>, String> {
     let mut layout: [Option<(usize, NumericType)>; 6] = [None; 6];
     for (slot, name) in layout.iter_mut().zip(POINT_FIELDS) {
         if let Some(f) = pc.fields.iter().find(|f| f.name == name) {
-            let size = f.numeric_type.size();
+            let size = foxglove::element_size(f.r#type());
             if size == 0 {
                 return Err(format!("field `{name}` has an unknown numeric type"));
             }
@@ -529,7 +527,7 @@ fn decode_points(pc: &PointCloud) -> Result<Vec<Point>, String> {
                     "field `{name}` at offset {offset} does not fit in the stride {stride}"
                 ));
             }
-            *slot = Some((offset, f.numeric_type));
+            *slot = Some((offset, f.r#type()));
         } else if matches!(name, "x" | "y" | "z") {
             return Err(format!("no `{name}` field"));
         }
@@ -549,10 +547,11 @@ fn decode_points(pc: &PointCloud) -> Result<Vec<Point>, String> {
         .collect())
 }
 
-/// One little-endian element; `bytes` holds at least `ty.size()` bytes (checked by the caller).
+/// One little-endian element; `bytes` holds at least `element_size(ty)` bytes (checked by the
+/// caller).
 fn read_element(bytes: &[u8], ty: NumericType) -> f32 {
     let mut b = [0u8; 8];
-    let n = ty.size().min(bytes.len());
+    let n = foxglove::element_size(ty).min(bytes.len());
     b[..n].copy_from_slice(&bytes[..n]);
     match ty {
         NumericType::Unknown => 0.0,

@@ -28,8 +28,8 @@ use mcap::{Attachment, Compression, McapError, WriteOptions};
 use serde::{Deserialize, Serialize};
 
 use super::foxglove::{
-    self, FrameTransform, FrameTransforms, JointState, JointStates, NumericType,
-    PackedElementField, PointCloud, Pose, Quaternion, RawImage, Timestamp, Vector3,
+    self, FrameTransform, FrameTransforms, JointState, JointStates, Message, NumericType,
+    PackedElementField, PointCloud, Quaternion, RawImage, Timestamp, Vector3,
 };
 use super::frame::{EpisodeMeta, FrameRecord, RgbImage, WorldPose};
 use super::RecordError;
@@ -395,7 +395,7 @@ impl EpisodeWriter {
         }
         let seq = sequence_of(f.tick);
         let ns = time_to_nanos(f.time);
-        let timestamp = Timestamp::from_nanos(ns);
+        let timestamp = foxglove::timestamp_from_nanos(ns);
 
         let mut event_f64_bits = Vec::with_capacity(f.events.len());
         let mut event_payloads = Vec::with_capacity(f.events.len());
@@ -422,26 +422,27 @@ impl EpisodeWriter {
             .map_err(|e| self.invalid(format!("tick {}: tick message: {e}", f.tick)))?;
         self.message(Topic::Tick, seq, ns, &tick)?;
 
-        let state = joint_states(&self.state_names, "state", &f.state, timestamp).encode();
+        let state = joint_states(&self.state_names, "state", &f.state, timestamp).encode_to_vec();
         self.message(Topic::JointStates, seq, ns, &state)?;
-        let action = joint_states(&self.action_names, "action", &f.action, timestamp).encode();
+        let action =
+            joint_states(&self.action_names, "action", &f.action, timestamp).encode_to_vec();
         self.message(Topic::Action, seq, ns, &action)?;
         if !f.poses.is_empty() {
-            let tf = frame_transforms(&f.poses, timestamp).encode();
+            let tf = frame_transforms(&f.poses, timestamp).encode_to_vec();
             self.message(Topic::Tf, seq, ns, &tf)?;
         }
-        let ego = point_cloud(&f.ego_cloud, FRAME_EGO, timestamp).encode();
+        let ego = point_cloud(&f.ego_cloud, FRAME_EGO, timestamp).encode_to_vec();
         self.message(Topic::EgoPoints, seq, ns, &ego)?;
         if let Some(c) = &f.third_cloud {
-            let msg = point_cloud(c, FRAME_THIRD, timestamp).encode();
+            let msg = point_cloud(c, FRAME_THIRD, timestamp).encode_to_vec();
             self.message(Topic::ThirdPoints, seq, ns, &msg)?;
         }
         if let Some(c) = &f.world_cloud {
-            let msg = point_cloud(c, FRAME_WORLD, timestamp).encode();
+            let msg = point_cloud(c, FRAME_WORLD, timestamp).encode_to_vec();
             self.message(Topic::WorldPoints, seq, ns, &msg)?;
         }
         if let Some(img) = &f.rgb {
-            let msg = raw_image(img, self.image_frame, timestamp).encode();
+            let msg = raw_image(img, self.image_frame, timestamp).encode_to_vec();
             self.message(Topic::Rgb, seq, ns, &msg)?;
         }
         for payload in &event_payloads {
@@ -548,7 +549,7 @@ fn check_image(img: &RgbImage) -> Result<(), String> {
 
 fn joint_states(names: &[String], prefix: &str, values: &[f32], ts: Timestamp) -> JointStates {
     JointStates {
-        timestamp: ts,
+        timestamp: Some(ts),
         joints: values
             .iter()
             .enumerate()
@@ -569,20 +570,20 @@ fn frame_transforms(poses: &[WorldPose], ts: Timestamp) -> FrameTransforms {
         transforms: poses
             .iter()
             .map(|p| FrameTransform {
-                timestamp: ts,
+                timestamp: Some(ts),
                 parent_frame_id: p.parent.clone(),
                 child_frame_id: p.name.clone(),
-                translation: Vector3 {
+                translation: Some(Vector3 {
                     x: f64::from(p.translation[0]),
                     y: f64::from(p.translation[1]),
                     z: f64::from(p.translation[2]),
-                },
-                rotation: Quaternion {
+                }),
+                rotation: Some(Quaternion {
                     x: f64::from(p.rotation[0]),
                     y: f64::from(p.rotation[1]),
                     z: f64::from(p.rotation[2]),
                     w: f64::from(p.rotation[3]),
-                },
+                }),
             })
             .collect(),
     }
@@ -595,9 +596,9 @@ fn point_cloud(points: &[Point], frame_id: &str, ts: Timestamp) -> PointCloud {
         bytes.copy_from_slice(&c.to_le_bytes());
     }
     PointCloud {
-        timestamp: ts,
+        timestamp: Some(ts),
         frame_id: frame_id.to_owned(),
-        pose: Pose::IDENTITY,
+        pose: Some(foxglove::identity_pose()),
         point_stride: POINT_STRIDE,
         fields: POINT_FIELDS
             .iter()
@@ -605,22 +606,22 @@ fn point_cloud(points: &[Point], frame_id: &str, ts: Timestamp) -> PointCloud {
             .map(|(name, i)| PackedElementField {
                 name: (*name).to_owned(),
                 offset: 4 * i,
-                numeric_type: NumericType::Float32,
+                r#type: NumericType::Float32 as i32,
             })
             .collect(),
-        data,
+        data: data.into(),
     }
 }
 
 fn raw_image(img: &RgbImage, frame_id: &str, ts: Timestamp) -> RawImage {
     let data = img.pixels.as_flattened().to_vec();
     RawImage {
-        timestamp: ts,
+        timestamp: Some(ts),
         frame_id: frame_id.to_owned(),
         width: img.width,
         height: img.height,
         encoding: "rgb8".to_owned(),
         step: img.width.saturating_mul(3),
-        data,
+        data: data.into(),
     }
 }
