@@ -187,6 +187,10 @@ fn malformed_urdf_gives_named_errors() {
     );
     let e = RobotModel::from_urdf_str("<robot", "trunc.urdf").unwrap_err();
     assert!(e.to_string().contains("trunc.urdf"), "{e}");
+    assert!(
+        matches!(e, RobotError::Urdf { .. }) && std::error::Error::source(&e).is_some(),
+        "the parser's error is kept as the source: {e:?}"
+    );
     let e = RobotModel::from_file(std::path::Path::new("/nonexistent/robot.urdf")).unwrap_err();
     assert!(e.to_string().contains("/nonexistent/robot.urdf"), "{e}");
     let mesh = "<robot name='x'><link name='a'><collision><geometry><mesh filename='a.stl'/></geometry></collision></link></robot>";

@@ -43,8 +43,12 @@ pub enum RobotError {
         #[source]
         source: std::io::Error,
     },
-    #[error("malformed URDF {file}: {message}")]
-    Urdf { file: String, message: String },
+    #[error("malformed URDF {file}: {source}")]
+    Urdf {
+        file: String,
+        #[source]
+        source: urdf_rs::UrdfError,
+    },
     #[error("invalid URDF {file}: {item}: {message}")]
     Invalid {
         file: String,

@@ -171,7 +171,7 @@ impl RobotModel {
     pub fn from_urdf_str(text: &str, source: &str) -> Result<Self, RobotError> {
         let urdf = urdf_rs::read_from_string(text).map_err(|e| RobotError::Urdf {
             file: source.to_string(),
-            message: e.to_string(),
+            source: e,
         })?;
         let invalid = |item: String, message: String| RobotError::Invalid {
             file: source.to_string(),
