@@ -72,6 +72,12 @@ fn unknown_key_is_named() {
     let text = lab_text().replace("height = 0.72", "height = 0.72\nheigth = 0.7");
     let msg = parse_err(&text);
     assert!(msg.contains("test.toml") && msg.contains("heigth"), "{msg}");
+    assert!(!msg.ends_with('\n'), "{msg:?}");
+    let e = Scene::parse(&text, "test.toml").unwrap_err();
+    assert!(
+        std::error::Error::source(&e).is_some(),
+        "the TOML error is kept as the source: {e:?}"
+    );
 }
 
 #[test]

@@ -55,8 +55,12 @@ pub enum SceneError {
         #[source]
         source: std::io::Error,
     },
-    #[error("malformed scene file {file}: {message}")]
-    Parse { file: String, message: String },
+    #[error("malformed scene file {file}: {}", source.to_string().trim_end())]
+    Parse {
+        file: String,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error("invalid scene file {file}: field `{field}` = {value}: {reason}")]
     Invalid {
         file: String,
@@ -376,7 +380,7 @@ impl Scene {
     pub fn parse(text: &str, file: &str) -> Result<Self, SceneError> {
         let scene: Scene = toml::from_str(text).map_err(|e| SceneError::Parse {
             file: file.to_string(),
-            message: e.to_string().trim_end().to_string(),
+            source: e,
         })?;
         scene.validate(file)?;
         Ok(scene)
