@@ -10,8 +10,6 @@
 //! Exactness: every `f32` the recordings hold travels as a protobuf `double` (or a `FLOAT32` point
 //! field) and comes back bit for bit.
 
-use std::borrow::Cow;
-
 pub use foxglove::messages::packed_element_field::NumericType;
 pub use foxglove::messages::{
     FrameTransform, FrameTransforms, JointState, JointStates, PackedElementField, PointCloud, Pose,
@@ -20,9 +18,7 @@ pub use foxglove::messages::{
 use foxglove::Encode;
 pub use prost::Message;
 
-/// MCAP schema encoding for protobuf schemas (<https://mcap.dev/spec/registry>).
-pub const SCHEMA_ENCODING: &str = "protobuf";
-/// MCAP message encoding for protobuf messages.
+/// MCAP message encoding for protobuf messages (<https://mcap.dev/spec/registry>).
 pub const MESSAGE_ENCODING: &str = "protobuf";
 
 /// The Foxglove schemas the recordings use.
@@ -35,26 +31,16 @@ pub enum Schema {
 }
 
 impl Schema {
-    /// The fully-qualified message name, which is also the MCAP schema name.
-    pub fn name(self) -> &'static str {
+    /// The MCAP schema record as the SDK ships it: the fully-qualified message name, the
+    /// `protobuf` encoding and the serialized `FileDescriptorSet` of the message and its
+    /// dependencies (`None` only if the SDK stopped providing one, which a test rules out).
+    pub fn sdk_schema(self) -> Option<foxglove::Schema> {
         match self {
-            Schema::PointCloud => "foxglove.PointCloud",
-            Schema::RawImage => "foxglove.RawImage",
-            Schema::FrameTransforms => "foxglove.FrameTransforms",
-            Schema::JointStates => "foxglove.JointStates",
-        }
-    }
-
-    /// The serialized `FileDescriptorSet` of the message and its dependencies, as the SDK ships
-    /// it (empty only if the SDK stopped providing one, which a test rules out).
-    pub fn file_descriptor_set(self) -> Cow<'static, [u8]> {
-        let schema = match self {
             Schema::PointCloud => PointCloud::get_schema(),
             Schema::RawImage => RawImage::get_schema(),
             Schema::FrameTransforms => FrameTransforms::get_schema(),
             Schema::JointStates => JointStates::get_schema(),
-        };
-        schema.map_or(Cow::Borrowed(&[]), |s| s.data)
+        }
     }
 }
 
@@ -98,13 +84,15 @@ mod tests {
             Schema::FrameTransforms,
             Schema::JointStates,
         ] {
-            let set = prost_types::FileDescriptorSet::decode(&*s.file_descriptor_set()).unwrap();
-            let (package, message) = s.name().split_once('.').unwrap();
+            let schema = s.sdk_schema().unwrap();
+            assert_eq!(schema.encoding, "protobuf");
+            let set = prost_types::FileDescriptorSet::decode(&*schema.data).unwrap();
+            let (package, message) = schema.name.split_once('.').unwrap();
             assert!(
                 set.file.iter().any(|f| f.package() == package
                     && f.message_type.iter().any(|m| m.name() == message)),
                 "{} is not in its descriptor set",
-                s.name()
+                schema.name
             );
         }
     }

@@ -338,21 +338,22 @@ impl EpisodeWriter {
             return Ok(id);
         }
         let partial = self.partial.clone();
-        let m = self.mcap()?;
-        let (schema_id, encoding) = match topic.schema() {
+        let (schema, encoding) = match topic.schema() {
             SchemaKind::Proto(s) => (
-                m.add_schema(
-                    s.name(),
-                    foxglove::SCHEMA_ENCODING,
-                    &s.file_descriptor_set(),
-                ),
+                s.sdk_schema().ok_or_else(|| {
+                    self.invalid(format!("the Foxglove SDK ships no schema for {s:?}"))
+                })?,
                 foxglove::MESSAGE_ENCODING,
             ),
-            SchemaKind::Json { name, schema } => {
-                (m.add_schema(name, "jsonschema", schema.as_bytes()), "json")
-            }
+            SchemaKind::Json { name, schema } => (
+                ::foxglove::Schema::new(name, "jsonschema", schema.as_bytes()),
+                "json",
+            ),
         };
-        let schema_id = schema_id.map_err(|e| mcap_error(&partial, "cannot add a schema", e))?;
+        let m = self.mcap()?;
+        let schema_id = m
+            .add_schema(&schema.name, &schema.encoding, &schema.data)
+            .map_err(|e| mcap_error(&partial, "cannot add a schema", e))?;
         let id = m
             .add_channel(schema_id, topic.name(), encoding, &BTreeMap::new())
             .map_err(|e| mcap_error(&partial, "cannot add a channel", e))?;
