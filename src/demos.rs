@@ -10,12 +10,14 @@
 //! (files appear atomically, so an interrupted run leaves complete files only).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
 use crate::control::OperatorController;
 use crate::hardware::{SafetyConfig, SafetyLayer, SimBackend};
+use crate::live::LiveView;
 use crate::record::{EpisodeMeta, FrameRecord};
 use crate::robot::layout::ACTION_CHANNELS;
 use crate::robot::JointLayout;
@@ -172,7 +174,8 @@ pub fn stats_from_frames(frames: &[FrameRecord]) -> TaskStats {
 }
 
 /// Generates demonstrations `0..demos` into `out`, skipping complete ones already there.
-/// `progress(done_ticks_in_demo, demo_index, stats)` is called every tick.
+/// `progress(done_ticks_in_demo, demo_index, stats)` is called every tick. With `live`, every
+/// tick also goes to the live view while a client listens.
 #[allow(clippy::too_many_arguments)]
 pub fn generate(
     scene: &Scene,
@@ -183,6 +186,7 @@ pub fn generate(
     seed: u64,
     config: &DemoConfig,
     out: &Path,
+    live: Option<&Arc<LiveView>>,
     mut progress: impl FnMut(usize, &TaskStats),
 ) -> Result<DemoSummary, DemoError> {
     std::fs::create_dir_all(out).map_err(|source| DemoError::Io {
@@ -219,6 +223,7 @@ pub fn generate(
             index,
             config,
             &path,
+            live,
             &mut progress,
         )?;
         summary.rounds += stats.rounds;
@@ -258,6 +263,7 @@ pub fn generate_one(
     index: usize,
     config: &DemoConfig,
     path: &Path,
+    live: Option<&Arc<LiveView>>,
     progress: &mut impl FnMut(usize, &TaskStats),
 ) -> Result<(TaskStats, f64, StageTimes), DemoError> {
     let model = scene.robot_model()?;
@@ -329,6 +335,9 @@ pub fn generate_one(
         .with_record_sensing(sensing, Rng::derive(seed, "cloud-sampling"))
         .with_monitor(task)
         .with_recorder(EpisodeRecorder::create(path, &meta)?);
+    if let Some(live) = live {
+        rollout = rollout.with_live(live.clone(), view_name(view));
+    }
     let max_ticks = (config.max_seconds / config.sim.control_period).ceil() as u64;
     let summary = rollout.run(
         &mut controller,

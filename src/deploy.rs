@@ -29,6 +29,7 @@ use crate::hardware::{
     JointState, MotorPower, RobotBackend, SafetyConfig, SafetyLayer, SimBackend, WallClock,
     Watchdog, WatchdogConfig,
 };
+use crate::live::LiveView;
 use crate::policy::Policy;
 use crate::record::EpisodeMeta;
 use crate::robot::{JointLayout, RobotModel};
@@ -330,6 +331,8 @@ pub struct DeployOptions {
     pub dry_run: bool,
     pub record: Option<PathBuf>,
     pub seed: u64,
+    /// Stream every tick to the live view while a client listens.
+    pub live: Option<Arc<LiveView>>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -669,6 +672,9 @@ pub fn drive<B: RobotBackend + DepthCamera + MotorPower + GroundTruth + Diagnost
         .with_event_hook(events);
     if let Some(r) = recorder {
         rollout = rollout.with_recorder(r);
+    }
+    if let Some(live) = &opts.live {
+        rollout = rollout.with_live(live.clone(), "ego");
     }
     let mut controller =
         PolicyController::new(policy, state_layout, action_layout, Uncommanded::HoldStart);

@@ -10,6 +10,7 @@
 
 use crate::run_dir::EvalDir;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -17,6 +18,7 @@ use crate::control::{
     Agent, Blind, OperatorController, PolicyController, ReplayController, Uncommanded,
 };
 use crate::hardware::{GroundTruth, SafetyConfig, SafetyLayer, SimBackend};
+use crate::live::LiveView;
 use crate::policy::Policy;
 use crate::record::EpisodeMeta;
 use crate::robot::JointLayout;
@@ -244,11 +246,13 @@ pub fn evaluate(
         seed,
         config,
         out,
+        None,
         progress,
     )
 }
 
-/// As [`evaluate`], for any [`EvalController`].
+/// As [`evaluate`], for any [`EvalController`], and with every tick also sent to the live view
+/// (`live`) while a client listens.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_controller(
     mut controller: EvalController<'_>,
@@ -258,6 +262,7 @@ pub fn evaluate_controller(
     seed: u64,
     config: &EvalConfig,
     out: &Path,
+    live: Option<&Arc<LiveView>>,
     mut progress: impl FnMut(usize, u64, &TaskStats),
 ) -> Result<EvalSummary, EvalError> {
     let io = |p: &Path, source: std::io::Error| EvalError::Io {
@@ -381,6 +386,9 @@ pub fn evaluate_controller(
                         .collect(),
                 },
             )?);
+        }
+        if let Some(live) = live {
+            rollout = rollout.with_live(live.clone(), &summary.view);
         }
         let run = rollout.run(agent.agent(), Until::Ticks(config.steps), |t, stats| {
             progress(episode, t - 1, stats)

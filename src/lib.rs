@@ -12,6 +12,7 @@ pub mod deploy;
 pub mod eval;
 pub mod experiment;
 pub mod hardware;
+pub mod live;
 pub mod policy;
 pub mod record;
 pub mod robot;

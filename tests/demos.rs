@@ -39,6 +39,7 @@ fn scripted_operator_succeeds_on_nine_in_ten_rounds_in_the_lab() {
         3,
         &quick_config(10),
         &out,
+        None,
         |_, _| {},
     )
     .unwrap();
@@ -83,6 +84,7 @@ fn same_seed_gives_a_byte_identical_recording_and_runs_resume() {
             11,
             &quick_config(1),
             &out,
+            None,
             |_, _| {},
         )
         .unwrap();
@@ -97,6 +99,7 @@ fn same_seed_gives_a_byte_identical_recording_and_runs_resume() {
             11,
             &quick_config(1),
             &out,
+            None,
             |_, _| panic!("nothing should be generated"),
         )
         .unwrap();
@@ -333,6 +336,7 @@ fn the_operator_wipes_dirt_off_the_table_with_the_sponge() {
             ..Default::default()
         },
         &out,
+        None,
         |_, _, _| {},
     )
     .unwrap();
@@ -358,6 +362,7 @@ fn the_operator_pours_particles_into_the_bowl() {
         0,
         &quick_config(2),
         &out,
+        None,
         |_, _| {},
     )
     .unwrap();

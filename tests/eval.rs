@@ -70,6 +70,7 @@ fn evaluation_counts_what_the_staged_episode_counted() {
         0,
         &config,
         &demo,
+        None,
         &mut |_, _| {},
     )
     .unwrap();
@@ -162,6 +163,7 @@ fn every_method_trains_on_demonstrations_and_evaluates() {
         0,
         &config,
         &dir.join("demos/demo-000.mcap"),
+        None,
         &mut |_, _| {},
     )
     .unwrap();
@@ -328,6 +330,7 @@ fn demonstrations_of_two_cameras_are_refused_naming_both() {
             index,
             &config,
             &dir.join(format!("demo-{index:03}.mcap")),
+            None,
             &mut |_, _| {},
         )
         .unwrap();

@@ -652,6 +652,7 @@ fn stand_in_options(steps: u64) -> DeployOptions {
         dry_run: false,
         record: None,
         seed: 0,
+        live: None,
     }
 }
 

@@ -232,6 +232,7 @@ fn run_recorded(
         dry_run: false,
         record,
         seed: 0,
+        live: None,
     };
     let mut policy = Wild {
         calls: 0,

@@ -45,6 +45,7 @@ fn reaching_tracks_within_bounds_without_contact() {
         SimConfig::default(),
         1,
         4.0,
+        None,
         |_, _| {},
     )
     .unwrap();

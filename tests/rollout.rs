@@ -39,6 +39,7 @@ fn the_operator_through_evaluation_places_the_cup_in_nine_of_ten_rounds() {
             ..EvalConfig::default()
         },
         &out,
+        None,
         |_, _, _| {},
     )
     .unwrap();
@@ -76,6 +77,7 @@ fn eval_on(
             ..EvalConfig::default()
         },
         &out,
+        None,
         |_, _, _| {},
     )
     .unwrap();
@@ -158,6 +160,7 @@ fn pour_can_be_scored_in_evaluation() {
             ..EvalConfig::default()
         },
         &out,
+        None,
         |_, _, _| {},
     )
     .unwrap();
@@ -293,6 +296,7 @@ fn a_scenes_robot_urdf_reaches_demonstrations_and_evaluation() {
             5,
             &config,
             &demos,
+            None,
             |_, _| {},
         )
         .unwrap();
@@ -347,6 +351,7 @@ fn replaying_a_demonstration_through_evaluation_reproduces_its_rounds() {
             ..DemoConfig::default()
         },
         &demo,
+        None,
         &mut |_, _| {},
     )
     .unwrap();
@@ -367,6 +372,7 @@ fn replaying_a_demonstration_through_evaluation_reproduces_its_rounds() {
             ..EvalConfig::default()
         },
         &dir.join("eval"),
+        None,
         |_, _, _| {},
     )
     .unwrap();
@@ -428,6 +434,7 @@ fn the_blind_control_sees_only_a_decoy_episodes_first_frame() {
                 ..EvalConfig::default()
             },
             &dir.join(format!("b{blind}")),
+            None,
             |_, _, _| {},
         )
         .unwrap();

@@ -8,7 +8,11 @@ use serde::Serialize;
 
 use crate::control::ReachingTrajectory;
 use crate::hardware::{ControlLoop, SafetyConfig, SafetyLayer, SimBackend};
+use crate::live::LiveView;
+use crate::record::encode::FrameEncoder;
+use crate::record::FrameRecord;
 use crate::robot::{JointKind, RobotModel};
+use crate::rollout::{robot_link_frames, world_poses};
 use crate::scene::Scene;
 use crate::sim::{joint_targets_from_channels, SimConfig, SimError, Simulator};
 
@@ -58,13 +62,16 @@ pub struct PeerTrace {
     pub targets: Vec<Vec<f32>>,
 }
 
-/// Runs the contact-free reaching trajectory for `seconds` on `scene`.
+/// Runs the contact-free reaching trajectory for `seconds` on `scene`. With `live`, each tick's
+/// joint states and targets (the servoed joints by URDF name), poses and link frames go to the
+/// live view while a client listens.
 pub fn reaching_run(
     scene: &Scene,
     model: RobotModel,
     config: SimConfig,
     seed: u64,
     seconds: f64,
+    live: Option<&LiveView>,
     mut progress: impl FnMut(u64, u64),
 ) -> Result<(SimReport, PeerTrace), SimError> {
     let instance = scene.sample(seed);
@@ -101,14 +108,32 @@ pub fn reaching_run(
     let wall = Instant::now();
     let err = |e: crate::hardware::HalError| SimError::Model(e.to_string());
     let start = loop_.begin(&mut backend, &mut controller).map_err(err)?;
-    let mut record = |r: &crate::hardware::TickRecord<'_>| {
-        let q = joint_targets_from_channels(&model, &layout, r.sent);
-        targets.push(servoed.iter().map(|&j| q[j]).collect::<Vec<f32>>());
-    };
+    let names: Vec<String> = servoed
+        .iter()
+        .map(|&j| model.joints[j].name.clone())
+        .collect();
+    let encoder = FrameEncoder::new(names.clone(), names, "ego");
     for tick in 0..ticks {
+        let mut record = |r: &crate::hardware::TickRecord<'_>| {
+            let q = joint_targets_from_channels(&model, &layout, r.sent);
+            targets.push(servoed.iter().map(|&j| q[j]).collect::<Vec<f32>>());
+        };
         loop_
             .tick(&mut backend, &mut controller, start, tick, &mut record)
             .map_err(err)?;
+        if let Some(live) = live.filter(|l| l.wants_frames()) {
+            let sim = &backend.inner().sim;
+            let frame = FrameRecord {
+                state: servoed.iter().map(|&j| sim.joint_positions()[j]).collect(),
+                action: targets.last().cloned().unwrap_or_default(),
+                poses: world_poses(sim, &[]),
+                ..FrameRecord::empty(tick, sim.time())
+            };
+            if let Err(e) = live.publish(&encoder, &frame) {
+                tracing::warn!("live view: tick {tick} not sent: {e}");
+            }
+            live.publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
+        }
         if tick + 1 == warmup_ticks {
             backend.inner_mut().sim.reset_stats();
         }
@@ -284,7 +309,15 @@ pub fn benchmark(
     let mut trace = None;
     for rep in 0..reps {
         log(&format!("rapier repetition {}/{reps}", rep + 1));
-        let (r, t) = reaching_run(scene, model.clone(), config.clone(), 0, seconds, |_, _| {})?;
+        let (r, t) = reaching_run(
+            scene,
+            model.clone(),
+            config.clone(),
+            0,
+            seconds,
+            None,
+            |_, _| {},
+        )?;
         reports.push(r);
         trace = Some(t);
     }

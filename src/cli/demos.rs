@@ -9,7 +9,7 @@ use idp3::scene::Scene;
 use idp3::sensor::View;
 use idp3::sim::task::TaskKind;
 
-use super::{progress_bar, OperatorPresetArg};
+use super::{progress_bar, LiveArg, OperatorPresetArg};
 
 #[derive(Args)]
 pub(crate) struct DemosArgs {
@@ -43,6 +43,8 @@ pub(crate) struct DemosArgs {
     /// Print a JSON summary.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    live: LiveArg,
 }
 
 pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
@@ -62,6 +64,7 @@ pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
     if let Some(p) = a.operator {
         config.operator = idp3::teleop::operator::OperatorConfig::preset(p.into());
     }
+    let live = a.live.start(scene.robot.as_deref())?;
     let pb = progress_bar(a.demos as u64, "{bar:30} demo {pos}/{len} {msg}", a.json);
     let mut ticks = 0u64;
     let summary = idp3::demos::generate(
@@ -73,6 +76,7 @@ pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
         a.seed,
         &config,
         &a.out,
+        live.as_ref(),
         |index, stats| {
             ticks += 1;
             if ticks % 15 == 0 {

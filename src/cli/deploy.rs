@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 
+use super::LiveArg;
+
 #[derive(Args)]
 pub(crate) struct DeployArgs {
     #[arg(long, value_enum)]
@@ -28,6 +30,8 @@ pub(crate) struct DeployArgs {
     seed: u64,
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    live: LiveArg,
 }
 
 pub(crate) fn cmd_deploy(a: DeployArgs) -> Result<()> {
@@ -35,6 +39,12 @@ pub(crate) fn cmd_deploy(a: DeployArgs) -> Result<()> {
         Some(p) => idp3::deploy::DeployConfig::load(p)?,
         None => idp3::deploy::DeployConfig::embedded()?,
     };
+    // The robot drawn live: the simulated scene's, or the GR1's own URDF on the real robot.
+    let robot = match (&a.backend, &config.sim.scene) {
+        (idp3::deploy::BackendKind::Sim, Some(p)) => idp3::scene::Scene::load(p)?.robot,
+        _ => None,
+    };
+    let live = a.live.start(robot.as_deref())?;
     let opts = idp3::deploy::DeployOptions {
         backend: a.backend,
         checkpoint: a.checkpoint,
@@ -43,6 +53,7 @@ pub(crate) fn cmd_deploy(a: DeployArgs) -> Result<()> {
         dry_run: a.dry_run,
         record: a.record,
         seed: a.seed,
+        live,
     };
     let stop = idp3::deploy::ctrl_c_flag()?;
     let r = idp3::deploy::deploy(&opts, Box::new(std::io::stdout()), stop)?;

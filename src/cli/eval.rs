@@ -10,7 +10,7 @@ use idp3::scene::Scene;
 use idp3::sensor::View;
 use idp3::sim::task::TaskKind;
 
-use super::{progress_bar, OperatorPresetArg};
+use super::{progress_bar, LiveArg, OperatorPresetArg};
 
 #[derive(Args)]
 pub(crate) struct EvalArgs {
@@ -62,6 +62,8 @@ pub(crate) struct EvalArgs {
     operator: Option<OperatorPresetArg>,
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    live: LiveArg,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -147,6 +149,7 @@ pub(crate) fn cmd_eval(a: EvalArgs) -> Result<()> {
         record: a.record || base_config.record,
         ..base_config
     };
+    let live = a.live.start(scene.robot.as_deref())?;
     let pb = progress_bar(
         a.episodes as u64 * a.steps,
         "{bar:30} {pos}/{len} steps {msg}",
@@ -180,6 +183,7 @@ pub(crate) fn cmd_eval(a: EvalArgs) -> Result<()> {
         a.seed,
         &config,
         &out,
+        live.as_ref(),
         |episode, tick, stats| {
             pb.set_position(episode as u64 * steps + tick + 1);
             if tick % 15 == 0 {

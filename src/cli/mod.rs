@@ -12,11 +12,13 @@ mod sim;
 mod sweep;
 
 use std::path::Path;
+use std::sync::Arc;
 
-use anyhow::Result;
-use clap::{Parser, Subcommand};
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use idp3::live::LiveView;
 use idp3::policy::{Method, PolicyConfig, Profile};
 use idp3::robot::RobotModel;
 use idp3::scene::Scene;
@@ -110,6 +112,44 @@ pub(crate) fn policy_config(
     };
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// `--live[=ADDR]`, shared by `sim`, `demos`, `eval` and `deploy`.
+#[derive(Args)]
+pub(crate) struct LiveArg {
+    /// Stream the run to Foxglove while it happens (in Foxglove: Open connection, Foxglove
+    /// WebSocket, ws://ADDR; the layout tools/foxglove-layout.json). ADDR is IP:PORT, default
+    /// 127.0.0.1:8765 (this machine only). Needs a binary built with `--features live`.
+    #[arg(
+        long,
+        value_name = "ADDR",
+        num_args = 0..=1,
+        require_equals = true,
+        default_missing_value = idp3::live::DEFAULT_ADDR
+    )]
+    live: Option<String>,
+}
+
+impl LiveArg {
+    /// Starts the live view when asked for, serving the URDF of `robot` (a file; `None`: the
+    /// embedded GR1).
+    pub(crate) fn start(&self, robot: Option<&Path>) -> Result<Option<Arc<LiveView>>> {
+        let Some(addr) = &self.live else {
+            return Ok(None);
+        };
+        let urdf = match robot {
+            Some(p) => std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read the robot URDF {}", p.display()))?,
+            None => idp3::robot::model::DEFAULT_URDF.to_string(),
+        };
+        let view = LiveView::start(addr, urdf)?;
+        let host = addr.rsplit_once(':').map_or(addr.as_str(), |(h, _)| h);
+        eprintln!(
+            "live view on ws://{host}:{} (Foxglove: Open connection > Foxglove WebSocket)",
+            view.port()
+        );
+        Ok(Some(Arc::new(view)))
+    }
 }
 
 /// The scene file (default: the embedded lab) and the robot model it names.

@@ -8,7 +8,7 @@ use clap::Args;
 use idp3::bench::sim::{reaching_run, SimReport};
 use idp3::sensor::{L515Mode, NoiseConfig, View};
 
-use super::{load_scene, progress_bar, sim_config};
+use super::{load_scene, progress_bar, sim_config, LiveArg};
 
 #[derive(Args)]
 pub(crate) struct SimArgs {
@@ -26,6 +26,8 @@ pub(crate) struct SimArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    live: LiveArg,
 }
 
 #[derive(Args)]
@@ -121,10 +123,17 @@ pub(crate) fn cmd_sim(a: SimArgs) -> Result<()> {
     }
     let config = sim_config(a.substeps);
     let ticks = (a.seconds / config.control_period).round() as u64;
+    let live = a.live.start(scene.robot.as_deref())?;
     let pb = progress_bar(ticks, "{bar:40} {pos}/{len} ticks {msg}", a.json);
-    let (report, _) = reaching_run(&scene, model, config, a.seed, a.seconds, |i, _| {
-        pb.set_position(i)
-    })?;
+    let (report, _) = reaching_run(
+        &scene,
+        model,
+        config,
+        a.seed,
+        a.seconds,
+        live.as_deref(),
+        |i, _| pb.set_position(i),
+    )?;
     pb.finish_and_clear();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

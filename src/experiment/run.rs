@@ -330,6 +330,7 @@ fn demos_stage(
             stage.seed,
             &stage.config,
             &dir.join(SweepDirs::STAGE_DEMOS),
+            None,
             |index, stats| {
                 ticks += 1;
                 if ticks % 30 == 0 {
@@ -667,6 +668,7 @@ pub fn run_cell(
             eval.seed,
             &config,
             &dir.join(SweepDirs::CELL_EVAL),
+            None,
             |episode, tick, stats| {
                 if tick % 50 == 0 {
                     tagged(&format!(

@@ -3,6 +3,8 @@
 //! training.
 //!
 //! - [`frame`]: what one control tick records ([`FrameRecord`]) and the episode header ([`EpisodeMeta`]).
+//! - [`encode`]: [`encode::FrameEncoder`], one tick as the encoded message of each topic (the
+//!   file and the live view send the same bytes).
 //! - [`writer`]: [`EpisodeWriter`], which writes one episode atomically (a complete file or none)
 //!   and byte-for-byte deterministically.
 //! - [`reader`]: [`read_episode`], which reconstructs exactly what was written, and [`Dataset`],
@@ -28,6 +30,7 @@
 
 use std::path::PathBuf;
 
+pub mod encode;
 pub mod foxglove;
 pub mod frame;
 pub mod reader;

@@ -20,15 +20,15 @@ use mcap::McapError;
 use rayon::prelude::*;
 use serde_json::Value;
 
+use super::encode::{
+    sequence_of, TickMessage, POINT_FIELDS, TOPIC_ACTION, TOPIC_EGO_POINTS, TOPIC_EVENTS,
+    TOPIC_JOINT_STATES, TOPIC_RGB, TOPIC_TF, TOPIC_THIRD_POINTS, TOPIC_TICK, TOPIC_WORLD_POINTS,
+};
 use super::foxglove::{
     self, FrameTransforms, JointStates, Message, NumericType, PointCloud, RawImage,
 };
 use super::frame::{EpisodeMeta, FrameRecord, RgbImage, WorldPose};
-use super::writer::{
-    sequence_of, TickMessage, FORMAT, METADATA_NAME, POINT_FIELDS, TOPIC_ACTION, TOPIC_EGO_POINTS,
-    TOPIC_EVENTS, TOPIC_JOINT_STATES, TOPIC_RGB, TOPIC_TF, TOPIC_THIRD_POINTS, TOPIC_TICK,
-    TOPIC_WORLD_POINTS,
-};
+use super::writer::{FORMAT, METADATA_NAME};
 use super::RecordError;
 use crate::sensor::pointcloud::Point;
 

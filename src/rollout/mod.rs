@@ -11,7 +11,8 @@
 //! - **safety -> backend**: the [`ControlLoop`] tick through the [`SafetyLayer`];
 //! - **monitors**: the task monitor ([`Task`]) on the simulator's ground truth, when set;
 //! - **record**: one [`EpisodeRecorder`] for all three, with an optional event hook (deployment
-//!   adds the safety layer's and the watchdog's events).
+//!   adds the safety layer's and the watchdog's events), and the live view ([`LiveFeed`]): the
+//!   same frame on the same channels, built only while a client listens.
 
 pub mod recorder;
 
@@ -24,7 +25,9 @@ use crate::hardware::{
     Clock, ControlLoop, ControllerError, DepthCamera, GroundTruth, HalError, RobotBackend,
     SafetyLayer,
 };
+use crate::live::{LiveFeed, LiveView};
 use crate::policy::{CloudFrame, PolicyInputs};
+use crate::record::encode::FrameEncoder;
 use crate::record::{FrameRecord, RecordError, RgbImage};
 use crate::robot::JointLayout;
 use crate::sensor::pointcloud::{egocentric_cloud, world_cloud, Point};
@@ -32,7 +35,7 @@ use crate::sensor::{resize_rgb, DepthFrame, View};
 use crate::sim::task::{Task, TaskStats};
 use crate::util::rng::Rng;
 
-pub use recorder::{world_poses, EpisodeRecorder};
+pub use recorder::{robot_link_frames, world_poses, EpisodeRecorder};
 
 /// Side of the RGB image image policies see, as the demonstrations record it.
 pub const POLICY_RGB_SIZE: u32 = 224;
@@ -138,9 +141,10 @@ pub struct Rollout<B: RobotBackend> {
     record_sensing: Option<(RecordSensing, Rng)>,
     monitor: Option<Box<dyn Task>>,
     recorder: Option<EpisodeRecorder>,
+    live: Option<LiveFeed>,
     events: Option<EventHook<B>>,
     state_to_action: Vec<Option<usize>>,
-    action_len: usize,
+    action_names: Vec<String>,
     stages: StageTimes,
 }
 
@@ -159,9 +163,14 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             record_sensing: None,
             monitor: None,
             recorder: None,
+            live: None,
             events: None,
             state_to_action,
-            action_len: action_layout.len(),
+            action_names: action_layout
+                .names()
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
             stages: StageTimes::default(),
         }
     }
@@ -194,6 +203,22 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
 
     pub fn with_recorder(mut self, recorder: EpisodeRecorder) -> Self {
         self.recorder = Some(recorder);
+        self
+    }
+
+    /// Streams every tick to the live view while a client listens; `view` is the recorded or
+    /// observed view (`"ego"` or `"third"`), whose optical frame the image is in.
+    pub fn with_live(mut self, live: std::sync::Arc<LiveView>, view: &str) -> Self {
+        let state_names = self.backend.layout().names();
+        let encoder = FrameEncoder::new(
+            state_names.iter().map(|s| s.to_string()).collect(),
+            self.action_names.clone(),
+            view,
+        );
+        self.live = Some(LiveFeed {
+            view: live,
+            encoder,
+        });
         self
     }
 
@@ -309,6 +334,9 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             self.backend.capture_set(&names)?
         };
 
+        // A frame is built for the recording and, while a client listens, the live view.
+        let live_wants = self.live.as_ref().is_some_and(|l| l.view.wants_frames());
+        let record = self.recorder.is_some() || live_wants;
         let mut frame = FrameRecord::empty(tick, self.backend.now());
         let mut cameras: Vec<(&str, rapier3d::math::Pose)> = Vec::new();
         if let Some((rs, rng)) = self.record_sensing.as_mut() {
@@ -371,7 +399,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
                 cloud.iter().map(|p| [p[0], p[1], p[2]]).collect(),
                 image.clone(),
             );
-            if self.record_sensing.is_none() && self.recorder.is_some() {
+            if self.record_sensing.is_none() && record {
                 // Without the full record, a tick's record shows what the agent saw.
                 let is_third = self.agent_view == View::Third;
                 cameras.push((if is_third { THIRD_FRAME } else { EGO_FRAME }, f.pose));
@@ -387,7 +415,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
 
         let t_control = Instant::now();
         if let Some(sim) = self.backend.ground_truth() {
-            if self.recorder.is_some() {
+            if record {
                 frame.poses = world_poses(sim, &cameras);
             }
             if agent.wants_ground_truth() {
@@ -397,11 +425,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             }
         }
         let mut sent: Option<(Vec<f32>, Vec<f32>)> = None;
-        let (map, action_len, record) = (
-            &self.state_to_action,
-            self.action_len,
-            self.recorder.is_some(),
-        );
+        let (map, action_len) = (&self.state_to_action, self.action_names.len());
         let result = self
             .control
             .tick(&mut self.backend, agent, start, tick, &mut |r| {
@@ -434,13 +458,28 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
         }
         let t_record = Instant::now();
         self.stages.monitors += (t_record - t_monitor).as_secs_f64();
-        if let (Some(rec), Some((state, action))) = (self.recorder.as_mut(), sent) {
+        if let Some((state, action)) = sent {
             frame.state = state;
             frame.action = action;
             if let Some(hook) = self.events.as_mut() {
                 frame.events.extend(hook(&self.backend));
             }
-            rec.write(&frame)?;
+            if let Some(rec) = self.recorder.as_mut() {
+                rec.write(&frame)?;
+            }
+            if let Some(live) = self.live.as_ref().filter(|_| live_wants) {
+                if let Err(e) = live.view.publish(&live.encoder, &frame) {
+                    tracing::warn!("live view: tick {tick} not sent: {e}");
+                }
+                if let Some(sim) = self
+                    .backend
+                    .ground_truth()
+                    .filter(|_| live.view.wants_robot_frames())
+                {
+                    live.view
+                        .publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
+                }
+            }
         }
         self.stages.recording += t_record.elapsed().as_secs_f64();
         Ok(result?)
