@@ -65,7 +65,9 @@ impl std::fmt::Debug for LiveView {
 
 impl LiveView {
     /// Starts the server on `addr` (`IP:PORT`; port 0 picks a free one) serving `robot_urdf` as
-    /// the robot description. Every channel is advertised from the start.
+    /// the robot description. Every channel is advertised from the start. The server runs on the
+    /// SDK's own tokio runtime, so call this from synchronous code (the SDK panics when it is
+    /// started from inside a tokio runtime); it stops when the view is dropped.
     pub fn start(addr: &str, robot_urdf: String) -> Result<Self, LiveError> {
         let socket: std::net::SocketAddr = addr.parse().map_err(|source| LiveError::Address {
             addr: addr.to_string(),
@@ -126,12 +128,23 @@ mod imp {
     use crate::record::{FrameRecord, WorldPose};
 
     pub(super) struct Server {
-        handle: WebSocketServerHandle,
+        /// `None` only while dropping: the server stops with the view.
+        handle: Option<WebSocketServerHandle>,
         /// One channel per [`Topic`], indexed by `Topic as usize`.
         channels: Vec<Arc<RawChannel>>,
         robot: Arc<RawChannel>,
         /// Keeps the channels' context alive as long as the server.
         _context: Arc<Context>,
+    }
+
+    impl Drop for Server {
+        /// A dropped handle would leave the SDK's server running (and its port bound) until the
+        /// process ends; stop it and wait for its tasks.
+        fn drop(&mut self) {
+            if let Some(handle) = self.handle.take() {
+                handle.stop().wait_blocking();
+            }
+        }
     }
 
     /// Serves the robot description; read-only.
@@ -208,7 +221,7 @@ mod imp {
                 .start_blocking()
                 .map_err(|e| fail("the WebSocket server", Box::new(e)))?;
             Ok(Self {
-                handle,
+                handle: Some(handle),
                 channels,
                 robot,
                 _context: context,
@@ -216,11 +229,11 @@ mod imp {
         }
 
         pub(super) fn port(&self) -> u16 {
-            self.handle.port()
+            self.handle.as_ref().map_or(0, |h| h.port())
         }
 
         pub(super) fn client_count(&self) -> usize {
-            self.handle.client_count()
+            self.handle.as_ref().map_or(0, |h| h.client_count())
         }
 
         pub(super) fn wants_frames(&self) -> bool {

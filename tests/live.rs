@@ -98,7 +98,7 @@ mod with_the_feature {
 
     use idp3::demos::{generate, DemoConfig};
     use idp3::live::{LiveView, PARAM_ROBOT_DESCRIPTION, TOPIC_ROBOT_TF};
-    use idp3::record::foxglove::{FrameTransforms, JointStates, Message, PointCloud};
+    use idp3::record::foxglove::{FrameTransforms, JointStates, Message, PointCloud, RawImage};
     use idp3::robot::model::DEFAULT_URDF;
     use idp3::scene::Scene;
     use idp3::sensor::View;
@@ -174,8 +174,10 @@ mod with_the_feature {
     }
 
     /// Connects, subscribes to `topics` once they are advertised (and asks for the robot
-    /// description if `urdf`), and reads until a message of each has come.
-    fn listen(port: u16, topics: &[&str], urdf: bool) -> Seen {
+    /// description if `urdf`), and reads until a message of each has come. `running` says
+    /// whether the run that produces the data is still going (a panic in it fails the test at
+    /// once instead of at the deadline).
+    fn listen(port: u16, topics: &[&str], urdf: bool, running: &dyn Fn() -> bool) -> Seen {
         let mut ws = connect(port);
         let mut seen = Seen {
             channels: Vec::new(),
@@ -191,6 +193,7 @@ mod with_the_feature {
                 "timed out; advertised {:?}",
                 seen.channels
             );
+            assert!(running(), "the run ended before the client had its data");
             let msg = match ws.read() {
                 Ok(m) => m,
                 Err(tungstenite::Error::Io(e))
@@ -278,11 +281,41 @@ mod with_the_feature {
             })
         };
 
-        let got = listen(view.port(), &["/camera/ego/points", TOPIC_ROBOT_TF], true);
+        // Every channel an egocentric demonstration sends.
+        let got = listen(
+            view.port(),
+            &[
+                "/idp3/tick",
+                "/joint_states",
+                "/action/joint_targets",
+                "/tf",
+                "/camera/ego/points",
+                "/camera/rgb",
+                "/task/events",
+                TOPIC_ROBOT_TF,
+            ],
+            true,
+            &|| !producer.is_finished(),
+        );
         let (channels, capabilities) = (&got.channels, &got.capabilities);
         let urdf = got.urdf.clone();
         let cloud = PointCloud::decode(&*got.messages["/camera/ego/points"]).unwrap();
         let tf = FrameTransforms::decode(&*got.messages[TOPIC_ROBOT_TF]).unwrap();
+        let tick: Value = serde_json::from_slice(&got.messages["/idp3/tick"]).unwrap();
+        assert!(
+            tick["tick"].is_u64() && tick["time_bits"].is_string(),
+            "{tick}"
+        );
+        let event: Value = serde_json::from_slice(&got.messages["/task/events"]).unwrap();
+        assert!(event.is_object(), "{event}");
+        let rgb = RawImage::decode(&*got.messages["/camera/rgb"]).unwrap();
+        assert_eq!(
+            (rgb.width, rgb.height, rgb.encoding.as_str()),
+            (224, 224, "rgb8")
+        );
+        assert_eq!(rgb.data.len(), 224 * 224 * 3);
+        let state = JointStates::decode(&*got.messages["/joint_states"]).unwrap();
+        assert_eq!(state.joints.len(), 32);
         stop.store(true, Ordering::Relaxed);
 
         // Every channel a recording has is advertised with its encoding and schema, and the
@@ -349,11 +382,8 @@ mod with_the_feature {
 
         // The recordings made while the client listened are the recordings made without it.
         let files = producer.join().unwrap();
-        assert!(
-            !files.is_empty(),
-            "the client's data came from a demonstration"
-        );
-        let reference = std::fs::read(demo(&temp("reference"), None)).unwrap();
+        let reference_dir = temp("reference");
+        let reference = std::fs::read(demo(&reference_dir, None)).unwrap();
         for f in &files {
             assert!(
                 std::fs::read(f).unwrap() == reference,
@@ -362,10 +392,11 @@ mod with_the_feature {
             );
         }
         let _ = std::fs::remove_dir_all(&root);
+        let _ = std::fs::remove_dir_all(&reference_dir);
     }
 
     #[test]
-    fn a_client_that_subscribes_to_nothing_costs_the_run_nothing() {
+    fn a_client_that_subscribes_to_nothing_wants_no_frames() {
         let view = LiveView::start("127.0.0.1:0", String::new()).unwrap();
         let mut ws = connect(view.port());
         let t = Instant::now();
@@ -404,6 +435,7 @@ mod with_the_feature {
             view.port(),
             &["/joint_states", "/action/joint_targets", TOPIC_ROBOT_TF],
             false,
+            &|| !producer.is_finished(),
         );
         stop.store(true, Ordering::Relaxed);
         producer.join().unwrap();

@@ -132,7 +132,9 @@ pub fn reaching_run(
             if let Err(e) = live.publish(&encoder, &frame) {
                 tracing::warn!("live view: tick {tick} not sent: {e}");
             }
-            live.publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
+            if live.wants_robot_frames() {
+                live.publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
+            }
         }
         if tick + 1 == warmup_ticks {
             backend.inner_mut().sim.reset_stats();

@@ -40,11 +40,15 @@ pub(crate) fn cmd_deploy(a: DeployArgs) -> Result<()> {
         None => idp3::deploy::DeployConfig::embedded()?,
     };
     // The robot drawn live: the simulated scene's, or the GR1's own URDF on the real robot.
-    let robot = match (&a.backend, &config.sim.scene) {
-        (idp3::deploy::BackendKind::Sim, Some(p)) => idp3::scene::Scene::load(p)?.robot,
-        _ => None,
+    let live = if a.live.wanted() {
+        let robot = match (&a.backend, &config.sim.scene) {
+            (idp3::deploy::BackendKind::Sim, Some(p)) => idp3::scene::Scene::load(p)?.robot,
+            _ => None,
+        };
+        a.live.start(robot.as_deref())?
+    } else {
+        None
     };
-    let live = a.live.start(robot.as_deref())?;
     let opts = idp3::deploy::DeployOptions {
         backend: a.backend,
         checkpoint: a.checkpoint,

@@ -131,6 +131,11 @@ pub(crate) struct LiveArg {
 }
 
 impl LiveArg {
+    /// Whether `--live` was given.
+    pub(crate) fn wanted(&self) -> bool {
+        self.live.is_some()
+    }
+
     /// Starts the live view when asked for, serving the URDF of `robot` (a file; `None`: the
     /// embedded GR1).
     pub(crate) fn start(&self, robot: Option<&Path>) -> Result<Option<Arc<LiveView>>> {

@@ -280,31 +280,15 @@ impl FrameEncoder {
                 frame_transforms(&f.poses, timestamp).encode_to_vec(),
             );
         }
-        if wanted(Topic::EgoPoints) {
-            push(
-                Topic::EgoPoints,
-                point_cloud(&f.ego_cloud, FRAME_EGO, timestamp).encode_to_vec(),
-            );
-        }
-        if let Some(c) = f
-            .third_cloud
-            .as_ref()
-            .filter(|_| wanted(Topic::ThirdPoints))
-        {
-            push(
-                Topic::ThirdPoints,
-                point_cloud(c, FRAME_THIRD, timestamp).encode_to_vec(),
-            );
-        }
-        if let Some(c) = f
-            .world_cloud
-            .as_ref()
-            .filter(|_| wanted(Topic::WorldPoints))
-        {
-            push(
-                Topic::WorldPoints,
-                point_cloud(c, FRAME_WORLD, timestamp).encode_to_vec(),
-            );
+        let clouds = [
+            (Topic::EgoPoints, Some(&f.ego_cloud), FRAME_EGO),
+            (Topic::ThirdPoints, f.third_cloud.as_ref(), FRAME_THIRD),
+            (Topic::WorldPoints, f.world_cloud.as_ref(), FRAME_WORLD),
+        ];
+        for (topic, cloud, frame_id) in clouds {
+            if let Some(c) = cloud.filter(|_| wanted(topic)) {
+                push(topic, point_cloud(c, frame_id, timestamp).encode_to_vec());
+            }
         }
         if let Some(img) = f.rgb.as_ref().filter(|_| wanted(Topic::Rgb)) {
             push(

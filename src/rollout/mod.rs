@@ -461,6 +461,8 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
         if let Some((state, action)) = sent {
             frame.state = state;
             frame.action = action;
+            // Without a recorder the hook runs only while a live client listens, so the first
+            // tick a client sees carries the events since the hook's previous call.
             if let Some(hook) = self.events.as_mut() {
                 frame.events.extend(hook(&self.backend));
             }

@@ -103,7 +103,9 @@ pub fn robot_link_frames(sim: &Simulator, recorded: &[WorldPose]) -> Vec<WorldPo
     };
     let mut out = Vec::with_capacity(m.links.len());
     let root = &m.links[m.root];
-    if !placed(&root.name) {
+    // A URDF whose root is itself called `world` needs no root transform (it would be its own
+    // parent).
+    if !placed(&root.name) && root.name != "world" {
         out.push(entry(&root.name, "world", sim.link_pose(m.root)));
     }
     for j in &m.joints {
