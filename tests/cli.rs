@@ -190,3 +190,33 @@ fn eval_runs_the_operator_controls_without_a_checkpoint() {
     assert!(err.contains("blind-operator"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--live` in a build without the feature says how to get it, before the run does anything;
+/// a bad address is refused by value in any build.
+#[test]
+fn live_fails_clearly_without_the_feature_or_with_a_bad_address() {
+    let bad = idp3()
+        .args(["sim", "--seconds", "1", "--live=localhost:1"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("'localhost:1' is not IP:PORT"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    if cfg!(feature = "live") {
+        return;
+    }
+    let out = idp3()
+        .args(["sim", "--seconds", "1", "--json", "--live"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(out.stdout.is_empty(), "the run did not start");
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--features live"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
