@@ -14,8 +14,11 @@
 //! A binary built without the feature has the type but cannot start it ([`LiveError::NotBuilt`]),
 //! so commands take `--live` either way and say how to get it.
 
+use std::sync::Arc;
+
 use crate::record::encode::FrameEncoder;
 use crate::record::{FrameRecord, WorldPose};
+use crate::sim::Simulator;
 
 /// Where `--live` binds without an address (Foxglove's default port, loopback only).
 pub const DEFAULT_ADDR: &str = "127.0.0.1:8765";
@@ -305,9 +308,63 @@ mod imp {
     }
 }
 
-/// A rollout's connection to the live view: the shared server and the encoder of this rollout's
-/// channel layout.
+/// A run's connection to the live view: the shared server and the encoder of this run's channel
+/// layout.
 pub struct LiveFeed {
-    pub view: std::sync::Arc<LiveView>,
-    pub encoder: FrameEncoder,
+    view: Arc<LiveView>,
+    encoder: FrameEncoder,
+}
+
+impl LiveFeed {
+    pub fn new(view: Arc<LiveView>, encoder: FrameEncoder) -> Self {
+        Self { view, encoder }
+    }
+
+    /// Whether a client listens: a run that records nothing builds a tick's frame only then.
+    pub fn wants_frames(&self) -> bool {
+        self.view.wants_frames()
+    }
+
+    /// Sends tick `frame` and, with the simulator's ground truth and a subscriber, the robot's
+    /// link frames. A frame the encoder refuses is logged, never a failure of the run.
+    pub fn send(&self, frame: &FrameRecord, sim: Option<&Simulator>) {
+        if let Err(e) = self.view.publish(&self.encoder, frame) {
+            tracing::warn!("live view: tick {} not sent: {e}", frame.tick);
+        }
+        if let Some(sim) = sim.filter(|_| self.view.wants_robot_frames()) {
+            self.view
+                .publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
+        }
+    }
+}
+
+/// The robot's link frames as its URDF's tree, for the live view's `/robot/tf`: each link's pose
+/// in its parent link's frame, and the root's in the world. Links `recorded` already places (the
+/// recording's `/tf` gives the base, torso and hand base links in the world) are left out, so
+/// every frame keeps one parent; their children hang from them.
+pub fn robot_link_frames(sim: &Simulator, recorded: &[WorldPose]) -> Vec<WorldPose> {
+    let m = sim.model();
+    let placed = |name: &str| recorded.iter().any(|p| p.name == name);
+    let entry = |name: &str, parent: &str, p: rapier3d::math::Pose| WorldPose {
+        name: name.to_string(),
+        parent: parent.to_string(),
+        translation: [p.translation.x, p.translation.y, p.translation.z],
+        rotation: [p.rotation.x, p.rotation.y, p.rotation.z, p.rotation.w],
+    };
+    let mut out = Vec::with_capacity(m.links.len());
+    let root = &m.links[m.root];
+    // A URDF whose root is itself called `world` needs no root transform (it would be its own
+    // parent).
+    if !placed(&root.name) && root.name != "world" {
+        out.push(entry(&root.name, "world", sim.link_pose(m.root)));
+    }
+    for j in &m.joints {
+        let child = &m.links[j.child].name;
+        if placed(child) {
+            continue;
+        }
+        let relative = sim.link_pose(j.parent).inverse() * sim.link_pose(j.child);
+        out.push(entry(child, &m.links[j.parent].name, relative));
+    }
+    out
 }

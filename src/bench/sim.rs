@@ -2,17 +2,18 @@
 //! moving, optionally against MuJoCo on the same URDF and joint-target sequence.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use serde::Serialize;
 
 use crate::control::ReachingTrajectory;
 use crate::hardware::{ControlLoop, SafetyConfig, SafetyLayer, SimBackend};
-use crate::live::LiveView;
+use crate::live::{LiveFeed, LiveView};
 use crate::record::encode::FrameEncoder;
 use crate::record::FrameRecord;
 use crate::robot::{JointKind, RobotModel};
-use crate::rollout::{robot_link_frames, world_poses};
+use crate::rollout::world_poses;
 use crate::scene::Scene;
 use crate::sim::{joint_targets_from_channels, SimConfig, SimError, Simulator};
 
@@ -71,7 +72,7 @@ pub fn reaching_run(
     config: SimConfig,
     seed: u64,
     seconds: f64,
-    live: Option<&LiveView>,
+    live: Option<&Arc<LiveView>>,
     mut progress: impl FnMut(u64, u64),
 ) -> Result<(SimReport, PeerTrace), SimError> {
     let instance = scene.sample(seed);
@@ -112,7 +113,8 @@ pub fn reaching_run(
         .iter()
         .map(|&j| model.joints[j].name.clone())
         .collect();
-    let encoder = FrameEncoder::new(names.clone(), names, "ego");
+    let live =
+        live.map(|v| LiveFeed::new(v.clone(), FrameEncoder::new(names.clone(), names, "ego")));
     for tick in 0..ticks {
         let mut record = |r: &crate::hardware::TickRecord<'_>| {
             let q = joint_targets_from_channels(&model, &layout, r.sent);
@@ -121,7 +123,7 @@ pub fn reaching_run(
         loop_
             .tick(&mut backend, &mut controller, start, tick, &mut record)
             .map_err(err)?;
-        if let Some(live) = live.filter(|l| l.wants_frames()) {
+        if let Some(live) = live.as_ref().filter(|l| l.wants_frames()) {
             let sim = &backend.inner().sim;
             let frame = FrameRecord {
                 state: servoed.iter().map(|&j| sim.joint_positions()[j]).collect(),
@@ -129,12 +131,7 @@ pub fn reaching_run(
                 poses: world_poses(sim, &[]),
                 ..FrameRecord::empty(tick, sim.time())
             };
-            if let Err(e) = live.publish(&encoder, &frame) {
-                tracing::warn!("live view: tick {tick} not sent: {e}");
-            }
-            if live.wants_robot_frames() {
-                live.publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
-            }
+            live.send(&frame, Some(sim));
         }
         if tick + 1 == warmup_ticks {
             backend.inner_mut().sim.reset_stats();

@@ -131,7 +131,7 @@ pub(crate) fn cmd_sim(a: SimArgs) -> Result<()> {
         config,
         a.seed,
         a.seconds,
-        live.as_deref(),
+        live.as_ref(),
         |i, _| pb.set_position(i),
     )?;
     pb.finish_and_clear();

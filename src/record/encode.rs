@@ -245,23 +245,6 @@ impl FrameEncoder {
                 push(Topic::Tick, tick);
             }
         }
-        self.encode_rest(f, timestamp, &wanted, &mut push);
-        if wanted(Topic::Events) {
-            for payload in event_payloads {
-                push(Topic::Events, payload);
-            }
-        }
-        Ok(out)
-    }
-
-    /// Everything of a tick but its tick and event messages.
-    fn encode_rest(
-        &self,
-        f: &FrameRecord,
-        timestamp: Timestamp,
-        wanted: &impl Fn(Topic) -> bool,
-        push: &mut impl FnMut(Topic, Vec<u8>),
-    ) {
         if wanted(Topic::JointStates) {
             push(
                 Topic::JointStates,
@@ -296,6 +279,12 @@ impl FrameEncoder {
                 raw_image(img, self.image_frame, timestamp).encode_to_vec(),
             );
         }
+        if wanted(Topic::Events) {
+            for payload in event_payloads {
+                push(Topic::Events, payload);
+            }
+        }
+        Ok(out)
     }
 }
 

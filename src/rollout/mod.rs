@@ -35,7 +35,7 @@ use crate::sensor::{resize_rgb, DepthFrame, View};
 use crate::sim::task::{Task, TaskStats};
 use crate::util::rng::Rng;
 
-pub use recorder::{robot_link_frames, world_poses, EpisodeRecorder};
+pub use recorder::{world_poses, EpisodeRecorder};
 
 /// Side of the RGB image image policies see, as the demonstrations record it.
 pub const POLICY_RGB_SIZE: u32 = 224;
@@ -215,10 +215,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
             self.action_names.clone(),
             view,
         );
-        self.live = Some(LiveFeed {
-            view: live,
-            encoder,
-        });
+        self.live = Some(LiveFeed::new(live, encoder));
         self
     }
 
@@ -335,7 +332,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
         };
 
         // A frame is built for the recording and, while a client listens, the live view.
-        let live_wants = self.live.as_ref().is_some_and(|l| l.view.wants_frames());
+        let live_wants = self.live.as_ref().is_some_and(LiveFeed::wants_frames);
         let record = self.recorder.is_some() || live_wants;
         let mut frame = FrameRecord::empty(tick, self.backend.now());
         let mut cameras: Vec<(&str, rapier3d::math::Pose)> = Vec::new();
@@ -470,17 +467,7 @@ impl<B: RobotBackend + DepthCamera + GroundTruth> Rollout<B> {
                 rec.write(&frame)?;
             }
             if let Some(live) = self.live.as_ref().filter(|_| live_wants) {
-                if let Err(e) = live.view.publish(&live.encoder, &frame) {
-                    tracing::warn!("live view: tick {tick} not sent: {e}");
-                }
-                if let Some(sim) = self
-                    .backend
-                    .ground_truth()
-                    .filter(|_| live.view.wants_robot_frames())
-                {
-                    live.view
-                        .publish_robot_frames(frame.time, &robot_link_frames(sim, &frame.poses));
-                }
+                live.send(&frame, self.backend.ground_truth());
             }
         }
         self.stages.recording += t_record.elapsed().as_secs_f64();

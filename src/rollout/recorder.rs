@@ -87,34 +87,3 @@ pub fn world_poses(sim: &Simulator, cameras: &[(&str, rapier3d::math::Pose)]) ->
     }
     out
 }
-
-/// The robot's link frames as its URDF's tree, for the live view's `/robot/tf`: each link's pose
-/// in its parent link's frame, and the root's in the world. Links `recorded` already places (the
-/// recording's `/tf` gives the base, torso and hand base links in the world) are left out, so
-/// every frame keeps one parent; their children hang from them.
-pub fn robot_link_frames(sim: &Simulator, recorded: &[WorldPose]) -> Vec<WorldPose> {
-    let m = sim.model();
-    let placed = |name: &str| recorded.iter().any(|p| p.name == name);
-    let entry = |name: &str, parent: &str, p: rapier3d::math::Pose| WorldPose {
-        name: name.to_string(),
-        parent: parent.to_string(),
-        translation: [p.translation.x, p.translation.y, p.translation.z],
-        rotation: [p.rotation.x, p.rotation.y, p.rotation.z, p.rotation.w],
-    };
-    let mut out = Vec::with_capacity(m.links.len());
-    let root = &m.links[m.root];
-    // A URDF whose root is itself called `world` needs no root transform (it would be its own
-    // parent).
-    if !placed(&root.name) && root.name != "world" {
-        out.push(entry(&root.name, "world", sim.link_pose(m.root)));
-    }
-    for j in &m.joints {
-        let child = &m.links[j.child].name;
-        if placed(child) {
-            continue;
-        }
-        let relative = sim.link_pose(j.parent).inverse() * sim.link_pose(j.child);
-        out.push(entry(child, &m.links[j.parent].name, relative));
-    }
-    out
-}
