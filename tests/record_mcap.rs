@@ -130,6 +130,23 @@ fn write_episode(path: &Path, meta: &EpisodeMeta, frames: &[FrameRecord]) -> Pat
     w.finish().expect("finish")
 }
 
+/// `v` with every object's keys sorted (what the writer stores).
+fn sorted_keys(v: &serde_json::Value) -> serde_json::Value {
+    match v {
+        serde_json::Value::Array(items) => items.iter().map(sorted_keys).collect(),
+        serde_json::Value::Object(map) => {
+            let mut keys: Vec<&String> = map.keys().collect();
+            keys.sort();
+            serde_json::Value::Object(
+                keys.into_iter()
+                    .map(|k| (k.clone(), sorted_keys(&map[k])))
+                    .collect(),
+            )
+        }
+        other => other.clone(),
+    }
+}
+
 fn mixed_frames(n: u64) -> Vec<FrameRecord> {
     (0..n).map(|t| frame(t, t % 2 == 0)).collect()
 }
@@ -144,10 +161,18 @@ fn round_trip_is_exact_with_all_fields() {
     assert_eq!(written, path);
     let (meta_back, frames_back) = read_episode(&path).expect("read back");
     assert_eq!(meta_back, meta);
-    // Bit-level equality too (assert_eq on f32 would accept -0.0 == 0.0).
+    // Bit-level equality too (assert_eq on f32 would accept -0.0 == 0.0). Events come back with
+    // their keys in sorted order, as recordings store them whatever order they were built in.
+    let stored: Vec<FrameRecord> = frames
+        .iter()
+        .map(|f| FrameRecord {
+            events: f.events.iter().map(sorted_keys).collect(),
+            ..f.clone()
+        })
+        .collect();
     assert_eq!(
         serde_json::to_string(&frames_back).unwrap(),
-        serde_json::to_string(&frames).unwrap()
+        serde_json::to_string(&stored).unwrap()
     );
     assert_eq!(frames_back, frames);
     assert_eq!(frames_back[0].state[0].to_bits(), (-0.0f32).to_bits());

@@ -3,13 +3,13 @@
 
 use std::process::Command;
 
-use idp3::data::blosc::{self, BloscError, BloscOptions, Shuffle};
 use idp3::data::zarr::{read_array, write_array, write_array_with};
 use idp3::data::EpisodeData;
 use idp3::data::{
     read_episodes, read_replay_store, write_episodes, write_replay_store, write_replay_store_with,
     Compression, ReplayImages, ReplayStore,
 };
+use idp3::data::{BloscOptions, Shuffle};
 use idp3::util::rng::Rng;
 
 fn temp(name: &str) -> std::path::PathBuf {
@@ -53,12 +53,13 @@ fn episodes_round_trip_exactly_across_chunks() {
 fn bad_stores_are_named() {
     let dir = temp("bad");
     write_episodes(&dir, &episodes(20, 4), 32, 25, None).unwrap();
-    // Truncated chunk.
+    // A chunk cut short inside the array's 20 rows (the library reads only the rows the array
+    // has, so a cut into the zero padding past them is harmless and reads as before).
     let chunk = dir.join("data/action/0.0");
     let bytes = std::fs::read(&chunk).unwrap();
-    std::fs::write(&chunk, &bytes[..bytes.len() - 7]).unwrap();
+    std::fs::write(&chunk, &bytes[..1000]).unwrap();
     let e = read_episodes(&dir).unwrap_err().to_string();
-    assert!(e.contains("data/action") && e.contains("truncated"), "{e}");
+    assert!(e.contains("data/action"), "{e}");
     // Unsupported compressors are refused by name; a raw chunk declared blosc fails as blosc.
     let meta = dir.join("data/action/.zarray");
     for (compressor, word) in [
@@ -120,6 +121,37 @@ fn python_zarr_reads_the_store_when_available() {
     );
     let v: f32 = text.split_whitespace().last().unwrap().parse().unwrap();
     assert_eq!(v, e.action[3 * 25 + 4]);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn python_zarr_v3_stores_are_read() {
+    if !python_has("zarr, numpy") {
+        return;
+    }
+    let dir = temp("py-v3");
+    std::fs::create_dir_all(&dir).unwrap();
+    let root = dir.join("v3.zarr");
+    // zarr-python 3's defaults: format 3, the zstd codec, a partial last chunk.
+    python(&format!(
+        r#"
+import zarr, numpy as np
+T, N = 1203, 5
+g = zarr.open_group(r'{root}', mode='w')
+assert g.metadata.zarr_format == 3
+a = np.arange(T * 32, dtype='f4').reshape(T, 32) * 0.5
+for k, v in {{'data/state': a, 'data/action': a[:, :25] * 2,
+             'data/point_cloud': np.arange(T * N * 6, dtype='f4').reshape(T, N, 6),
+             'meta/episode_ends': np.array([600, T], dtype='i8')}}.items():
+    g.create_array(k, shape=v.shape, chunks=(500,) + v.shape[1:], dtype=v.dtype)[:] = v
+"#,
+        root = root.display()
+    ));
+    let s = read_replay_store(&root).unwrap();
+    assert_eq!((s.frames(), s.points_per_frame), (1203, 5));
+    assert_eq!(s.state[1202 * 32 + 31], (1202 * 32 + 31) as f32 * 0.5);
+    assert_eq!(s.action[3 * 25 + 4], (3 * 32 + 4) as f32);
+    assert_eq!(s.episode_ends, vec![600, 1203]);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -210,233 +242,117 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-fn header(chunk: &[u8]) -> blosc::ChunkHeader {
-    blosc::ChunkHeader::parse(chunk).unwrap()
+/// The Blosc1 header of a stored chunk: (format version, flags, typesize, uncompressed bytes).
+fn blosc_header(chunk: &[u8]) -> (u8, u8, u8, u32) {
+    assert!(chunk.len() >= 16, "a blosc chunk has a 16-byte header");
+    let nbytes = u32::from_le_bytes(chunk[4..8].try_into().unwrap());
+    (chunk[0], chunk[2], chunk[3], nbytes)
 }
 
 #[test]
-fn blosc_round_trips_every_size_shuffle_and_typesize() {
-    let block = 131072; // c-blosc's zstd clevel-3 block
-    for typesize in [1usize, 4, 6, 8] {
-        for shuffle in [Shuffle::Byte, Shuffle::None] {
-            let opts = BloscOptions {
-                shuffle,
-                ..BloscOptions::default()
-            };
-            for n in [
-                0usize,
-                1,
-                15,
-                127,
-                128,
-                129,
-                1000,
-                4099,
-                block,
-                3 * block + 7,
-                400_001,
-            ] {
-                for (kind, data) in [
-                    ("smooth", smooth_f32_bytes(n.div_ceil(4))[..n].to_vec()),
-                    ("random", random_bytes(n, n as u64 + typesize as u64)),
-                    ("zeros", vec![0u8; n]),
-                ] {
-                    let c = blosc::compress(&data, typesize, &opts).unwrap();
-                    let h = header(&c);
-                    let what = format!("{kind} n={n} typesize={typesize} {shuffle:?}");
-                    assert_eq!(
-                        (h.version, h.versionlz, h.typesize),
-                        (2, 1, typesize as u8),
-                        "{what}"
-                    );
-                    assert_eq!(
-                        (h.nbytes as usize, h.cbytes as usize),
-                        (n, c.len()),
-                        "{what}"
-                    );
-                    assert_eq!(h.codec(), "zstd", "{what}");
-                    assert_eq!(h.flags & 0x01 != 0, shuffle == Shuffle::Byte, "{what}");
-                    assert_eq!(h.flags & 0x10, 0x10, "zstd blocks are never split: {what}");
-                    // Never larger than numcodecs' output buffer (input + 16).
-                    assert!(c.len() <= n + 16, "{what}: {} bytes", c.len());
-                    if n < 128 || kind == "random" {
-                        assert!(h.memcpyed() && c.len() == n + 16, "{what}");
-                    } else if kind == "zeros" {
-                        assert!(!h.memcpyed() && c.len() < n / 2, "{what}: {}", c.len());
-                    } else if typesize == 4 && shuffle == Shuffle::Byte && n >= 4099 {
-                        // Shuffling groups the slowly varying sign/exponent bytes.
-                        assert!(!h.memcpyed() && c.len() < n * 3 / 4, "{what}: {}", c.len());
-                    }
-                    assert_eq!(blosc::decompress(&c).unwrap(), data, "{what}");
-                    assert_eq!(blosc::decompress_expecting(&c, n).unwrap(), data, "{what}");
+fn blosc_stores_round_trip_every_dtype_shuffle_and_edge_chunk() {
+    let dir = temp("blosc-rt");
+    for shuffle in [Shuffle::Byte, Shuffle::None, Shuffle::Bit] {
+        let c = Compression::Blosc(BloscOptions {
+            shuffle,
+            ..BloscOptions::default()
+        });
+        // 1 row, a partial chunk, exactly one chunk, and three chunks with a padded last one.
+        for rows in [1usize, 7, 500, 1203] {
+            let what = format!("{shuffle:?} rows={rows}");
+            let f: Vec<f32> = smooth_f32_bytes(rows * 6)
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                .collect();
+            let i: Vec<i64> = (0..rows as i64 * 2).map(|k| k * 37 - 900).collect();
+            let u = random_bytes(rows * 3, rows as u64);
+            write_array_with(&dir, "f", &[rows, 2, 3], 500, &f, c).unwrap();
+            write_array_with(&dir, "i", &[rows, 2], 500, &i, c).unwrap();
+            write_array_with(&dir, "u", &[rows, 3], 500, &u, c).unwrap();
+            assert_eq!(
+                read_array::<f32>(&dir, "f").unwrap(),
+                (vec![rows, 2, 3], f),
+                "{what}"
+            );
+            assert_eq!(
+                read_array::<i64>(&dir, "i").unwrap(),
+                (vec![rows, 2], i),
+                "{what}"
+            );
+            assert_eq!(
+                read_array::<u8>(&dir, "u").unwrap(),
+                (vec![rows, 3], u),
+                "{what}"
+            );
+            // Each chunk is a Blosc1 chunk of the full (padded) chunk shape, with the element
+            // size as its typesize and the shuffle flag as asked.
+            for (key, typesize, row_bytes) in [("f", 4u8, 24u32), ("i", 8, 16), ("u", 1, 3)] {
+                let name = if key == "f" { "0.0.0" } else { "0.0" };
+                let chunk = std::fs::read(dir.join(key).join(name)).unwrap();
+                let (version, flags, ts, nbytes) = blosc_header(&chunk);
+                assert_eq!((version, nbytes), (2, 500 * row_bytes), "{what} {key}");
+                // Without a shuffle the library leaves c-blosc's typesize at 1 (numcodecs would
+                // write the element size; both decode alike).
+                if shuffle != Shuffle::None {
+                    assert_eq!(ts, typesize, "{what} {key}");
+                }
+                let memcpyed = flags & 0x02 != 0;
+                if !memcpyed && typesize > 1 {
+                    assert_eq!(flags & 0x01 != 0, shuffle == Shuffle::Byte, "{what} {key}");
+                    assert_eq!(flags & 0x04 != 0, shuffle == Shuffle::Bit, "{what} {key}");
                 }
             }
         }
     }
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
-fn blosc_empty_chunk_matches_numcodecs() {
-    // numcodecs' Blosc(cname='zstd', clevel=3, shuffle=1).encode(np.zeros(0, 'f4')).
-    let c = blosc::compress(&[], 4, &BloscOptions::default()).unwrap();
-    assert_eq!(c, [2, 1, 0x93, 4, 0, 0, 0, 0, 1, 0, 0, 0, 16, 0, 0, 0]);
-    assert_eq!(blosc::decompress(&c).unwrap(), Vec::<u8>::new());
-}
-
-#[test]
-fn blosc_stores_incompressible_blocks_raw_inside_a_compressed_chunk() {
-    // Block 1 of 3 is random: its stream is kept raw (csize == block size) while the chunk as a
-    // whole stays compressed.
-    let block = 131072;
-    let mut data = smooth_f32_bytes(block / 4);
-    data.extend(random_bytes(block, 5));
-    data.extend(vec![7u8; 1000]);
-    let c = blosc::compress(&data, 4, &BloscOptions::default()).unwrap();
-    let h = header(&c);
-    assert!(!h.memcpyed());
-    assert_eq!(h.blocksize as usize, block);
-    let start = u32::from_le_bytes(c[20..24].try_into().unwrap()) as usize;
-    let csize = u32::from_le_bytes(c[start..start + 4].try_into().unwrap()) as usize;
-    assert_eq!(csize, block, "the random block is stored raw");
-    assert_eq!(blosc::decompress(&c).unwrap(), data);
-    // clevel 0 is a plain copy, as in c-blosc.
-    let opts = BloscOptions {
-        clevel: 0,
-        ..BloscOptions::default()
+fn malformed_blosc_chunks_are_errors_naming_the_array() {
+    let dir = temp("blosc-bad");
+    let data: Vec<f32> = smooth_f32_bytes(500 * 64)
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    write_array_with(
+        &dir,
+        "data/cloud",
+        &[500, 64],
+        500,
+        &data,
+        Compression::default(),
+    )
+    .unwrap();
+    let chunk = dir.join("data/cloud/0.0");
+    let good = std::fs::read(&chunk).unwrap();
+    let read_err = |bytes: &[u8]| {
+        std::fs::write(&chunk, bytes).unwrap();
+        read_array::<f32>(&dir, "data/cloud")
+            .unwrap_err()
+            .to_string()
     };
-    let c = blosc::compress(&data, 4, &opts).unwrap();
-    assert!(header(&c).memcpyed() && c.len() == data.len() + 16);
-    assert_eq!(blosc::decompress(&c).unwrap(), data);
-}
-
-/// Builds a chunk the way c-blosc does for splitting codecs (one zstd stream per byte plane), as
-/// c-blosc writes zstd under `BLOSC_SPLITMODE=ALWAYS`: the decoder must follow the split rule.
-fn split_chunk(data: &[u8], typesize: usize, blocksize: usize) -> Vec<u8> {
-    let nblocks = data.len().div_ceil(blocksize);
-    let mut body = Vec::new();
-    let mut starts = Vec::new();
-    for (b, block) in data.chunks(blocksize).enumerate() {
-        starts.push(16 + 4 * nblocks + body.len());
-        let n = block.len() / typesize;
-        let mut sh = vec![0u8; block.len()];
-        for i in 0..n {
-            for j in 0..typesize {
-                sh[j * n + i] = block[i * typesize + j];
-            }
-        }
-        sh[n * typesize..].copy_from_slice(&block[n * typesize..]);
-        let leftover = b == nblocks - 1 && data.len() % blocksize != 0;
-        let nsplits = if !leftover && block.len() / typesize >= 128 {
-            typesize
-        } else {
-            1
-        };
-        for part in sh.chunks(block.len() / nsplits) {
-            let z = zstd::bulk::compress(part, 5).unwrap();
-            let (len, bytes) = if z.len() < part.len() {
-                (z.len(), z)
-            } else {
-                (part.len(), part.to_vec())
-            };
-            body.extend_from_slice(&(len as u32).to_le_bytes());
-            body.extend_from_slice(&bytes);
-        }
+    for (what, bytes) in [
+        ("truncated header", good[..10].to_vec()),
+        ("truncated body", good[..good.len() - 9].to_vec()),
+        ("not blosc", vec![0x5a; good.len()]),
+    ] {
+        let e = read_err(&bytes);
+        assert!(e.contains("data/cloud"), "{what}: {e}");
     }
-    let mut c = vec![2u8, 1, 0x81, typesize as u8];
-    c.extend_from_slice(&(data.len() as u32).to_le_bytes());
-    c.extend_from_slice(&(blocksize as u32).to_le_bytes());
-    c.extend_from_slice(&((16 + 4 * nblocks + body.len()) as u32).to_le_bytes());
-    for s in starts {
-        c.extend_from_slice(&(s as u32).to_le_bytes());
-    }
-    c.extend_from_slice(&body);
-    c
-}
-
-#[test]
-fn blosc_decodes_split_streams_and_leftover_blocks() {
-    let mut data = smooth_f32_bytes(3000);
-    data.extend(random_bytes(1001, 9)); // stored-raw streams and a short, unsplit last block
-    let c = split_chunk(&data, 4, 4096);
-    assert_eq!(blosc::decompress(&c).unwrap(), data);
-}
-
-#[test]
-fn malformed_blosc_chunks_are_errors_naming_the_problem() {
-    let data = smooth_f32_bytes(100_000);
-    let good = blosc::compress(&data, 4, &BloscOptions::default()).unwrap();
-    let err = |bytes: &[u8]| blosc::decompress(bytes).unwrap_err();
-    let patched = |at: usize, v: u8| {
-        let mut b = good.clone();
-        b[at] = v;
-        b
-    };
-    assert_eq!(err(&good[..10]), BloscError::TooShort { len: 10 });
-    assert!(err(&patched(0, 3)).to_string().contains("version 3"));
-    assert!(err(&patched(2, good[2] | 0x08))
-        .to_string()
-        .contains("reserved"));
-    let lz4 = err(&patched(2, (good[2] & 0x1f) | (1 << 5))).to_string();
-    assert!(lz4.contains("lz4"), "{lz4}");
-    let zlib = err(&patched(2, (good[2] & 0x1f) | (3 << 5))).to_string();
-    assert!(zlib.contains("zlib"), "{zlib}");
-    assert_eq!(err(&patched(2, good[2] | 0x04)), BloscError::BitShuffle);
-    assert!(err(&patched(1, 9))
-        .to_string()
-        .contains("codec format version 9"));
-    let cut = err(&good[..good.len() - 1]).to_string();
-    assert!(cut.contains("cbytes") && cut.contains("truncated"), "{cut}");
-    // A block start pointing outside the chunk, and a corrupt zstd stream.
-    let mut b = good.clone();
-    b[16..20].copy_from_slice(&u32::MAX.to_le_bytes());
-    assert!(
-        matches!(err(&b), BloscError::BadBlock { block: 0, .. }),
-        "{}",
-        err(&b)
-    );
-    let mut b = good.clone();
-    let start = u32::from_le_bytes(b[16..20].try_into().unwrap()) as usize;
-    for x in &mut b[start + 4..start + 24] {
-        *x ^= 0x5a;
-    }
-    assert!(
-        matches!(
-            err(&b),
-            BloscError::Zstd { block: 0, .. } | BloscError::BadBlock { .. }
-        ),
-        "{}",
-        err(&b)
-    );
-    // A header claiming more blocks than the chunk has room for is refused before allocating.
-    let mut b = good.clone();
-    b[8..12].copy_from_slice(&1u32.to_le_bytes());
-    assert!(err(&b).to_string().contains("block table"), "{}", err(&b));
-    // Memcpyed chunks must hold exactly nbytes.
-    let mut m = blosc::compress(&[1, 2, 3], 1, &BloscOptions::default()).unwrap();
-    m.push(0);
-    m[12] += 1;
-    assert!(err(&m).to_string().contains("memcpyed"));
-    // The expected size is checked first.
-    assert_eq!(
-        blosc::decompress_expecting(&good, 12).unwrap_err(),
-        BloscError::UnexpectedSize {
-            expected: 12,
-            actual: data.len()
-        }
-    );
-    // Random corruption anywhere never panics.
+    // Random corruption anywhere is an error or a decode, never a crash.
     let mut rng = Rng::new(3);
-    let split = split_chunk(&data[..40_000], 4, 8192);
-    for base in [&good, &split] {
-        for _ in 0..3000 {
-            let mut b = base.clone();
-            for _ in 0..1 + rng.below(3) {
-                let at = rng.below(b.len());
-                b[at] = rng.next_u64() as u8;
-            }
-            let _ = blosc::decompress(&b);
+    for _ in 0..300 {
+        let mut b = good.clone();
+        for _ in 0..1 + rng.below(3) {
+            let at = rng.below(b.len());
+            b[at] = rng.next_u64() as u8;
         }
+        std::fs::write(&chunk, &b).unwrap();
+        let _ = read_array::<f32>(&dir, "data/cloud");
     }
+    std::fs::write(&chunk, &good).unwrap();
+    assert_eq!(read_array::<f32>(&dir, "data/cloud").unwrap().1, data);
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 fn replay_store(frames: usize, n: usize, img: Option<(usize, usize)>) -> ReplayStore {
@@ -722,60 +638,34 @@ for k, v in arrs.items():
     assert_eq!(back.episode_ends, vec![500, 900, 1203]);
     assert_eq!(back.points_per_frame, 11);
 
-    // Chunk level: c-blosc (through numcodecs) decodes the chunk forms our encoder emits and the
-    // split-stream form built by hand, byte for byte. (An empty chunk is left out: numcodecs
-    // cannot decode even its own; ours is byte-identical to it, see the round-trip test.)
-    let mut mixed = smooth_f32_bytes(32768);
-    mixed.extend(random_bytes(131072, 5));
-    mixed.extend(vec![3u8; 999]);
-    let cases: Vec<(&str, Vec<u8>, Vec<u8>)> = vec![
-        (
-            "tiny",
-            vec![9; 100],
-            blosc::compress(&[9; 100], 4, &BloscOptions::default()).unwrap(),
-        ),
-        (
-            "mixed",
-            mixed.clone(),
-            blosc::compress(&mixed, 4, &BloscOptions::default()).unwrap(),
-        ),
-        (
-            "noshuffle",
-            mixed.clone(),
-            blosc::compress(
-                &mixed,
-                8,
-                &BloscOptions {
-                    shuffle: Shuffle::None,
-                    ..BloscOptions::default()
-                },
-            )
-            .unwrap(),
-        ),
-        (
-            "split",
-            mixed[..50_001].to_vec(),
-            split_chunk(&mixed[..50_001], 4, 8192),
-        ),
-    ];
-    let chunks = dir.join("chunks");
-    std::fs::create_dir_all(&chunks).unwrap();
-    for (name, _, c) in &cases {
-        std::fs::write(chunks.join(format!("{name}.blosc")), c).unwrap();
-    }
-    python(&format!(
+    // Chunk level: every chunk file we wrote is byte for byte what numcodecs' Blosc(zstd,
+    // clevel 3, SHUFFLE) encodes from the same (zero-padded) chunk, for each array of the store.
+    let text = python(&format!(
         r#"
-import glob
+import os, numpy as np
 from numcodecs import Blosc
-for p in glob.glob(r'{dir}/*.blosc'):
-    open(p[:-6] + '.out', 'wb').write(bytes(Blosc().decode(open(p, 'rb').read())))
+c = Blosc(cname='zstd', clevel=3, shuffle=Blosc.SHUFFLE)
+root, dump = r'{root}', r'{dump}'
+spec = {{'data/state': ((1203, 32), 'f4'), 'data/action': ((1203, 25), 'f4'),
+        'data/point_cloud': ((1203, 9, 6), 'f4'), 'data/img': ((1203, 3, 4, 3), 'u1'),
+        'meta/episode_ends': ((3,), 'i8')}}
+checked = 0
+for k, (shape, dt) in spec.items():
+    v = np.fromfile(os.path.join(dump, k.replace('/', '_')), dtype=dt).reshape(shape)
+    for i in range(0, shape[0], 500):
+        block = np.zeros((500,) + shape[1:], dtype=dt)
+        part = v[i:i + 500]
+        block[:len(part)] = part
+        name = '.'.join([str(i // 500)] + ['0'] * (len(shape) - 1))
+        ours = open(os.path.join(root, k, name), 'rb').read()
+        assert bytes(c.encode(block)) == ours, (k, name)
+        checked += 1
+print(checked)
 "#,
-        dir = chunks.display()
+        root = ours.display(),
+        dump = dump.display()
     ));
-    for (name, data, _) in &cases {
-        let out = std::fs::read(chunks.join(format!("{name}.out"))).unwrap();
-        assert!(&out == data, "numcodecs decodes {name} differently");
-    }
+    assert_eq!(text.trim(), "13", "chunks compared with numcodecs");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -784,7 +674,7 @@ for p in glob.glob(r'{dir}/*.blosc'):
 /// integer colours, as the RealSense pipeline produces).
 #[test]
 #[ignore]
-fn measure_blosc_on_a_point_cloud_chunk() {
+fn measure_blosc_store_on_a_point_cloud_chunk() {
     let (frames, n) = (500, 4096);
     let mut rng = Rng::new(1);
     let mut pc = Vec::with_capacity(frames * n * 6);
@@ -798,20 +688,31 @@ fn measure_blosc_on_a_point_cloud_chunk() {
         }
     }
     let bytes = f32_bytes(&pc);
+    let dir = temp("measure");
     let t0 = std::time::Instant::now();
-    let c = blosc::compress(&bytes, 4, &BloscOptions::default()).unwrap();
+    write_array_with(
+        &dir,
+        "pc",
+        &[frames, n, 6],
+        frames,
+        &pc,
+        Compression::default(),
+    )
+    .unwrap();
     let enc = t0.elapsed().as_secs_f64();
     let t0 = std::time::Instant::now();
-    let d = blosc::decompress(&c).unwrap();
+    let (_, back) = read_array::<f32>(&dir, "pc").unwrap();
     let dec = t0.elapsed().as_secs_f64();
-    assert!(d == bytes);
+    assert!(back == pc);
+    let stored = std::fs::metadata(dir.join("pc/0.0.0")).unwrap().len() as f64;
     let mb = bytes.len() as f64 / 1e6;
     eprintln!(
-        "point cloud chunk {mb:.1} MB -> {:.1} MB (ratio {:.2}); encode {:.0} MB/s, decode {:.0} MB/s ({} threads)",
-        c.len() as f64 / 1e6,
-        bytes.len() as f64 / c.len() as f64,
+        "point cloud chunk {mb:.1} MB -> {:.1} MB (ratio {:.2}); write {:.0} MB/s, read {:.0} MB/s ({} threads)",
+        stored / 1e6,
+        bytes.len() as f64 / stored,
         mb / enc,
         mb / dec,
         rayon::current_num_threads()
     );
+    std::fs::remove_dir_all(&dir).ok();
 }

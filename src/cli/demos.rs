@@ -79,7 +79,7 @@ pub(crate) fn cmd_demos(a: DemosArgs) -> Result<()> {
         live.as_ref(),
         |index, stats| {
             ticks += 1;
-            if ticks % 15 == 0 {
+            if ticks.is_multiple_of(15) {
                 pb.set_position(index as u64);
                 pb.set_message(format!(
                     "{}/{} rounds ok, {} attempts, {:.0} s simulated",

@@ -67,7 +67,7 @@ impl ReachingTrajectory {
         let grip = rng.range(0.2, 1.0) as f32;
         for (i, c) in self.layout.channels().iter().enumerate() {
             if c.name.contains("_hand_") {
-                w[i] = if k % 2 == 0 { grip } else { 1.0 };
+                w[i] = if k.is_multiple_of(2) { grip } else { 1.0 };
             }
         }
         w

@@ -8,21 +8,18 @@
 //!   `data/point_cloud`, optional `data/img`, `meta/episode_ends`; reference section 2c).
 //!   [`write_episodes`]/[`read_episodes`] feed `idp3 train`; [`write_replay_store`]/
 //!   [`read_replay_store`] export and import the reference's exact form (500-frame chunks,
-//!   Blosc zstd clevel 3 byte shuffle) that iDP3's Python training code loads.
-//! - `blosc`: the Blosc1 chunk codec those stores use, written here (zstd inside) so no C
-//!   library has to be linked.
+//!   Blosc zstd clevel 3 byte shuffle) that iDP3's Python training code loads, through the
+//!   `zarrs` library (c-blosc inside, so chunks are byte-identical to numcodecs').
 
-pub mod blosc;
 pub mod episodes;
 pub mod export;
 pub mod zarr;
 
-pub use blosc::{BloscError, BloscOptions, Shuffle};
 pub use episodes::{
     episode_data_from_dataset, CloudFrame, DatasetError, EpisodeData, PolicyInputs, RecordedCloud,
 };
 pub use export::replay_store_from_dataset;
 pub use zarr::{
     read_episodes, read_replay_store, write_episodes, write_replay_store, write_replay_store_with,
-    Compression, ReplayImages, ReplayStore, ZarrError,
+    BloscOptions, Compression, ReplayImages, ReplayStore, Shuffle, ZarrError,
 };

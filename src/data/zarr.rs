@@ -1,6 +1,6 @@
-//! A minimal Zarr v2 store: C-order, little-endian arrays in a directory tree, uncompressed or
-//! Blosc-compressed ([`super::blosc`]: zstd, byte shuffle), which Python's `zarr` reads as is. The
-//! iDP3 training layout sits on top of it:
+//! Zarr v2 stores in iDP3's `ReplayBuffer` layout, read and written with the `zarrs` library
+//! (its Blosc codec is c-blosc 1.x, the library numcodecs wraps, so chunks are byte-identical to
+//! what Python's zarr writes):
 //!
 //! | key | shape | dtype |
 //! |---|---|---|
@@ -14,15 +14,23 @@
 //! anything) and [`write_replay_store`], the export in the reference's exact form: chunks of 500
 //! frames and `Blosc(cname='zstd', clevel=3, shuffle=1)`, as iDP3's `convert_demos.py` writes,
 //! built in a temporary sibling directory and renamed into place so a crash never leaves a
-//! half-written store. Readers take uncompressed and Blosc/zstd chunks; any other compressor is an
-//! error naming the array and the compressor.
+//! half-written store. What this module adds to the library is that layout, the shape checks by
+//! key, and the atomic replace. Readers take any store zarrs can decode: Zarr v2 or v3,
+//! uncompressed or Blosc (any of its inner codecs and shuffles); another compressor is an error
+//! naming the array and the codec.
 
+use std::num::NonZeroU64;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
+use rayon::prelude::*;
 
-use super::blosc::{self, BloscOptions};
+use zarrs::array::{Array, ArrayMetadataOptions, ArrayMetadataV2, CodecOptions};
+use zarrs::filesystem::FilesystemStore;
+use zarrs::group::{Group, GroupMetadataOptions};
+use zarrs::metadata::v2::{FillValueMetadataV2, GroupMetadataV2, MetadataV2};
+
 use crate::data::EpisodeData;
 
 #[derive(Debug, thiserror::Error)]
@@ -31,6 +39,14 @@ pub enum ZarrError {
     Io { file: String, message: String },
     #[error("zarr array {array}: {message}")]
     Format { array: String, message: String },
+    /// What the zarr library reported (a missing or malformed `.zarray`, a codec it does not
+    /// have, a chunk that does not decode), with the array it happened in.
+    #[error("zarr array {array}: {source}")]
+    Store {
+        array: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> ZarrError {
@@ -40,19 +56,63 @@ fn io(path: &Path, e: impl std::fmt::Display) -> ZarrError {
     }
 }
 
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct ArrayMeta {
-    zarr_format: u32,
-    shape: Vec<usize>,
-    chunks: Vec<usize>,
-    dtype: String,
-    compressor: Option<serde_json::Value>,
-    fill_value: serde_json::Value,
-    order: String,
-    filters: Option<serde_json::Value>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    dimension_separator: Option<String>,
+fn store_err(
+    array: impl std::fmt::Display,
+    e: impl std::error::Error + Send + Sync + 'static,
+) -> ZarrError {
+    ZarrError::Store {
+        array: array.to_string(),
+        source: Box::new(e),
+    }
 }
+
+/// The shuffle filter Blosc applies inside a chunk before compressing it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Shuffle {
+    /// Bytes as they are.
+    None,
+    /// Byte planes: all first bytes of the block's elements, then all second bytes, ... Floats
+    /// whose exponents vary slowly compress far better this way (numcodecs' `SHUFFLE`).
+    #[default]
+    Byte,
+    /// Bit planes (numcodecs' `BITSHUFFLE`).
+    Bit,
+}
+
+impl Shuffle {
+    /// The numcodecs / zarr `.zarray` code: 0 no shuffle, 1 byte shuffle, 2 bit shuffle.
+    pub fn code(self) -> u8 {
+        match self {
+            Shuffle::None => 0,
+            Shuffle::Byte => 1,
+            Shuffle::Bit => 2,
+        }
+    }
+}
+
+/// Blosc settings, numcodecs' `Blosc(cname='zstd', clevel, shuffle, blocksize)`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BloscOptions {
+    /// 0 (plain copy) to 9; c-blosc maps it to a zstd level (clevel 3 is zstd level 5).
+    pub clevel: u8,
+    pub shuffle: Shuffle,
+    /// Bytes per block; 0 lets c-blosc choose (128 KiB for zstd at clevel 3).
+    pub blocksize: usize,
+}
+
+impl Default for BloscOptions {
+    /// iDP3's setting: zstd, clevel 3, byte shuffle, automatic blocks.
+    fn default() -> Self {
+        BloscOptions {
+            clevel: 3,
+            shuffle: Shuffle::Byte,
+            blocksize: 0,
+        }
+    }
+}
+
+/// Largest chunk c-blosc 1.x compresses (`INT_MAX - BLOSC_MAX_OVERHEAD`: sizes are stored as i32).
+pub const BLOSC_MAX_BUFFER_SIZE: usize = i32::MAX as usize - 16;
 
 /// How chunks are stored on disk.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,93 +132,80 @@ impl Default for Compression {
 
 impl Compression {
     /// The `.zarray` `compressor` entry, in numcodecs' `get_config()` form.
-    fn to_json(self) -> Option<serde_json::Value> {
+    fn to_metadata(self) -> Option<MetadataV2> {
         match self {
             Compression::None => None,
-            Compression::Blosc(o) => Some(serde_json::json!({
+            Compression::Blosc(o) => serde_json::from_value(serde_json::json!({
                 "id": "blosc",
                 "cname": "zstd",
                 "clevel": o.clevel,
                 "shuffle": o.shuffle.code(),
                 "blocksize": o.blocksize,
-            })),
+            }))
+            .ok(),
         }
     }
 }
 
-/// Element types the store handles.
-pub trait Element: Copy + Default + Send + Sync {
+/// Element types the store handles, with their numpy spelling in `.zarray`.
+pub trait Element:
+    zarrs::array::Element + zarrs::array::ElementOwned + Copy + Default + Send + Sync + 'static
+{
     const DTYPE: &'static str;
-    const SIZE: usize;
-    fn write_le(self, out: &mut Vec<u8>);
-    fn read_le(b: &[u8]) -> Self;
-    /// The value of a JSON `fill_value` number (cast as numpy would for in-range values).
-    fn from_f64(v: f64) -> Self;
+    /// The fill value in the `.zarray` (zero, which edge chunks are padded with).
+    fn zero_fill() -> FillValueMetadataV2;
 }
 
 impl Element for f32 {
     const DTYPE: &'static str = "<f4";
-    const SIZE: usize = 4;
-    fn write_le(self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_le_bytes());
-    }
-    fn read_le(b: &[u8]) -> Self {
-        f32::from_le_bytes([b[0], b[1], b[2], b[3]])
-    }
-    fn from_f64(v: f64) -> Self {
-        v as f32
+    fn zero_fill() -> FillValueMetadataV2 {
+        FillValueMetadataV2::from(0.0f32)
     }
 }
 
 impl Element for i64 {
     const DTYPE: &'static str = "<i8";
-    const SIZE: usize = 8;
-    fn write_le(self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_le_bytes());
-    }
-    fn read_le(b: &[u8]) -> Self {
-        i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]])
-    }
-    fn from_f64(v: f64) -> Self {
-        v as i64
+    fn zero_fill() -> FillValueMetadataV2 {
+        FillValueMetadataV2::from(0i64)
     }
 }
 
 impl Element for u8 {
     // `|` : byte order does not apply to single bytes (numpy's spelling, which zarr keeps).
     const DTYPE: &'static str = "|u1";
-    const SIZE: usize = 1;
-    fn write_le(self, out: &mut Vec<u8>) {
-        out.push(self);
-    }
-    fn read_le(b: &[u8]) -> Self {
-        b[0]
-    }
-    fn from_f64(v: f64) -> Self {
-        v as u8
+    fn zero_fill() -> FillValueMetadataV2 {
+        FillValueMetadataV2::from(0u8)
     }
 }
 
-/// The value a missing chunk holds: zarr omits chunks equal to the fill value (zarr-python 3
-/// does so by default), so it must be honoured rather than assumed zero.
-fn fill_value<T: Element>(v: &serde_json::Value) -> Option<T> {
-    match v {
-        serde_json::Value::Null => Some(T::default()),
-        serde_json::Value::Number(n) => n.as_f64().map(T::from_f64),
-        serde_json::Value::String(s) => match s.as_str() {
-            "NaN" => Some(T::from_f64(f64::NAN)),
-            "Infinity" => Some(T::from_f64(f64::INFINITY)),
-            "-Infinity" => Some(T::from_f64(f64::NEG_INFINITY)),
-            _ => None,
-        },
-        _ => None,
-    }
+/// The store rooted at `root` (created if missing) as the library addresses it.
+fn open_store(root: &Path) -> Result<Arc<FilesystemStore>, ZarrError> {
+    FilesystemStore::new(root)
+        .map(Arc::new)
+        .map_err(|e| io(root, e))
 }
 
-fn write_group(dir: &Path) -> Result<(), ZarrError> {
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    let p = dir.join(".zgroup");
-    crate::util::write_atomic(&p, br#"{"zarr_format": 2}"#).map_err(|e| io(&p, e))
+/// A key as a node path of the store (`data/state` -> `/data/state`).
+fn node_path(key: &str) -> String {
+    format!("/{}", key.trim_matches('/'))
+}
+
+/// Writes the groups of iDP3's layout (the root, `data`, `meta`) as Zarr v2 `.zgroup`s.
+fn write_layout_groups(root: &Path) -> Result<(), ZarrError> {
+    let store = open_store(root)?;
+    for key in ["", "data", "meta"] {
+        let named = || format!("group /{key} ({})", root.display());
+        let group = Group::new_with_metadata(
+            store.clone(),
+            &node_path(key),
+            GroupMetadataV2::new().into(),
+        )
+        .map_err(|e| store_err(named(), e))?;
+        group
+            .store_metadata_opt(&GroupMetadataOptions::default())
+            .map_err(|e| store_err(named(), e))?;
+    }
+    Ok(())
 }
 
 /// Writes an uncompressed C-order array chunked along its first axis (`rows_per_chunk` rows per
@@ -174,6 +221,8 @@ pub fn write_array<T: Element>(
 }
 
 /// Writes a C-order array chunked along its first axis, each chunk stored as `compression` says.
+/// Every chunk is written, all-zero ones included (the reference's stores have them all), and
+/// edge chunks are padded with zeros to the full chunk shape, as Zarr v2 requires.
 pub fn write_array_with<T: Element>(
     root: &Path,
     key: &str,
@@ -189,199 +238,102 @@ pub fn write_array_with<T: Element>(
             message: format!("{} values for shape {shape:?}", data.len()),
         });
     }
-    let dir = root.join(key);
-    std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
-    let rows = rows_per_chunk.max(1);
+    let named = || format!("{key} ({})", root.display());
+    let dims = |v: &[usize]| v.iter().map(|&d| d as u64).collect::<Vec<u64>>();
     let mut chunks = shape.to_vec();
     if let Some(c) = chunks.first_mut() {
-        *c = rows;
+        *c = rows_per_chunk.max(1);
     }
-    let meta = ArrayMeta {
-        zarr_format: 2,
-        shape: shape.to_vec(),
+    // Zarr has no zero-length chunk; an empty dimension keeps a chunk of one.
+    let chunks: Vec<NonZeroU64> = chunks
+        .iter()
+        .map(|&c| NonZeroU64::new(c as u64).unwrap_or(NonZeroU64::MIN))
+        .collect();
+    let meta = ArrayMetadataV2::new(
+        dims(shape),
         chunks,
-        dtype: T::DTYPE.into(),
-        compressor: compression.to_json(),
-        fill_value: serde_json::json!(0),
-        order: "C".into(),
-        filters: None,
-        dimension_separator: Some(".".into()),
+        T::DTYPE.into(),
+        T::zero_fill(),
+        compression.to_metadata(),
+        None,
+    );
+    let store = open_store(root)?;
+    let array = Array::new_with_metadata(store, &node_path(key), meta.into())
+        .map_err(|e| store_err(named(), e))?;
+    array
+        .store_metadata_opt(&ArrayMetadataOptions::default().with_include_zarrs_metadata(false))
+        .map_err(|e| store_err(named(), e))?;
+    // Whole chunks, each padded with zeros, written independently (in parallel): storing a
+    // subset would read back any chunk file already there to merge into it, which fails on a
+    // chunk an earlier array at this key wrote with another codec.
+    let options = CodecOptions::default().with_store_empty_chunks(true);
+    let rows = rows_per_chunk.max(1);
+    // Elements per chunk and the chunks along the first axis (a scalar array is one chunk).
+    let (chunk_len, grid) = match shape.split_first() {
+        Some((&total, rest)) => (rows * rest.iter().product::<usize>(), total.div_ceil(rows)),
+        None => (1, 1),
     };
-    let row_len: usize = shape.get(1..).unwrap_or(&[]).iter().product();
-    let total_rows = shape.first().copied().unwrap_or(1);
-    for (ci, start) in (0..total_rows.max(1)).step_by(rows).enumerate() {
-        let mut bytes = Vec::with_capacity(rows * row_len * T::SIZE);
-        let end = (start + rows).min(total_rows);
-        for v in data.get(start * row_len..end * row_len).unwrap_or(&[]) {
-            v.write_le(&mut bytes);
+    (0..grid).into_par_iter().try_for_each(|ci| {
+        let mut index = vec![0u64; shape.len()];
+        if let Some(first) = index.first_mut() {
+            *first = ci as u64;
         }
-        // Edge chunks are padded to the full chunk shape, as zarr requires.
-        bytes.resize(rows * row_len * T::SIZE, 0);
-        if let Compression::Blosc(opts) = compression {
-            bytes = blosc::compress(&bytes, T::SIZE, &opts).map_err(|e| ZarrError::Format {
-                array: key.into(),
-                message: format!("chunk {ci}: {e}"),
-            })?;
-        }
-        let name = std::iter::once(ci.to_string())
-            .chain(std::iter::repeat_n(
-                "0".to_string(),
-                shape.len().saturating_sub(1),
-            ))
-            .collect::<Vec<_>>()
-            .join(".");
-        let p = dir.join(name);
-        crate::util::write_atomic(&p, &bytes).map_err(|e| io(&p, e))?;
-    }
-    let p = dir.join(".zarray");
-    let json = serde_json::to_vec_pretty(&meta).map_err(|e| io(&p, e))?;
-    crate::util::write_atomic(&p, &json).map_err(|e| io(&p, e))
+        let start = ci * chunk_len;
+        let mut chunk = data[start..(start + chunk_len).min(data.len())].to_vec();
+        chunk.resize(chunk_len, T::default());
+        array
+            .store_chunk_opt(&index, chunk.as_slice(), &options)
+            .map_err(|e| store_err(format!("{} chunk {ci}", named()), e))
+    })
 }
 
-/// Reads a Zarr v2 array stored uncompressed or with Blosc/zstd (any writer: this crate,
-/// zarr-python, zarrs); returns (shape, values).
-pub fn read_array<T: Element>(root: &Path, key: &str) -> Result<(Vec<usize>, Vec<T>), ZarrError> {
+/// Whether `key` holds an array (Zarr v2 `.zarray` or v3 `zarr.json`).
+fn has_array(root: &Path, key: &str) -> bool {
     let dir = root.join(key);
-    let mp = dir.join(".zarray");
-    let fmt = |message: String| ZarrError::Format {
-        array: format!("{} ({})", key, root.display()),
-        message,
-    };
-    let meta: ArrayMeta = serde_json::from_slice(&std::fs::read(&mp).map_err(|e| io(&mp, e))?)
-        .map_err(|e| fmt(format!(".zarray is malformed: {e}")))?;
-    if meta.zarr_format != 2 {
-        return Err(fmt(format!(
-            "zarr_format {} is not supported (2 is)",
-            meta.zarr_format
-        )));
-    }
-    let blosc = match &meta.compressor {
-        None => false,
-        Some(c) if c.get("id").and_then(|v| v.as_str()) == Some("blosc") => true,
-        Some(c) => {
-            return Err(fmt(format!(
-                "compressor {c} is not supported (blosc and none are): rewrite the store with one of those"
-            )))
-        }
-    };
-    if meta.dtype != T::DTYPE {
-        return Err(fmt(format!(
-            "dtype {} where {} was expected",
-            meta.dtype,
-            T::DTYPE
-        )));
-    }
-    if meta.order != "C" || meta.filters.is_some() || meta.chunks.len() != meta.shape.len() {
-        return Err(fmt(
-            "only C order, no filters, and chunks matching the shape's rank are supported".into(),
+    dir.join(".zarray").is_file() || dir.join("zarr.json").is_file()
+}
+
+/// The `compressor` id a Zarr v2 `.zarray` names, if it can be read.
+fn compressor_id(root: &Path, key: &str) -> Option<String> {
+    let text = std::fs::read(root.join(key).join(".zarray")).ok()?;
+    let meta: serde_json::Value = serde_json::from_slice(&text).ok()?;
+    meta.get("compressor")?
+        .get("id")?
+        .as_str()
+        .map(str::to_owned)
+}
+
+/// Reads a Zarr array (v2 or v3; uncompressed, Blosc, any writer: this crate, zarr-python,
+/// zarrs); returns (shape, values). Missing chunks read as the fill value.
+pub fn read_array<T: Element>(root: &Path, key: &str) -> Result<(Vec<usize>, Vec<T>), ZarrError> {
+    let named = || format!("{key} ({})", root.display());
+    if !has_array(root, key) {
+        return Err(io(
+            &root.join(key).join(".zarray"),
+            "no such file (not a zarr array)",
         ));
     }
-    if meta.chunks.contains(&0) {
-        return Err(fmt(format!("chunks {:?} contain a zero", meta.chunks)));
-    }
-    let fill: T = fill_value(&meta.fill_value)
-        .ok_or_else(|| fmt(format!("fill_value {} is not a number", meta.fill_value)))?;
-    let sep = meta
-        .dimension_separator
-        .clone()
-        .unwrap_or_else(|| ".".into());
-    let (shape, chunks) = (meta.shape.clone(), meta.chunks.clone());
-    let n = shape
-        .iter()
-        .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or_else(|| fmt(format!("shape {shape:?} overflows")))?;
-    let chunk_len = chunks
-        .iter()
-        .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .and_then(|c| c.checked_mul(T::SIZE).map(|_| c))
-        .ok_or_else(|| fmt(format!("chunks {chunks:?} overflow")))?;
-    let mut out = vec![fill; n];
-    let rank = shape.len();
-    let grid: Vec<usize> = shape
-        .iter()
-        .zip(&chunks)
-        .map(|(s, c)| s.div_ceil(*c))
-        .collect();
-    // Chunked along the first axis only (every writer of this layout): a chunk is a run of whole
-    // rows, copied straight across instead of index by index.
-    let rows_only = rank >= 1 && chunks[1..] == shape[1..];
-    let row_len: usize = shape.get(1..).unwrap_or(&[]).iter().product();
-    if grid.contains(&0) {
-        return Ok((shape, out));
-    }
-    let mut idx = vec![0usize; rank];
-    loop {
-        let name: Vec<String> = idx.iter().map(|i| i.to_string()).collect();
-        let p = dir.join(if rank == 0 {
-            "0".to_string()
-        } else {
-            name.join(&sep)
-        });
-        match std::fs::read(&p) {
-            Ok(stored) => {
-                let bytes = if blosc {
-                    blosc::decompress_expecting(&stored, chunk_len * T::SIZE)
-                        .map_err(|e| fmt(format!("blosc chunk {}: {e}", p.display())))?
-                } else {
-                    stored
-                };
-                if bytes.len() != chunk_len * T::SIZE {
-                    return Err(fmt(format!(
-                        "chunk {} has {} bytes, {} expected (truncated?)",
-                        p.display(),
-                        bytes.len(),
-                        chunk_len * T::SIZE
-                    )));
-                }
-                if rows_only {
-                    let start = idx[0] * chunks[0] * row_len;
-                    let end = ((idx[0] + 1) * chunks[0]).min(shape[0]) * row_len;
-                    for (o, b) in out[start..end].iter_mut().zip(bytes.chunks_exact(T::SIZE)) {
-                        *o = T::read_le(b);
-                    }
-                } else {
-                    // Scatter the chunk into the array.
-                    let mut local = vec![0usize; rank];
-                    for k in 0..chunk_len {
-                        let mut rem = k;
-                        for d in (0..rank).rev() {
-                            local[d] = rem % chunks[d];
-                            rem /= chunks[d];
-                        }
-                        let mut flat = 0usize;
-                        let mut inside = true;
-                        for d in 0..rank {
-                            let g = idx[d] * chunks[d] + local[d];
-                            if g >= shape[d] {
-                                inside = false;
-                                break;
-                            }
-                            flat = flat * shape[d] + g;
-                        }
-                        if inside {
-                            out[flat] = T::read_le(&bytes[k * T::SIZE..(k + 1) * T::SIZE]);
-                        }
-                    }
-                }
-            }
-            // A missing chunk holds the fill value.
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(io(&p, e)),
-        }
-        // Next chunk index.
-        let mut d = rank;
-        loop {
-            if d == 0 {
-                return Ok((shape, out));
-            }
-            d -= 1;
-            idx[d] += 1;
-            if idx[d] < grid[d] {
-                break;
-            }
-            idx[d] = 0;
+    let store = open_store(root)?;
+    let array =
+        Array::open(store, &node_path(key)).map_err(|e| match compressor_id(root, key) {
+            // The library's message does not always name the codec it could not build.
+            Some(id) => store_err(format!("{} (compressor {id})", named()), e),
+            None => store_err(named(), e),
+        })?;
+    if let zarrs::array::ArrayMetadata::V2(m) = array.metadata() {
+        let dtype = m.dtype.to_string();
+        if dtype != T::DTYPE {
+            return Err(ZarrError::Format {
+                array: named(),
+                message: format!("dtype {dtype} where {} was expected", T::DTYPE),
+            });
         }
     }
+    let shape: Vec<usize> = array.shape().iter().map(|&d| d as usize).collect();
+    let values: Vec<T> = array
+        .retrieve_array_subset(&array.subset_all())
+        .map_err(|e| store_err(named(), e))?;
+    Ok((shape, values))
 }
 
 /// Width of `data/state` in iDP3's GR1 layout (`convert_demos.py`).
@@ -479,7 +431,7 @@ impl ReplayStore {
 /// Rows per chunk: the reference's 500, fewer only where 500 rows would pass Blosc's 2 GiB
 /// buffer limit (large images).
 fn chunk_rows(row_bytes: usize) -> usize {
-    REPLAY_CHUNK_FRAMES.min((blosc::MAX_BUFFER_SIZE / row_bytes.max(1)).max(1))
+    REPLAY_CHUNK_FRAMES.min((BLOSC_MAX_BUFFER_SIZE / row_bytes.max(1)).max(1))
 }
 
 /// Writes `store` at `root` in iDP3's layout, compressed as the reference does (Blosc, zstd,
@@ -571,9 +523,7 @@ fn write_replay_tree(
     t: usize,
     c: Compression,
 ) -> Result<(), ZarrError> {
-    write_group(dir)?;
-    write_group(&dir.join("data"))?;
-    write_group(&dir.join("meta"))?;
+    write_layout_groups(dir)?;
     let n = store.points_per_frame;
     write_array_with(
         dir,
@@ -656,7 +606,7 @@ pub fn read_replay_store(root: &Path) -> Result<ReplayStore, ZarrError> {
         &p_shape,
         &[Some(t), None, Some(POINT_CHANNELS)],
     )?;
-    let img = if root.join("data/img/.zarray").exists() {
+    let img = if has_array(root, "data/img") {
         let (i_shape, rgb) = read_array::<u8>(root, "data/img")?;
         check("data/img", &i_shape, &[Some(t), None, None, Some(3)])?;
         Some(ReplayImages {
@@ -697,9 +647,7 @@ pub fn write_episodes(
     rgb: Option<&[f32]>,
 ) -> Result<PathBuf, ZarrError> {
     let t = data.frames();
-    write_group(root)?;
-    write_group(&root.join("data"))?;
-    write_group(&root.join("meta"))?;
+    write_layout_groups(root)?;
     write_array(root, "data/state", &[t, state_dim], 500, &data.state)?;
     write_array(root, "data/action", &[t, action_dim], 500, &data.action)?;
     let n = data.points_per_frame;
@@ -753,7 +701,7 @@ pub fn read_episodes(root: &Path) -> Result<EpisodeData, ZarrError> {
     }
     // Square images (`data/img`, written by `idp3 export-zarr` from the 224 x 224 rgb) feed the
     // image policy; other sizes are left out rather than guessed at.
-    let (images, image_size) = if root.join("data/img").exists() {
+    let (images, image_size) = if has_array(root, "data/img") {
         let (i_shape, img) = read_array::<u8>(root, "data/img")?;
         if i_shape.len() != 4 || i_shape[0] != t || i_shape[3] != 3 {
             return Err(fmt(

@@ -333,7 +333,7 @@ fn demos_stage(
             None,
             |index, stats| {
                 ticks += 1;
-                if ticks % 30 == 0 {
+                if ticks.is_multiple_of(30) {
                     status(&format!(
                         "demos: demo {}/{}, {}/{} rounds",
                         index + 1,

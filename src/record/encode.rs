@@ -137,6 +137,28 @@ pub(crate) fn f64_bits_hex(v: f64) -> String {
     format!("{:016x}", v.to_bits())
 }
 
+/// `v` with every object's keys in sorted order, as recordings store JSON: `serde_json` keeps
+/// insertion order when a dependency turns on its `preserve_order` feature (zarrs does), and a
+/// recording's bytes must not depend on the order a config or event was built in.
+pub(crate) fn sorted_keys(v: &serde_json::Value) -> serde_json::Value {
+    match v {
+        serde_json::Value::Array(items) => {
+            serde_json::Value::Array(items.iter().map(sorted_keys).collect())
+        }
+        serde_json::Value::Object(map) => {
+            let mut entries: Vec<(&String, &serde_json::Value)> = map.iter().collect();
+            entries.sort_by(|a, b| a.0.cmp(b.0));
+            serde_json::Value::Object(
+                entries
+                    .into_iter()
+                    .map(|(k, v)| (k.clone(), sorted_keys(v)))
+                    .collect(),
+            )
+        }
+        other => other.clone(),
+    }
+}
+
 /// The bits of every floating-point number in `v`, in the order `serde_json` serializes them
 /// (and parses them back), which is the order [`super::reader`] patches them in.
 pub(crate) fn collect_f64_bits(v: &serde_json::Value, out: &mut Vec<String>) {
@@ -222,6 +244,7 @@ impl FrameEncoder {
         if wanted(Topic::Tick) || wanted(Topic::Events) {
             let mut event_f64_bits = Vec::with_capacity(f.events.len());
             for e in &f.events {
+                let e = &sorted_keys(e);
                 let mut bits = Vec::new();
                 collect_f64_bits(e, &mut bits);
                 event_f64_bits.push(bits);

@@ -508,7 +508,7 @@ fn decode_points(pc: &PointCloud) -> Result<Vec<Point>, String> {
     if stride == 0 {
         return Err("point_stride is 0 but there is point data".to_owned());
     }
-    if pc.data.len() % stride != 0 {
+    if !pc.data.len().is_multiple_of(stride) {
         return Err(format!(
             "{} bytes of point data is not a multiple of the stride {stride}",
             pc.data.len()

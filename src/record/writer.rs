@@ -27,7 +27,7 @@ use mcap::records::MessageHeader;
 use mcap::{Attachment, Compression, McapError, WriteOptions};
 use serde::Serialize;
 
-use super::encode::{collect_f64_bits, FrameEncoder, Topic};
+use super::encode::{collect_f64_bits, sorted_keys, FrameEncoder, Topic};
 use super::frame::{EpisodeMeta, FrameRecord};
 use super::RecordError;
 
@@ -48,8 +48,9 @@ pub const PARTIAL_SUFFIX: &str = ".partial";
 /// `mcap info`/Foxglove, and exact (floats in Rust's shortest round-trip form, config floats with
 /// their bits).
 pub(crate) fn meta_to_map(meta: &EpisodeMeta) -> Result<BTreeMap<String, String>, String> {
+    let config = sorted_keys(&meta.config);
     let mut config_bits = Vec::new();
-    collect_f64_bits(&meta.config, &mut config_bits);
+    collect_f64_bits(&config, &mut config_bits);
     let mut m = BTreeMap::new();
     m.insert("format".to_owned(), FORMAT.to_owned());
     m.insert("task".to_owned(), meta.task.clone());
@@ -62,7 +63,7 @@ pub(crate) fn meta_to_map(meta: &EpisodeMeta) -> Result<BTreeMap<String, String>
         "control_period".to_owned(),
         format!("{:?}", meta.control_period),
     );
-    m.insert("config".to_owned(), to_json(&meta.config)?);
+    m.insert("config".to_owned(), to_json(&config)?);
     m.insert("config_f64_bits".to_owned(), to_json(&config_bits)?);
     m.insert("crate_version".to_owned(), meta.crate_version.clone());
     m.insert("state_names".to_owned(), to_json(&meta.state_names)?);
@@ -161,7 +162,11 @@ impl EpisodeWriter {
 
     fn write_header(&mut self, meta: &EpisodeMeta) -> Result<(), RecordError> {
         let map = meta_to_map(meta).map_err(|e| self.invalid(format!("episode header: {e}")))?;
-        let json = serde_json::to_vec_pretty(meta)
+        let sorted = EpisodeMeta {
+            config: sorted_keys(&meta.config),
+            ..meta.clone()
+        };
+        let json = serde_json::to_vec_pretty(&sorted)
             .map_err(|e| self.invalid(format!("episode header as JSON: {e}")))?;
         let partial = self.partial.clone();
         let m = self.mcap()?;

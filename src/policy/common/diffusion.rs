@@ -192,7 +192,7 @@ impl ChunkShape {
             return Err(InvalidConfig::new("down_dims", "[]", "must not be empty"));
         }
         let factor = 1usize << (levels - 1);
-        if self.horizon % factor != 0 {
+        if !self.horizon.is_multiple_of(factor) {
             return Err(InvalidConfig::new(
                 "horizon",
                 self.horizon,

@@ -26,7 +26,7 @@ impl Normalizer {
 
     /// Fits per-dimension limits on rows of width `dim`. `None` when there is no data.
     pub fn fit_limits(data: &[f32], dim: usize) -> Option<Self> {
-        if dim == 0 || data.is_empty() || data.len() % dim != 0 {
+        if dim == 0 || data.is_empty() || !data.len().is_multiple_of(dim) {
             return None;
         }
         let mut min = vec![f32::INFINITY; dim];

@@ -117,7 +117,7 @@ impl Idp3Config {
     pub fn validate(&self) -> Result<(), InvalidConfig> {
         self.chunk()
             .validate(&self.down_dims, self.n_groups, self.train_timesteps)?;
-        if self.encoder_hidden % self.n_groups != 0 {
+        if !self.encoder_hidden.is_multiple_of(self.n_groups) {
             return Err(InvalidConfig::new(
                 "encoder_hidden",
                 self.encoder_hidden,
