@@ -219,6 +219,46 @@ fn same_input_gives_byte_identical_files() {
     assert_ne!(std::fs::read(c).unwrap(), a);
 }
 
+/// Regression: with serde_json's `preserve_order` on (zarrs turns it on crate-wide), a JSON
+/// object keeps the order its keys were inserted in; a recording must not depend on it.
+#[test]
+fn the_order_events_and_config_were_built_in_does_not_change_the_bytes() {
+    let dir = scratch("key_order");
+    let build = |reversed: bool| {
+        let mut frames = mixed_frames(4);
+        let mut m = meta(3);
+        let pairs = [("b_second", 2.5), ("a_first", 1.0), ("c_third", -0.0)];
+        let object = |items: &[(&str, f64)]| {
+            let mut map = serde_json::Map::new();
+            for (k, v) in items {
+                map.insert((*k).to_string(), serde_json::json!(v));
+            }
+            serde_json::Value::Object(map)
+        };
+        let mut items = pairs.to_vec();
+        if reversed {
+            items.reverse();
+        }
+        frames[1].events = vec![object(&items)];
+        m.config = serde_json::json!({ "nested": object(&items), "z": 1 });
+        (m, frames)
+    };
+    let (ma, fa) = build(false);
+    let (mb, fb) = build(true);
+    let a = std::fs::read(write_episode(&dir.join("a.mcap"), &ma, &fa)).unwrap();
+    let b = std::fs::read(write_episode(&dir.join("b.mcap"), &mb, &fb)).unwrap();
+    assert!(
+        a == b,
+        "the key order of an event or the config changed the file"
+    );
+    // And both read back to the same values, the float bits included.
+    let (meta_a, frames_a) = read_episode(&dir.join("a.mcap")).unwrap();
+    assert_eq!(meta_a.config, ma.config);
+    assert_eq!(frames_a[1].events, fa[1].events);
+    let c = frames_a[1].events[0]["c_third"].as_f64().unwrap();
+    assert_eq!(c.to_bits(), (-0.0f64).to_bits());
+}
+
 /// The error must name the file, and must be an error (not a panic, not wrong data).
 /// Returns the message, for the tests to show a sample with `--nocapture`.
 fn assert_corrupt(path: &Path, what: &str) -> String {
