@@ -231,11 +231,9 @@ fn random_bytes(n: usize, seed: u64) -> Vec<u8> {
     (0..n).map(|_| rng.next_u64() as u8).collect()
 }
 
-/// Bytes of slowly varying f32s: what state, actions and point clouds look like to Blosc.
-fn smooth_f32_bytes(n_floats: usize) -> Vec<u8> {
-    (0..n_floats)
-        .flat_map(|k| ((k as f32 * 0.001).sin() * 0.7).to_le_bytes())
-        .collect()
+/// Slowly varying f32s: what state, actions and point clouds look like to Blosc.
+fn smooth_f32s(n: usize) -> Vec<f32> {
+    (0..n).map(|k| (k as f32 * 0.001).sin() * 0.7).collect()
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -260,10 +258,7 @@ fn blosc_stores_round_trip_every_dtype_shuffle_and_edge_chunk() {
         // 1 row, a partial chunk, exactly one chunk, and three chunks with a padded last one.
         for rows in [1usize, 7, 500, 1203] {
             let what = format!("{shuffle:?} rows={rows}");
-            let f: Vec<f32> = smooth_f32_bytes(rows * 6)
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-                .collect();
+            let f: Vec<f32> = smooth_f32s(rows * 6);
             let i: Vec<i64> = (0..rows as i64 * 2).map(|k| k * 37 - 900).collect();
             let u = random_bytes(rows * 3, rows as u64);
             write_array_with(&dir, "f", &[rows, 2, 3], 500, &f, c).unwrap();
@@ -310,10 +305,7 @@ fn blosc_stores_round_trip_every_dtype_shuffle_and_edge_chunk() {
 #[test]
 fn malformed_blosc_chunks_are_errors_naming_the_array() {
     let dir = temp("blosc-bad");
-    let data: Vec<f32> = smooth_f32_bytes(500 * 64)
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-        .collect();
+    let data: Vec<f32> = smooth_f32s(500 * 64);
     write_array_with(
         &dir,
         "data/cloud",

@@ -131,10 +131,11 @@ impl Default for Compression {
 }
 
 impl Compression {
-    /// The `.zarray` `compressor` entry, in numcodecs' `get_config()` form.
-    fn to_metadata(self) -> Option<MetadataV2> {
+    /// The `.zarray` `compressor` entry, in numcodecs' `get_config()` form (the library builds
+    /// it only from JSON).
+    fn to_metadata(self) -> Result<Option<MetadataV2>, serde_json::Error> {
         match self {
-            Compression::None => None,
+            Compression::None => Ok(None),
             Compression::Blosc(o) => serde_json::from_value(serde_json::json!({
                 "id": "blosc",
                 "cname": "zstd",
@@ -142,7 +143,7 @@ impl Compression {
                 "shuffle": o.shuffle.code(),
                 "blocksize": o.blocksize,
             }))
-            .ok(),
+            .map(Some),
         }
     }
 }
@@ -240,9 +241,10 @@ pub fn write_array_with<T: Element>(
     }
     let named = || format!("{key} ({})", root.display());
     let dims = |v: &[usize]| v.iter().map(|&d| d as u64).collect::<Vec<u64>>();
+    let rows = rows_per_chunk.max(1);
     let mut chunks = shape.to_vec();
     if let Some(c) = chunks.first_mut() {
-        *c = rows_per_chunk.max(1);
+        *c = rows;
     }
     // Zarr has no zero-length chunk; an empty dimension keeps a chunk of one.
     let chunks: Vec<NonZeroU64> = chunks
@@ -254,7 +256,9 @@ pub fn write_array_with<T: Element>(
         chunks,
         T::DTYPE.into(),
         T::zero_fill(),
-        compression.to_metadata(),
+        compression
+            .to_metadata()
+            .map_err(|e| store_err(named(), e))?,
         None,
     );
     let store = open_store(root)?;
@@ -267,7 +271,6 @@ pub fn write_array_with<T: Element>(
     // subset would read back any chunk file already there to merge into it, which fails on a
     // chunk an earlier array at this key wrote with another codec.
     let options = CodecOptions::default().with_store_empty_chunks(true);
-    let rows = rows_per_chunk.max(1);
     // Elements per chunk and the chunks along the first axis (a scalar array is one chunk).
     let (chunk_len, grid) = match shape.split_first() {
         Some((&total, rest)) => (rows * rest.iter().product::<usize>(), total.div_ceil(rows)),

@@ -46,11 +46,10 @@ pub const PARTIAL_SUFFIX: &str = ".partial";
 
 /// The `episode` metadata record: every [`EpisodeMeta`] field as a string, readable with
 /// `mcap info`/Foxglove, and exact (floats in Rust's shortest round-trip form, config floats with
-/// their bits).
-pub(crate) fn meta_to_map(meta: &EpisodeMeta) -> Result<BTreeMap<String, String>, String> {
-    let config = sorted_keys(&meta.config);
+/// their bits). `meta.config` comes with its keys sorted ([`sorted_keys`]), as the file stores it.
+fn meta_to_map(meta: &EpisodeMeta) -> Result<BTreeMap<String, String>, String> {
     let mut config_bits = Vec::new();
-    collect_f64_bits(&config, &mut config_bits);
+    collect_f64_bits(&meta.config, &mut config_bits);
     let mut m = BTreeMap::new();
     m.insert("format".to_owned(), FORMAT.to_owned());
     m.insert("task".to_owned(), meta.task.clone());
@@ -63,7 +62,7 @@ pub(crate) fn meta_to_map(meta: &EpisodeMeta) -> Result<BTreeMap<String, String>
         "control_period".to_owned(),
         format!("{:?}", meta.control_period),
     );
-    m.insert("config".to_owned(), to_json(&config)?);
+    m.insert("config".to_owned(), to_json(&meta.config)?);
     m.insert("config_f64_bits".to_owned(), to_json(&config_bits)?);
     m.insert("crate_version".to_owned(), meta.crate_version.clone());
     m.insert("state_names".to_owned(), to_json(&meta.state_names)?);
@@ -161,12 +160,12 @@ impl EpisodeWriter {
     }
 
     fn write_header(&mut self, meta: &EpisodeMeta) -> Result<(), RecordError> {
-        let map = meta_to_map(meta).map_err(|e| self.invalid(format!("episode header: {e}")))?;
-        let sorted = EpisodeMeta {
+        let meta = &EpisodeMeta {
             config: sorted_keys(&meta.config),
             ..meta.clone()
         };
-        let json = serde_json::to_vec_pretty(&sorted)
+        let map = meta_to_map(meta).map_err(|e| self.invalid(format!("episode header: {e}")))?;
+        let json = serde_json::to_vec_pretty(meta)
             .map_err(|e| self.invalid(format!("episode header as JSON: {e}")))?;
         let partial = self.partial.clone();
         let m = self.mcap()?;
