@@ -80,3 +80,74 @@ fn dp3_sizes_match_its_logged_parameter_counts() {
     let n = unet.num_params();
     assert!((n as f64 / 1e6 - 255.1533).abs() < 5e-5, "{n}");
 }
+
+/// Regression test for the vendored burn-flex patch that hands the GEMM an unzeroed output buffer
+/// (`vendor/burn-flex/PATCHES.md`, change 2): every element must come from the product, so each
+/// product is taken right after a NaN-filled buffer of its size was freed (the allocator hands
+/// that memory back, so an element the GEMM skipped would read NaN). Covers the 2-D strided path
+/// (transposed operands), the batched and broadcast path, the gemv and small-matrix kernels and an
+/// empty inner dimension (all zeros).
+#[test]
+fn flex_matmul_writes_every_output_element() {
+    use burn::tensor::TensorData;
+    let d = Default::default();
+    let values = |n: usize, seed: usize| -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i * 7 + seed * 13) % 17) as f32 - 8.0) / 4.0)
+            .collect()
+    };
+    let poison = |n: usize| drop(std::hint::black_box(vec![f32::NAN; n]));
+    // [batch, m, k] x [batch or 1, k, n], naive in f64 for the reference.
+    let cases: [(usize, usize, usize, usize, usize); 8] = [
+        (1, 37, 29, 41, 1),   // 2-D, odd sizes
+        (1, 256, 300, 96, 1), // 2-D, large enough for the threaded kernel
+        (1, 1, 64, 50, 1),    // row vector (gemv)
+        (1, 50, 64, 1, 1),    // column vector (gemv)
+        (1, 9, 5, 11, 1),     // within the small-matrix kernel
+        (6, 16, 24, 20, 6),   // batched
+        (6, 16, 24, 20, 1),   // batched, right operand broadcast
+        (3, 8, 0, 5, 3),      // empty inner dimension: zeros
+    ];
+    for (batch, m, k, n, rhs_batch) in cases {
+        let (a, b) = (values(batch * m * k, 1), values(rhs_batch * k * n, 2));
+        let expected: Vec<f32> = (0..batch * m * n)
+            .map(|idx| {
+                let (bi, i, j) = (idx / (m * n), (idx / n) % m, idx % n);
+                let rb = if rhs_batch == 1 { 0 } else { bi };
+                (0..k)
+                    .map(|p| a[(bi * m + i) * k + p] as f64 * b[(rb * k + p) * n + j] as f64)
+                    .sum::<f64>() as f32
+            })
+            .collect();
+        let lhs = Tensor::<B, 3>::from_data(TensorData::new(a.clone(), [batch, m, k]), &d);
+        let rhs = Tensor::<B, 3>::from_data(TensorData::new(b.clone(), [rhs_batch, k, n]), &d);
+        poison(batch * m * n);
+        let got: Vec<f32> = if batch == 1 {
+            // The 2-D path, with the left operand handed over transposed (a strided view).
+            let lhs_t = Tensor::<B, 2>::from_data(
+                TensorData::new(
+                    (0..m * k)
+                        .map(|q| a[(q % m) * k + q / m])
+                        .collect::<Vec<_>>(),
+                    [k, m],
+                ),
+                &d,
+            );
+            lhs_t
+                .transpose()
+                .matmul(rhs.reshape([k, n]))
+                .into_data()
+                .to_vec()
+                .unwrap()
+        } else {
+            lhs.matmul(rhs).into_data().to_vec().unwrap()
+        };
+        assert_eq!(got.len(), expected.len());
+        for (idx, (g, e)) in got.iter().zip(&expected).enumerate() {
+            assert!(
+                (g - e).abs() <= 1e-4 * (1.0 + e.abs()),
+                "[{batch}, {m}, {k}] x [{rhs_batch}, {k}, {n}]: element {idx} is {g}, expected {e}"
+            );
+        }
+    }
+}
