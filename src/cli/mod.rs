@@ -197,7 +197,10 @@ pub fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    idp3::util::keep_freed_memory();
+    // Before any thread starts: the allocator's settings are process-wide.
+    for refused in idp3::util::keep_freed_memory() {
+        tracing::debug!("glibc refused the allocator setting {refused}");
+    }
     idp3::util::init_threads(cli.threads)?;
     match cli.command {
         Cmd::Sim(a) => sim::cmd_sim(a),

@@ -77,7 +77,10 @@ pub(crate) fn cmd_train(a: TrainArgs) -> Result<()> {
         (Some(zarr), _) => idp3::data::read_episodes(zarr)?,
         (None, Some(dir)) => {
             let ds = idp3::record::Dataset::load(dir)?;
-            idp3::data::episode_data_from_dataset(&ds, &cfg.inputs())?
+            let data = idp3::data::episode_data_from_dataset(&ds, &cfg.inputs())?;
+            drop(ds);
+            idp3::util::release_free_memory();
+            data
         }
         (None, None) => anyhow::bail!("give --data ZARR or --demos DIR"),
     };

@@ -404,6 +404,7 @@ fn train_stage(
         let data = crate::data::episode_data_from_dataset(&train_ds, &inputs)
             .map_err(|e| cell_err(e.to_string()))?;
         drop(train_ds);
+        crate::util::release_free_memory();
         let tc = stage.resolved(data.frames());
         let steps = tc.steps;
         let summary = crate::policy::train_policy_with(

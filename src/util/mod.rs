@@ -61,22 +61,54 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// Keeps freed heap memory for reuse instead of returning it to the kernel (glibc only; a no-op
-/// elsewhere). Every tick of the sensing and recording loops allocates and frees buffers of
-/// 0.1-1 MB; with glibc's defaults many of them are fresh `mmap`s or regrow a trimmed heap, so each
-/// frame pays page faults and kernel page zeroing for them. Measured on `idp3 demos --rounds 4`:
-/// 16.3 to 15.1 CPU seconds. The cost is holding up to `TRIM` of freed memory.
-pub fn keep_freed_memory() {
+/// elsewhere, and when the user set any `MALLOC_*_` variable). With glibc's defaults every block
+/// above 128 KiB is its own `mmap`, handed back on free, and a trimmed heap regrows, so the
+/// next buffer of the same size page-faults its memory in again and the kernel zeroes it. The
+/// sensing and recording loops allocate and free 0.1-1 MB buffers every tick, a training step
+/// tensors of a few MB: measured, `idp3 demos --rounds 4` went from 16.3 to 15.1 CPU seconds and
+/// cpu-profile iDP3 training 6-14 % faster (`clear_page`, page faults and `memset` had been
+/// about 8 % of its step in `perf`); see issue 16's notes. Returns the settings glibc refused
+/// (none with these values).
+pub fn keep_freed_memory() -> Vec<&'static str> {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        /// Allocations below this come from the heap, not their own mapping.
-        const MMAP: libc::c_int = 64 << 20;
-        /// Free memory at the heap's top is returned to the kernel only beyond this.
-        const TRIM: libc::c_int = 256 << 20;
-        // SAFETY: mallopt only sets allocator parameters; both values are in range.
-        unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM);
+        let user_tuned = std::env::vars_os().any(|(k, _)| {
+            k.to_str()
+                .is_some_and(|k| k.starts_with("MALLOC_") && k.ends_with('_'))
+        });
+        if user_tuned {
+            return Vec::new();
         }
+        let settings = [
+            // Allocations below this come from the heap, not their own mapping: glibc's largest
+            // accepted value on 64-bit (half its 64 MiB heap size; it refuses more).
+            ("M_MMAP_THRESHOLD", libc::M_MMAP_THRESHOLD, 32 << 20),
+            // Free memory at the heap's top goes back to the kernel only beyond this...
+            ("M_TRIM_THRESHOLD", libc::M_TRIM_THRESHOLD, 256 << 20),
+            // ...and the heap grows by this much more than asked, in one system call.
+            ("M_TOP_PAD", libc::M_TOP_PAD, 256 << 20),
+        ];
+        settings
+            .into_iter()
+            // SAFETY: mallopt only sets allocator parameters and reports a value it refuses.
+            .filter(|&(_, param, value)| unsafe { libc::mallopt(param, value) } == 0)
+            .map(|(name, _, _)| name)
+            .collect()
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    Vec::new()
+}
+
+/// Returns free heap memory to the kernel, also the pages inside the heap that the trim threshold
+/// of [`keep_freed_memory`] keeps (glibc only; a no-op elsewhere). For after a large one-off
+/// allocation is freed: loading demonstrations holds every recorded frame (clouds and images,
+/// gigabytes) until the training arrays are extracted, and without this the process kept that
+/// peak as its resident size for the whole training.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns unused pages of the allocator's own heaps.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }
 
