@@ -151,3 +151,58 @@ fn flex_matmul_writes_every_output_element() {
         }
     }
 }
+
+/// Regression test for the vendored burn-flex patch that builds `repeat_dim`'s result in
+/// elements of the dtype's width (change 3): the same values as repeating by hand, for every
+/// dimension of a float tensor, an integer and a bool tensor, and a non-contiguous input.
+#[test]
+fn flex_repeat_dim_repeats_every_run() {
+    use burn::tensor::{Bool, TensorData};
+    let d = Default::default();
+    let dims = [2usize, 3, 4];
+    let values: Vec<f32> = (0..24).map(|i| i as f32 * 0.5 - 3.0).collect();
+    let x = Tensor::<B, 3>::from_data(TensorData::new(values.clone(), dims), &d);
+    for dim in 0..3 {
+        let times = 3;
+        let mut out_dims = dims;
+        out_dims[dim] *= times;
+        let expected: Vec<f32> = (0..out_dims.iter().product::<usize>())
+            .map(|flat| {
+                let (i, j, k) = (
+                    flat / (out_dims[1] * out_dims[2]),
+                    (flat / out_dims[2]) % out_dims[1],
+                    flat % out_dims[2],
+                );
+                let mut at = [i, j, k];
+                at[dim] %= dims[dim];
+                values[(at[0] * dims[1] + at[1]) * dims[2] + at[2]]
+            })
+            .collect();
+        let got = x.clone().repeat_dim(dim, times);
+        assert_eq!(got.dims(), out_dims);
+        assert_eq!(
+            got.into_data().to_vec::<f32>().unwrap(),
+            expected,
+            "dim {dim}"
+        );
+        let ints = x.clone().int().repeat_dim(dim, times);
+        let expected_ints: Vec<i64> = expected.iter().map(|&v| v as i64).collect();
+        let got_ints: Vec<i64> = ints.into_data().convert::<i64>().to_vec::<i64>().unwrap();
+        assert_eq!(got_ints, expected_ints, "int, dim {dim}");
+        let bools: Tensor<B, 3, Bool> = x.clone().greater_elem(0.0).repeat_dim(dim, times);
+        let expected_bools: Vec<bool> = expected.iter().map(|&v| v > 0.0).collect();
+        assert_eq!(
+            bools.into_data().to_vec::<bool>().unwrap(),
+            expected_bools,
+            "bool, dim {dim}"
+        );
+    }
+    // A transposed (strided) input is made contiguous first.
+    let t = x.clone().swap_dims(0, 2).repeat_dim(1, 2);
+    let by_hand = x.swap_dims(0, 2).into_data().to_vec::<f32>().unwrap();
+    let got = t.into_data().to_vec::<f32>().unwrap();
+    for (row, pair) in got.chunks(2 * 3 * 2).zip(by_hand.chunks(3 * 2)) {
+        assert_eq!(&row[..6], pair);
+        assert_eq!(&row[6..], pair);
+    }
+}
