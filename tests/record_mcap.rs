@@ -740,3 +740,74 @@ fn export_and_training_data_take_the_named_cloud() {
         .to_string();
     assert!(e.contains("frame 1") && e.contains("no rgb"), "{e}");
 }
+
+/// Training data read one recording at a time (`episode_data_from_files`, which the sweep and
+/// `idp3 train` use so that only one demonstration's frames are in memory at once) equals the
+/// data of the whole dataset loaded together, and a recording whose cloud has another size is an
+/// error naming that file.
+#[test]
+fn training_data_read_file_by_file_equals_the_whole_dataset() {
+    use idp3::data::{
+        episode_data_from_dataset, episode_data_from_files, CloudFrame, PolicyInputs,
+    };
+    let dir = scratch("training_data_by_file");
+    // Square images, as the image policy takes them.
+    let full: Vec<FrameRecord> = (0..6)
+        .map(|t| {
+            let mut f = frame(t, true);
+            f.rgb = Some(RgbImage {
+                width: 4,
+                height: 4,
+                pixels: (0..16u8).map(|i| [i, i ^ t as u8, 3 * i]).collect(),
+            });
+            f
+        })
+        .collect();
+    write_episode(&dir.join("episode_000.mcap"), &meta(0), &full[..3]);
+    write_episode(&dir.join("episode_001.mcap"), &meta(1), &full[3..5]);
+    write_episode(&dir.join("episode_002.mcap"), &meta(2), &full[5..]);
+    let paths = idp3::record::episode_paths(&dir).unwrap();
+    assert_eq!(paths.len(), 3);
+    let ds = Dataset::load(&dir).unwrap();
+    for inputs in [
+        PolicyInputs {
+            cloud: Some(CloudFrame::Camera),
+            image: false,
+            num_points: 40,
+        },
+        PolicyInputs {
+            cloud: Some(CloudFrame::World),
+            image: true,
+            num_points: 16,
+        },
+    ] {
+        let whole = episode_data_from_dataset(&ds, &inputs).unwrap();
+        let by_file = episode_data_from_files(&dir, &paths, &inputs).unwrap();
+        assert_eq!(by_file.episode_ends, vec![3, 5, 6]);
+        assert_eq!(by_file.episode_ends, whole.episode_ends);
+        assert_eq!(by_file.points_per_frame, whole.points_per_frame);
+        assert_eq!(by_file.points, whole.points);
+        assert_eq!(by_file.state, whole.state);
+        assert_eq!(by_file.action, whole.action);
+        assert_eq!(by_file.images, whole.images);
+        assert_eq!(by_file.image_size, whole.image_size);
+        assert_eq!(by_file.camera, whole.camera);
+    }
+
+    let mut third = meta(3);
+    third.view = "third".into();
+    write_episode(&dir.join("episode_003.mcap"), &third, &full[..2]);
+    let paths = idp3::record::episode_paths(&dir).unwrap();
+    let inputs = PolicyInputs {
+        cloud: Some(CloudFrame::Camera),
+        image: false,
+        num_points: 40,
+    };
+    let e = episode_data_from_files(&dir, &paths, &inputs)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("episode_003.mcap") && e.contains("17 points"),
+        "{e}"
+    );
+}

@@ -76,9 +76,8 @@ pub(crate) fn cmd_train(a: TrainArgs) -> Result<()> {
     let data = match (&a.data, &a.demos) {
         (Some(zarr), _) => idp3::data::read_episodes(zarr)?,
         (None, Some(dir)) => {
-            let ds = idp3::record::Dataset::load(dir)?;
-            let data = idp3::data::episode_data_from_dataset(&ds, &cfg.inputs())?;
-            drop(ds);
+            let paths = idp3::record::episode_paths(dir)?;
+            let data = idp3::data::episode_data_from_files(dir, &paths, &cfg.inputs())?;
             idp3::util::release_free_memory();
             data
         }

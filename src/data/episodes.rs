@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use std::path::{Path, PathBuf};
 
-use crate::record::{Dataset, FrameRecord};
+use crate::record::{Dataset, Episode, FrameRecord};
 use crate::sensor::pointcloud::Point;
 use crate::sensor::{CameraSpec, L515Mode};
 
@@ -23,6 +23,8 @@ pub enum DatasetError {
     },
     #[error("demonstrations {}: no frames", dir.display())]
     Empty { dir: PathBuf },
+    #[error(transparent)]
+    Record(#[from] crate::record::RecordError),
 }
 
 /// Episodes in memory, in the training zarr's layout (`../shared/reference/idp3-reference.md` 3.2).
@@ -245,6 +247,84 @@ pub fn recorded_camera(ds: &Dataset) -> Result<Option<CameraSpec>, DatasetError>
         }
     }
     Ok(seen.map(|(spec, _)| spec))
+}
+
+/// [`episode_data_from_dataset`] of the recordings `paths` (in `dir`), read one at a time: each
+/// file's frames (its clouds and images, gigabytes for a 20-round demonstration) are dropped as
+/// soon as its training arrays are taken, so the memory peak is one recording's, not the whole
+/// dataset's. The same arrays as loading the files together in this order.
+pub fn episode_data_from_files(
+    dir: &Path,
+    paths: &[PathBuf],
+    inputs: &PolicyInputs,
+) -> Result<EpisodeData, DatasetError> {
+    let mut all: Option<EpisodeData> = None;
+    for path in paths {
+        let (meta, frames) = crate::record::read_episode(path)?;
+        let one = Dataset::from_episodes(
+            dir.to_path_buf(),
+            vec![Episode {
+                path: path.clone(),
+                meta,
+                frames,
+            }],
+        );
+        let data = episode_data_from_dataset(&one, inputs)?;
+        drop(one);
+        match &mut all {
+            None => all = Some(data),
+            Some(acc) => acc.append(data, path)?,
+        }
+    }
+    all.ok_or_else(|| DatasetError::Empty {
+        dir: dir.to_path_buf(),
+    })
+}
+
+impl EpisodeData {
+    /// Appends the episodes of `next` (read from `file`), which must have this data's cloud size,
+    /// image size and camera; a recording that does not say its camera makes the whole camera
+    /// unknown, as in [`recorded_camera`].
+    fn append(&mut self, next: EpisodeData, file: &Path) -> Result<(), DatasetError> {
+        let mismatch = |message: String| DatasetError::Frame {
+            file: file.to_path_buf(),
+            frame: 0,
+            message,
+        };
+        if next.points_per_frame != self.points_per_frame {
+            return Err(mismatch(format!(
+                "{} points where the first frame has {}",
+                next.points_per_frame, self.points_per_frame
+            )));
+        }
+        if next.images.is_some() && next.image_size != self.image_size {
+            return Err(mismatch(format!(
+                "rgb {0}x{0}: square {1}x{1} expected",
+                next.image_size, self.image_size
+            )));
+        }
+        self.camera = match (self.camera.take(), next.camera) {
+            (Some(first), Some(spec)) if first != spec => {
+                return Err(DatasetError::Invalid(format!(
+                    "an earlier recording was recorded through a {first} camera, {} through \
+                     {spec}: train on one camera",
+                    file.display()
+                )))
+            }
+            (Some(first), Some(_)) => Some(first),
+            _ => None,
+        };
+        let offset = self.frames();
+        self.episode_ends
+            .extend(next.episode_ends.iter().map(|e| e + offset));
+        self.points.extend_from_slice(&next.points);
+        self.state.extend_from_slice(&next.state);
+        self.action.extend_from_slice(&next.action);
+        if let (Some(images), Some(more)) = (&mut self.images, &next.images) {
+            images.extend_from_slice(more);
+        }
+        Ok(())
+    }
 }
 
 /// Training data from loaded demonstrations with the cloud and image `inputs` name: the

@@ -16,7 +16,8 @@ pub mod export;
 pub mod zarr;
 
 pub use episodes::{
-    episode_data_from_dataset, CloudFrame, DatasetError, EpisodeData, PolicyInputs, RecordedCloud,
+    episode_data_from_dataset, episode_data_from_files, CloudFrame, DatasetError, EpisodeData,
+    PolicyInputs, RecordedCloud,
 };
 pub use export::replay_store_from_dataset;
 pub use zarr::{

@@ -373,37 +373,32 @@ fn train_stage(
         message,
     };
     let done = run_stage(&dir, &what, status, |dir| {
-        let ds = crate::record::Dataset::load(demos_dir).map_err(|e| cell_err(e.to_string()))?;
+        let paths = crate::record::episode_paths(demos_dir).map_err(|e| cell_err(e.to_string()))?;
         // The first `demos` recordings train; the ones after them are held out.
-        let is_training = |e: &crate::record::Episode| {
-            (0..demo.demos).any(|i| e.path == crate::demos::demo_path(demos_dir, i))
-        };
-        // (Moved, not copied: a recorded frame holds its clouds and images, so a dataset of a few
-        // thousand frames is gigabytes; only the training arrays are kept while training.)
-        let (train_eps, heldout_eps): (Vec<_>, Vec<_>) =
-            ds.into_episodes().into_iter().partition(is_training);
-        if train_eps.len() != demo.demos {
+        let (train_paths, heldout_paths): (Vec<_>, Vec<_>) = paths
+            .into_iter()
+            .partition(|p| (0..demo.demos).any(|i| *p == crate::demos::demo_path(demos_dir, i)));
+        if train_paths.len() != demo.demos {
             return Err(cell_err(format!(
                 "{} holds {} of the {} training demonstrations",
                 demos_dir.display(),
-                train_eps.len(),
+                train_paths.len(),
                 demo.demos
             )));
         }
+        // One recording at a time: a recorded frame holds its clouds and images, so a
+        // demonstration is gigabytes; only the training arrays are kept.
         let inputs = stage.policy.inputs();
-        let heldout = if heldout_eps.is_empty() {
+        let load = |paths: &[std::path::PathBuf]| {
+            crate::data::episode_data_from_files(demos_dir, paths, &inputs)
+                .map_err(|e| cell_err(e.to_string()))
+        };
+        let heldout = if heldout_paths.is_empty() {
             None
         } else {
-            let ds = crate::record::Dataset::from_episodes(demos_dir.to_path_buf(), heldout_eps);
-            Some(
-                crate::data::episode_data_from_dataset(&ds, &inputs)
-                    .map_err(|e| cell_err(e.to_string()))?,
-            )
+            Some(load(&heldout_paths)?)
         };
-        let train_ds = crate::record::Dataset::from_episodes(demos_dir.to_path_buf(), train_eps);
-        let data = crate::data::episode_data_from_dataset(&train_ds, &inputs)
-            .map_err(|e| cell_err(e.to_string()))?;
-        drop(train_ds);
+        let data = load(&train_paths)?;
         crate::util::release_free_memory();
         let tc = stage.resolved(data.frames());
         let steps = tc.steps;

@@ -37,7 +37,7 @@ pub mod reader;
 pub mod writer;
 
 pub use frame::{EpisodeMeta, FrameRecord, RgbImage, WorldPose};
-pub use reader::{read_episode, Dataset, Episode};
+pub use reader::{episode_paths, read_episode, Dataset, Episode};
 pub use writer::EpisodeWriter;
 
 /// Why a recording could not be written or read. Every variant names the file (or directory)

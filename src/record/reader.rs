@@ -32,6 +32,31 @@ use super::writer::{FORMAT, METADATA_NAME};
 use super::RecordError;
 use crate::sensor::pointcloud::Point;
 
+/// The episode recordings (`*.mcap`) in `dir`, in file-name order (the order a [`Dataset`]
+/// holds them in); an error when there are none.
+pub fn episode_paths(dir: &Path) -> Result<Vec<PathBuf>, RecordError> {
+    let list_err = |source| RecordError::Io {
+        file: dir.to_path_buf(),
+        message: "cannot list the dataset directory".to_owned(),
+        source,
+    };
+    let mut paths = Vec::new();
+    for entry in fs::read_dir(dir).map_err(list_err)? {
+        let path = entry.map_err(list_err)?.path();
+        if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
+            paths.push(path);
+        }
+    }
+    paths.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
+    if paths.is_empty() {
+        return Err(RecordError::NoRecordings {
+            file: dir.to_path_buf(),
+            message: "no episode recordings (*.mcap) in this directory".to_owned(),
+        });
+    }
+    Ok(paths)
+}
+
 /// One recorded episode.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Episode {
@@ -620,25 +645,7 @@ impl Dataset {
     /// written (or abandoned) are ignored. A directory with no recordings is an error, since a
     /// training run on nothing is always a mistake (usually a wrong path).
     pub fn load(dir: &Path) -> Result<Dataset, RecordError> {
-        let list_err = |source| RecordError::Io {
-            file: dir.to_path_buf(),
-            message: "cannot list the dataset directory".to_owned(),
-            source,
-        };
-        let mut paths = Vec::new();
-        for entry in fs::read_dir(dir).map_err(list_err)? {
-            let path = entry.map_err(list_err)?.path();
-            if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
-                paths.push(path);
-            }
-        }
-        paths.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
-        if paths.is_empty() {
-            return Err(RecordError::NoRecordings {
-                file: dir.to_path_buf(),
-                message: "no episode recordings (*.mcap) in this directory".to_owned(),
-            });
-        }
+        let paths = episode_paths(dir)?;
         // Decode in parallel, but report the first failure in file-name order.
         let loaded: Vec<Result<Episode, RecordError>> = paths
             .par_iter()
