@@ -695,11 +695,6 @@ impl Dataset {
         &self.episodes
     }
 
-    /// The episodes, giving up the dataset (to split it without copying every frame).
-    pub fn into_episodes(self) -> Vec<Episode> {
-        self.episodes
-    }
-
     /// Episode `i`, or `None` past the end.
     pub fn episode(&self, i: usize) -> Option<&Episode> {
         self.episodes.get(i)
