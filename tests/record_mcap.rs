@@ -182,6 +182,32 @@ fn round_trip_is_exact_with_all_fields() {
     );
 }
 
+/// A cloud whose colours are not all whole numbers 0-255 is stored as six floats, exactly; one
+/// whose colours are is stored with colour bytes, exactly too.
+#[test]
+fn clouds_round_trip_exactly_whatever_their_colours() {
+    let dir = scratch("round_trip_colours");
+    let meta = meta(3);
+    let mut frames: Vec<_> = (0..4).map(|t| frame(t, true)).collect();
+    frames[0].ego_cloud[5][3] = 17.5;
+    frames[1].ego_cloud[0][4] = -0.0;
+    frames[2].ego_cloud[7][5] = 256.0;
+    frames[3].ego_cloud[2][3] = f32::NAN;
+    let path = write_episode(&dir.join("e.mcap"), &meta, &frames);
+    let (_, back) = read_episode(&path).expect("read back");
+    let bits = |fs: &[FrameRecord]| -> Vec<Vec<u32>> {
+        fs.iter()
+            .map(|f| f.ego_cloud.iter().flatten().map(|x| x.to_bits()).collect())
+            .collect()
+    };
+    assert_eq!(bits(&back), bits(&frames));
+    // The third-person and world clouds of the same frames kept whole-number colours.
+    for (b, f) in back.iter().zip(&frames) {
+        assert_eq!(b.third_cloud, f.third_cloud);
+        assert_eq!(b.world_cloud, f.world_cloud);
+    }
+}
+
 #[test]
 fn round_trip_is_exact_without_optional_fields() {
     let dir = scratch("round_trip_minimal");
@@ -558,7 +584,8 @@ with open(sys.argv[1], "rb") as f:
                 "frame_id": msg.frame_id,
                 "stride": msg.point_stride,
                 "fields": [[fl.name, fl.offset, fl.type] for fl in msg.fields],
-                "bits": list(struct.unpack("<%dI" % (6 * n), msg.data)),
+                # Per point and field: the bits of a FLOAT32 (7), the value of a UINT8 (1).
+                "values": [[struct.unpack_from("<I" if fl.type == 7 else "<B", msg.data, i * msg.point_stride + fl.offset)[0] for fl in msg.fields] for i in range(n)],
                 "pose_w": msg.pose.orientation.w,
                 "stamp": [msg.timestamp.seconds, msg.timestamp.nanos],
             })
@@ -615,27 +642,27 @@ fn python_mcap_protobuf_decodes_the_foxglove_messages() {
     for (c, f) in clouds.iter().zip(&frames) {
         assert_eq!(c["schema"], "foxglove.PointCloud");
         assert_eq!(c["frame_id"], "head_camera_optical_frame");
-        assert_eq!(c["stride"], 24);
+        // Whole-number colours (as every camera cloud has) travel as bytes after the floats.
+        assert_eq!(c["stride"], 16);
         assert_eq!(c["pose_w"], 1.0);
-        // FLOAT32 = 7 in PackedElementField.NumericType.
+        // FLOAT32 = 7 and UINT8 = 1 in PackedElementField.NumericType.
         assert_eq!(
             c["fields"],
             json!([
                 ["x", 0, 7],
                 ["y", 4, 7],
                 ["z", 8, 7],
-                ["red", 12, 7],
-                ["green", 16, 7],
-                ["blue", 20, 7]
+                ["red", 12, 1],
+                ["green", 13, 1],
+                ["blue", 14, 1]
             ])
         );
-        let bits: Vec<u64> = f
+        let values: Vec<[u32; 6]> = f
             .ego_cloud
             .iter()
-            .flatten()
-            .map(|x| u64::from(x.to_bits()))
+            .map(|p| std::array::from_fn(|k| if k < 3 { p[k].to_bits() } else { p[k] as u32 }))
             .collect();
-        assert_eq!(c["bits"], json!(bits));
+        assert_eq!(c["values"], json!(values));
         let ns = (f.time * 1e9).round() as u64;
         assert_eq!(c["stamp"], json!([ns / 1_000_000_000, ns % 1_000_000_000]));
     }

@@ -26,7 +26,11 @@ pub const FRAME_EGO: &str = "head_camera_optical_frame";
 pub const FRAME_THIRD: &str = "third_person_optical_frame";
 pub const FRAME_WORLD: &str = "world";
 
-/// Byte stride of one point: x, y, z, red, green, blue, each FLOAT32.
+/// Byte stride of one point whose colours are all whole numbers 0-255 (every camera cloud): x, y,
+/// z as FLOAT32 at offsets 0, 4, 8, then red, green, blue as UINT8 at 12, 13, 14 and a pad byte.
+/// Exact, and a third less data than six floats: less to compress, store and read back.
+pub const POINT_STRIDE_RGB8: u32 = 16;
+/// Byte stride of any other point: x, y, z, red, green, blue, each FLOAT32.
 pub const POINT_STRIDE: u32 = 24;
 /// Names of the point fields, in memory order.
 pub const POINT_FIELDS: [&str; 6] = ["x", "y", "z", "red", "green", "blue"];
@@ -369,24 +373,64 @@ pub(crate) fn frame_transforms(poses: &[WorldPose], ts: Timestamp) -> FrameTrans
     }
 }
 
+/// Whether every colour of `points` is a whole number 0-255, so that UINT8 holds it exactly
+/// (compared by bits: -0.0 is not 0).
+fn colours_are_bytes(points: &[Point]) -> bool {
+    points.iter().all(|p| {
+        p[3..]
+            .iter()
+            .all(|&c| c.to_bits() == f32::from(c as u8).to_bits())
+    })
+}
+
 fn point_cloud(points: &[Point], frame_id: &str, ts: Timestamp) -> PointCloud {
-    // Filled in place rather than extended four bytes at a time (a frame has 60,000 floats).
-    let mut data = vec![0u8; points.len() * POINT_STRIDE as usize];
-    for (bytes, c) in data.chunks_exact_mut(4).zip(points.as_flattened()) {
-        bytes.copy_from_slice(&c.to_le_bytes());
+    // Filled in place rather than extended a few bytes at a time (a frame has 10,000 points).
+    let rgb8 = colours_are_bytes(points);
+    let (stride, fields) = if rgb8 {
+        (
+            POINT_STRIDE_RGB8,
+            [0u32, 4, 8, 12, 13, 14].map(|o| {
+                let ty = if o < 12 {
+                    NumericType::Float32
+                } else {
+                    NumericType::Uint8
+                };
+                (o, ty)
+            }),
+        )
+    } else {
+        (
+            POINT_STRIDE,
+            [0u32, 4, 8, 12, 16, 20].map(|o| (o, NumericType::Float32)),
+        )
+    };
+    let mut data = vec![0u8; points.len() * stride as usize];
+    for (bytes, p) in data.chunks_exact_mut(stride as usize).zip(points) {
+        for (k, c) in p[..3].iter().enumerate() {
+            bytes[4 * k..4 * k + 4].copy_from_slice(&c.to_le_bytes());
+        }
+        if rgb8 {
+            for k in 0..3 {
+                bytes[12 + k] = p[3 + k] as u8;
+            }
+        } else {
+            for k in 0..3 {
+                bytes[12 + 4 * k..16 + 4 * k].copy_from_slice(&p[3 + k].to_le_bytes());
+            }
+        }
     }
     PointCloud {
         timestamp: Some(ts),
         frame_id: frame_id.to_owned(),
         pose: Some(foxglove::identity_pose()),
-        point_stride: POINT_STRIDE,
+        point_stride: stride,
         fields: POINT_FIELDS
             .iter()
-            .zip(0u32..)
-            .map(|(name, i)| PackedElementField {
+            .zip(fields)
+            .map(|(name, (offset, ty))| PackedElementField {
                 name: (*name).to_owned(),
-                offset: 4 * i,
-                r#type: NumericType::Float32 as i32,
+                offset,
+                r#type: ty as i32,
             })
             .collect(),
         data: data.into(),

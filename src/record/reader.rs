@@ -523,8 +523,10 @@ fn meta_from_map(m: &BTreeMap<String, String>) -> Result<EpisodeMeta, String> {
     })
 }
 
-/// Unpacks a point cloud into xyz + rgb points. Our files use six FLOAT32 fields; other numeric
-/// types are converted so that clouds from other tools load too. Missing colour fields read 0.
+/// Unpacks a point cloud into xyz + rgb points. Our files store xyz as FLOAT32 and the colours as
+/// UINT8 (or FLOAT32 when a colour is not a whole number 0-255; files before 2026-12-18 always);
+/// other numeric types are converted so that clouds from other tools load too. Missing colour
+/// fields read 0.
 fn decode_points(pc: &PointCloud) -> Result<Vec<Point>, String> {
     if pc.data.is_empty() {
         return Ok(Vec::new());
@@ -556,6 +558,36 @@ fn decode_points(pc: &PointCloud) -> Result<Vec<Point>, String> {
         } else if matches!(name, "x" | "y" | "z") {
             return Err(format!("no `{name}` field"));
         }
+    }
+    let f32_at = |c: &[u8], o: usize| f32::from_le_bytes([c[o], c[o + 1], c[o + 2], c[o + 3]]);
+    let is = |slot: Option<(usize, NumericType)>, offset: usize, ty: NumericType| {
+        slot == Some((offset, ty))
+    };
+    let xyz_first = (0..3).all(|k| is(layout[k], 4 * k, NumericType::Float32));
+    // Our two layouts without the per-field dispatch (a recording holds millions of points).
+    if xyz_first && (3..6).all(|k| is(layout[k], 9 + k, NumericType::Uint8)) {
+        return Ok(pc
+            .data
+            .chunks_exact(stride)
+            .map(|c| {
+                let (r, g, b) = (c[12], c[13], c[14]);
+                [
+                    f32_at(c, 0),
+                    f32_at(c, 4),
+                    f32_at(c, 8),
+                    r.into(),
+                    g.into(),
+                    b.into(),
+                ]
+            })
+            .collect());
+    }
+    if xyz_first && (3..6).all(|k| is(layout[k], 4 * k, NumericType::Float32)) {
+        return Ok(pc
+            .data
+            .chunks_exact(stride)
+            .map(|c| std::array::from_fn(|k| f32_at(c, 4 * k)))
+            .collect());
     }
     Ok(pc
         .data
