@@ -343,5 +343,11 @@ fn demonstrations_of_two_cameras_are_refused_naming_both() {
     for needle in ["demo-000.mcap", "demo-001.mcap", "320x240", "640x480"] {
         assert!(err.contains(needle), "{needle} not in: {err}");
     }
+    // Training reads the recordings one at a time, and refuses them the same way.
+    let paths = idp3::record::episode_paths(&dir).unwrap();
+    let by_file = idp3::data::episode_data_from_files(&dir, &paths, &inputs)
+        .unwrap_err()
+        .to_string();
+    assert_eq!(by_file, err);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -211,151 +211,93 @@ pub struct PolicyInputs {
     pub num_points: usize,
 }
 
-/// The camera every episode of `ds` was recorded through (the simulated L515 in the
-/// demonstration's `camera_mode`); `None` when a recording does not say. Episodes recorded through different
-/// cameras are an error naming two of them: one policy is trained through one camera.
-pub fn recorded_camera(ds: &Dataset) -> Result<Option<CameraSpec>, DatasetError> {
-    let mut seen: Option<(CameraSpec, &Path)> = None;
-    for ep in ds.episodes() {
-        // `idp3 demos` stores its `DemoConfig` under `demo`; other recordings (evaluation,
-        // deployment) do not say which camera made them.
-        let Some(mode) = ep
-            .meta
-            .config
-            .get("demo")
-            .and_then(|d| d.get("camera_mode"))
-        else {
-            return Ok(None);
-        };
-        let mode: L515Mode =
-            serde_json::from_value(mode.clone()).map_err(|e| DatasetError::Frame {
-                file: ep.path.clone(),
-                frame: 0,
-                message: format!("camera_mode {mode}: {e}"),
-            })?;
-        let spec = CameraSpec::simulated(mode);
-        match &seen {
-            Some((first, file)) if *first != spec => {
-                return Err(DatasetError::Invalid(format!(
-                "{} was recorded through a {first} camera, {} through {spec}: train on one camera",
-                file.display(),
-                ep.path.display()
-            )))
-            }
-            Some(_) => {}
-            None => seen = Some((spec, &ep.path)),
-        }
-    }
-    Ok(seen.map(|(spec, _)| spec))
-}
-
-/// [`episode_data_from_dataset`] of the recordings `paths` (in `dir`), read one at a time: each
-/// file's frames (its clouds and images, gigabytes for a 20-round demonstration) are dropped as
-/// soon as its training arrays are taken, so the memory peak is one recording's, not the whole
-/// dataset's. The same arrays as loading the files together in this order.
-pub fn episode_data_from_files(
-    dir: &Path,
-    paths: &[PathBuf],
-    inputs: &PolicyInputs,
-) -> Result<EpisodeData, DatasetError> {
-    let mut all: Option<EpisodeData> = None;
-    for path in paths {
-        let (meta, frames) = crate::record::read_episode(path)?;
-        let one = Dataset::from_episodes(
-            dir.to_path_buf(),
-            vec![Episode {
-                path: path.clone(),
-                meta,
-                frames,
-            }],
-        );
-        let data = episode_data_from_dataset(&one, inputs)?;
-        drop(one);
-        match &mut all {
-            None => all = Some(data),
-            Some(acc) => acc.append(data, path)?,
-        }
-    }
-    all.ok_or_else(|| DatasetError::Empty {
-        dir: dir.to_path_buf(),
-    })
-}
-
-impl EpisodeData {
-    /// Appends the episodes of `next` (read from `file`), which must have this data's cloud size,
-    /// image size and camera; a recording that does not say its camera makes the whole camera
-    /// unknown, as in [`recorded_camera`].
-    fn append(&mut self, next: EpisodeData, file: &Path) -> Result<(), DatasetError> {
-        let mismatch = |message: String| DatasetError::Frame {
-            file: file.to_path_buf(),
-            frame: 0,
-            message,
-        };
-        if next.points_per_frame != self.points_per_frame {
-            return Err(mismatch(format!(
-                "{} points where the first frame has {}",
-                next.points_per_frame, self.points_per_frame
-            )));
-        }
-        if next.images.is_some() && next.image_size != self.image_size {
-            return Err(mismatch(format!(
-                "rgb {0}x{0}: square {1}x{1} expected",
-                next.image_size, self.image_size
-            )));
-        }
-        self.camera = match (self.camera.take(), next.camera) {
-            (Some(first), Some(spec)) if first != spec => {
-                return Err(DatasetError::Invalid(format!(
-                    "an earlier recording was recorded through a {first} camera, {} through \
-                     {spec}: train on one camera",
-                    file.display()
-                )))
-            }
-            (Some(first), Some(_)) => Some(first),
-            _ => None,
-        };
-        let offset = self.frames();
-        self.episode_ends
-            .extend(next.episode_ends.iter().map(|e| e + offset));
-        self.points.extend_from_slice(&next.points);
-        self.state.extend_from_slice(&next.state);
-        self.action.extend_from_slice(&next.action);
-        if let (Some(images), Some(more)) = (&mut self.images, &next.images) {
-            images.extend_from_slice(more);
-        }
-        Ok(())
-    }
-}
-
-/// Training data from loaded demonstrations with the cloud and image `inputs` name: the
-/// camera-frame cloud of the recorded view (`ego_cloud`, or `third_cloud` for third-person
-/// recordings), DP3's `world_cloud`, or the 224 x 224 `rgb`. A frame without what is needed is
-/// an error naming the episode file and frame.
-pub fn episode_data_from_dataset(
-    ds: &Dataset,
-    inputs: &PolicyInputs,
-) -> Result<EpisodeData, DatasetError> {
-    let mut data = EpisodeData {
-        points: Vec::new(),
-        points_per_frame: 0,
-        state: Vec::new(),
-        action: Vec::new(),
-        episode_ends: ds.episode_ends(),
-        images: inputs.image.then(Vec::new),
-        image_size: 0,
-        camera: recorded_camera(ds)?,
+/// The camera an episode was recorded through (the simulated L515 in the demonstration's
+/// `camera_mode`); `None` when the recording does not say: `idp3 demos` stores its `DemoConfig`
+/// under `demo`, other recordings (evaluation, deployment) do not say which camera made them.
+fn episode_camera(ep: &Episode) -> Result<Option<CameraSpec>, DatasetError> {
+    let Some(mode) = ep
+        .meta
+        .config
+        .get("demo")
+        .and_then(|d| d.get("camera_mode"))
+    else {
+        return Ok(None);
     };
-    let mut first_frame = true;
-    for ep in ds.episodes() {
+    let mode: L515Mode = serde_json::from_value(mode.clone()).map_err(|e| DatasetError::Frame {
+        file: ep.path.clone(),
+        frame: 0,
+        message: format!("camera_mode {mode}: {e}"),
+    })?;
+    Ok(Some(CameraSpec::simulated(mode)))
+}
+
+/// The camera of the episodes so far.
+enum SeenCamera {
+    /// No episode yet.
+    None,
+    /// Every episode so far was recorded through this camera; the first came from this file.
+    Known(CameraSpec, PathBuf),
+    /// An episode did not say: the data's camera is unknown.
+    Unknown,
+}
+
+/// Training arrays built one episode at a time. Every frame is checked against the first one
+/// (cloud size, image size) and every episode's camera against the first's, so the arrays and
+/// errors are the same whether the episodes come from one loaded dataset or file by file.
+struct EpisodeDataBuilder<'a> {
+    inputs: &'a PolicyInputs,
+    data: EpisodeData,
+    camera: SeenCamera,
+}
+
+impl<'a> EpisodeDataBuilder<'a> {
+    fn new(inputs: &'a PolicyInputs) -> Self {
+        Self {
+            inputs,
+            data: EpisodeData {
+                points: Vec::new(),
+                points_per_frame: 0,
+                state: Vec::new(),
+                action: Vec::new(),
+                episode_ends: Vec::new(),
+                images: inputs.image.then(Vec::new),
+                image_size: 0,
+                camera: None,
+            },
+            camera: SeenCamera::None,
+        }
+    }
+
+    /// Appends one episode's frames; a frame without what `inputs` needs, or an episode recorded
+    /// through another camera than the first, is an error naming the file (and frame).
+    fn push(&mut self, ep: &Episode) -> Result<(), DatasetError> {
+        // One policy is trained through one camera.
+        let seen = std::mem::replace(&mut self.camera, SeenCamera::Unknown);
+        self.camera = match (seen, episode_camera(ep)?) {
+            (SeenCamera::Unknown, _) | (_, None) => SeenCamera::Unknown,
+            (SeenCamera::None, Some(spec)) => SeenCamera::Known(spec, ep.path.clone()),
+            (SeenCamera::Known(first, file), Some(spec)) if first != spec => {
+                return Err(DatasetError::Invalid(format!(
+                    "{} was recorded through a {first} camera, {} through {spec}: \
+                     train on one camera",
+                    file.display(),
+                    ep.path.display()
+                )));
+            }
+            (known, Some(_)) => known,
+        };
+        let data = &mut self.data;
+        let frames_before = data.episode_ends.last().copied().unwrap_or(0);
         for (i, f) in ep.frames.iter().enumerate() {
             let bad = |message: String| DatasetError::Frame {
                 file: ep.path.clone(),
                 frame: i,
                 message,
             };
+            let first_frame = frames_before + i == 0;
             data.state.extend_from_slice(&f.state);
             data.action.extend_from_slice(&f.action);
-            if let Some(frame) = inputs.cloud {
+            if let Some(frame) = self.inputs.cloud {
                 let cloud = RecordedCloud::for_policy(frame, &ep.meta.view)
                     .checked(f, &mut data.points_per_frame)
                     .map_err(bad)?;
@@ -385,13 +327,62 @@ pub fn episode_data_from_dataset(
                 }
                 images.extend(img.pixels.iter().flatten());
             }
-            first_frame = false;
         }
+        data.episode_ends.push(frames_before + ep.frames.len());
+        Ok(())
     }
-    if data.state.is_empty() {
-        return Err(DatasetError::Empty {
-            dir: ds.dir().to_path_buf(),
-        });
+
+    fn finish(self, dir: &Path) -> Result<EpisodeData, DatasetError> {
+        if self.data.state.is_empty() {
+            return Err(DatasetError::Empty {
+                dir: dir.to_path_buf(),
+            });
+        }
+        let camera = match self.camera {
+            SeenCamera::Known(spec, _) => Some(spec),
+            SeenCamera::None | SeenCamera::Unknown => None,
+        };
+        Ok(EpisodeData {
+            camera,
+            ..self.data
+        })
     }
-    Ok(data)
+}
+
+/// [`episode_data_from_dataset`] of the recordings `paths` (in `dir`), read one at a time: each
+/// file's frames (its clouds and images, gigabytes for a 20-round demonstration) are dropped as
+/// soon as its training arrays are taken, so the memory peak is one recording's, not the whole
+/// dataset's. The same arrays as loading the files together in this order.
+pub fn episode_data_from_files(
+    dir: &Path,
+    paths: &[PathBuf],
+    inputs: &PolicyInputs,
+) -> Result<EpisodeData, DatasetError> {
+    let mut builder = EpisodeDataBuilder::new(inputs);
+    for path in paths {
+        let (meta, frames) = crate::record::read_episode(path)?;
+        builder.push(&Episode {
+            path: path.clone(),
+            meta,
+            frames,
+        })?;
+    }
+    builder.finish(dir)
+}
+
+/// Training data from loaded demonstrations with the cloud and image `inputs` name: the
+/// camera-frame cloud of the recorded view (`ego_cloud`, or `third_cloud` for third-person
+/// recordings), DP3's `world_cloud`, or the 224 x 224 `rgb`. A frame without what is needed is
+/// an error naming the episode file and frame; so is a set of episodes recorded through different
+/// cameras. The camera is stored with the trained policy, and unknown when a recording does not
+/// say it.
+pub fn episode_data_from_dataset(
+    ds: &Dataset,
+    inputs: &PolicyInputs,
+) -> Result<EpisodeData, DatasetError> {
+    let mut builder = EpisodeDataBuilder::new(inputs);
+    for ep in ds.episodes() {
+        builder.push(ep)?;
+    }
+    builder.finish(ds.dir())
 }
