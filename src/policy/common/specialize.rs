@@ -50,17 +50,22 @@ pub fn flex_tensor(values: Vec<f32>, shape: impl Into<Shape>) -> FlexTensor {
 #[cfg(test)]
 pub(crate) mod testing {
     use burn::tensor::backend::Backend;
-    use burn::tensor::{Distribution, ElementConversion, Tensor};
+    use burn::tensor::{ElementConversion, Tensor, TensorData};
 
-    /// A normal tensor from `B`'s seeded generator.
+    /// A normal tensor drawn from the crate's own seeded generator. Not from `B::seed`: that
+    /// seed is global to the backend, so tests running in parallel would draw from each other's
+    /// streams (two calls with one seed gave different tensors).
     pub fn random<B: Backend, const D: usize>(
         shape: [usize; D],
         seed: u64,
         mean: f64,
         std: f64,
     ) -> Tensor<B, D> {
-        B::seed(&Default::default(), seed);
-        Tensor::random(shape, Distribution::Normal(mean, std), &Default::default())
+        let mut rng = crate::util::rng::Rng::new(seed);
+        let values: Vec<f32> = (0..shape.iter().product::<usize>())
+            .map(|_| (mean + std * rng.normal()) as f32)
+            .collect();
+        Tensor::from_data(TensorData::new(values, shape), &Default::default())
     }
 
     pub fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
