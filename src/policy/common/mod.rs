@@ -4,8 +4,9 @@
 //!   EMA schedules. `diffusion`: the training noise, the loss and the one DDIM sampling loop on
 //!   the U-Net, seeded initialisation, the executed part of a chunk.
 //! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
-//!   path re-lays out the weights on every call). `norm`, `conv2d`: layer and group norm, and
-//!   DP's 2-D convolutions, as one fused autodiff node each on the CPU backend; `specialize`:
+//!   path re-lays out the weights on every call). `norm`, `conv2d`, `bias_relu`: layer and group
+//!   norm, DP's 2-D convolutions, and the point encoder's bias, per-cloud shift and ReLU, as one
+//!   fused autodiff node each on the CPU backend; `specialize`:
 //!   how those kernels recognise the CPU backend inside generic code.
 //! - `normalizer`: per-dimension min-max. `sampler`: training windows with padding. `history`:
 //!   the observation history a policy conditions on. `ema`: the weight average that is evaluated
@@ -13,6 +14,7 @@
 //! - `checkpoint`: weights, configs and normalisers on disk, each written atomically.
 //! - `trainer`: the training loop (AdamW, cosine warm-up, EMA, shards on every core, resume).
 
+pub mod bias_relu;
 pub mod checkpoint;
 pub mod conv;
 pub mod conv2d;

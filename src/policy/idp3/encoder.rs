@@ -8,13 +8,21 @@ use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
+use crate::policy::common::bias_relu::bias_relu;
 use crate::policy::common::norm::layer_norm;
 
-/// `linear` applied to the concatenation of `parts` along the last axis, as a sum of one matrix
-/// product per part with the matching rows of the weight (the same map and parameters). It keeps
-/// every gradient contiguous: the backward of a concatenation hands each part a strided view,
-/// which burn's CPU backend then adds and masks element by element.
-fn linear_of_concat<B: Backend>(linear: &Linear<B>, parts: Vec<Tensor<B, 2>>) -> Tensor<B, 2> {
+/// `linear` applied to the concatenation of `parts` along the last axis and max-pooled over each
+/// cloud's `n` points, as a sum of one matrix product per part with the matching rows of the
+/// weight (the same map and parameters). It keeps every gradient contiguous: the backward of a
+/// concatenation hands each part a strided view, which burn's CPU backend then adds and masks
+/// element by element. The bias is added after the pooling, to one row per cloud instead of
+/// every point: the same values, since rounding `x + b` is monotonic in `x`.
+fn pooled_linear_of_concat<B: Backend>(
+    linear: &Linear<B>,
+    parts: Vec<Tensor<B, 2>>,
+    batch: usize,
+    n: usize,
+) -> Tensor<B, 2> {
     let weight = linear.weight.val();
     let mut row = 0;
     let mut sum: Option<Tensor<B, 2>> = None;
@@ -28,10 +36,34 @@ fn linear_of_concat<B: Backend>(linear: &Linear<B>, parts: Vec<Tensor<B, 2>>) ->
             None => product,
         });
     }
-    let sum = sum.expect("at least one part");
+    let pooled = max_over_points(sum.expect("at least one part"), batch, n);
     match &linear.bias {
-        Some(bias) => sum + bias.val().unsqueeze::<2>(),
-        None => sum,
+        Some(bias) => pooled + bias.val().unsqueeze::<2>(),
+        None => pooled,
+    }
+}
+
+/// `relu(linear(x) + shift)`, with `shift` (`[clouds, h]`) added to each cloud's rows of `x`: the
+/// bias, shift and ReLU in one pass on the CPU backends (`bias_relu`), bit-identical to burn's
+/// composed operations.
+fn linear_relu<B: Backend>(
+    linear: &Linear<B>,
+    x: Tensor<B, 2>,
+    shift: Option<Tensor<B, 2>>,
+) -> Tensor<B, 2> {
+    let product = x.matmul(linear.weight.val());
+    match &linear.bias {
+        Some(bias) => bias_relu(product, bias.val(), shift),
+        None => {
+            let [rows, h] = product.dims();
+            relu(match shift {
+                Some(s) => {
+                    let g = s.dims()[0];
+                    (product.reshape([g, rows / g, h]) + s.unsqueeze_dim::<3>(1)).reshape([rows, h])
+                }
+                None => product,
+            })
+        }
     }
 }
 
@@ -103,7 +135,7 @@ impl<B: Backend> PyramidPointEncoder<B> {
     /// `points`: [batch, n, 3] (camera frame, metres) -> [batch, out].
     pub fn forward(&self, points: Tensor<B, 3>) -> Tensor<B, 2> {
         let [b, n, _] = points.dims();
-        let mut y = relu(self.conv_in.forward(points_as_rows(points)));
+        let mut y = linear_relu(&self.conv_in, points_as_rows(points), None);
         let mut stages = Vec::with_capacity(self.layers.len());
         for ((layer, local), global) in self
             .layers
@@ -111,16 +143,11 @@ impl<B: Backend> PyramidPointEncoder<B> {
             .zip(&self.global_local)
             .zip(&self.global_global)
         {
-            y = relu(layer.forward(y));
-            let h = y.dims()[1];
-            // The global feature repeated per point (a row copy) rather than broadcast: burn's
-            // CPU backend has no fast path for a [b, 1, h] + [b, n, h] broadcast.
-            let g = global
-                .forward(max_over_points(y.clone(), b, n))
-                .unsqueeze_dim::<3>(1)
-                .repeat_dim(1, n)
-                .reshape([b * n, h]);
-            y = relu(local.forward(y) + g);
+            y = linear_relu(layer, y, None);
+            // Each cloud's global feature, added to every one of its points inside the fused
+            // ReLU (no per-point copy of it).
+            let g = global.forward(max_over_points(y.clone(), b, n));
+            y = linear_relu(local, y, Some(g));
             if self.pyramid {
                 stages.push(y.clone());
             }
@@ -128,7 +155,7 @@ impl<B: Backend> PyramidPointEncoder<B> {
         if !self.pyramid {
             stages.push(y);
         }
-        max_over_points(linear_of_concat(&self.conv_out, stages), b, n)
+        pooled_linear_of_concat(&self.conv_out, stages, b, n)
     }
 }
 
