@@ -45,11 +45,37 @@ pub fn layer_norm<B: Backend, const D: usize>(
     norm: &LayerNorm<B>,
     x: Tensor<B, D>,
 ) -> Tensor<B, D> {
+    layer_norm_with(norm, x, false)
+}
+
+/// `relu(norm.forward(x))`, the ReLU inside the fused kernels on the CPU backends: no pass of
+/// its own either way, and the same values and gradients as the ReLU after [`layer_norm`], bit
+/// for bit (the backward masks the output gradient by the recomputed output's sign).
+pub fn layer_norm_relu<B: Backend, const D: usize>(
+    norm: &LayerNorm<B>,
+    x: Tensor<B, D>,
+) -> Tensor<B, D> {
+    layer_norm_with(norm, x, true)
+}
+
+fn layer_norm_with<B: Backend, const D: usize>(
+    norm: &LayerNorm<B>,
+    x: Tensor<B, D>,
+    relu: bool,
+) -> Tensor<B, D> {
+    let composed = |x| {
+        let y = norm.forward(x);
+        if relu {
+            burn::tensor::activation::relu(y)
+        } else {
+            y
+        }
+    };
     let Some(beta) = norm.beta.as_ref() else {
-        return norm.forward(x);
+        return composed(x);
     };
     if !is::<B, CpuAutodiff>() || x.dtype() != DType::F32 {
-        return norm.forward(x);
+        return composed(x);
     }
     let d = x.dims()[D - 1];
     let geometry = Geometry {
@@ -57,6 +83,7 @@ pub fn layer_norm<B: Backend, const D: usize>(
         channels_per_group: d,
         inner: 1,
         epsilon: LAYER_NORM_EPSILON as f32,
+        relu,
     };
     fused_autodiff(x, norm.gamma.val(), beta.val(), geometry)
 }
@@ -66,19 +93,44 @@ pub fn group_norm<B: Backend, const D: usize>(
     norm: &GroupNorm<B>,
     x: Tensor<B, D>,
 ) -> Tensor<B, D> {
+    group_norm_with(norm, x, false)
+}
+
+/// `relu(norm.forward(x))` with the ReLU inside the fused kernels, as [`layer_norm_relu`].
+pub fn group_norm_relu<B: Backend, const D: usize>(
+    norm: &GroupNorm<B>,
+    x: Tensor<B, D>,
+) -> Tensor<B, D> {
+    group_norm_with(norm, x, true)
+}
+
+fn group_norm_with<B: Backend, const D: usize>(
+    norm: &GroupNorm<B>,
+    x: Tensor<B, D>,
+    relu: bool,
+) -> Tensor<B, D> {
+    let composed = |x| {
+        let y = norm.forward(x);
+        if relu {
+            burn::tensor::activation::relu(y)
+        } else {
+            y
+        }
+    };
     let (Some(gamma), Some(beta)) = (norm.gamma.as_ref(), norm.beta.as_ref()) else {
-        return norm.forward(x);
+        return composed(x);
     };
     let dims = x.dims();
     if D < 2 || x.dtype() != DType::F32 || dims[1] != norm.num_channels || !norm.affine {
         // burn's module reports the shape error; other dtypes take the composed path.
-        return norm.forward(x);
+        return composed(x);
     }
     let geometry = Geometry {
         groups: norm.num_groups,
         channels_per_group: norm.num_channels / norm.num_groups,
         inner: dims[2..].iter().product(),
         epsilon: norm.epsilon as f32,
+        relu,
     };
     if is::<B, CpuAutodiff>() {
         fused_autodiff(x, gamma.val(), beta.val(), geometry)
@@ -91,7 +143,7 @@ pub fn group_norm<B: Backend, const D: usize>(
         );
         tensor::<Flex, _, D>(out)
     } else {
-        norm.forward(x)
+        composed(x)
     }
 }
 
@@ -113,13 +165,14 @@ fn fused_autodiff<B: Backend, const D: usize>(
 /// How a tensor's elements group into normalised rows: `groups` consecutive row kinds per batch
 /// element, each row `channels_per_group` channels of `inner` consecutive elements; channel
 /// `g * channels_per_group + c` has its own scale and shift. Layer norm is one group of `d`
-/// channels of one element each.
+/// channels of one element each. `relu`: the output goes through a ReLU.
 #[derive(Clone, Copy, Debug)]
 struct Geometry {
     groups: usize,
     channels_per_group: usize,
     inner: usize,
     epsilon: f32,
+    relu: bool,
 }
 
 impl Geometry {
@@ -144,7 +197,8 @@ impl Geometry {
 struct FusedNormBackward;
 
 impl Backward<Flex, 3> for FusedNormBackward {
-    type State = (FlexTensor, FlexTensor, Geometry);
+    /// The input, the scale, the shift (kept only to recompute the ReLU's mask) and the geometry.
+    type State = (FlexTensor, FlexTensor, Option<FlexTensor>, Geometry);
 
     fn backward(
         self,
@@ -154,8 +208,8 @@ impl Backward<Flex, 3> for FusedNormBackward {
     ) {
         let [node_x, node_gamma, node_beta] = ops.parents;
         let grad = grads.consume::<Flex>(&ops.node);
-        let (x, gamma, geometry) = ops.state;
-        let g = backward(&x, &gamma, &grad, geometry, node_x.is_some());
+        let (x, gamma, beta, geometry) = ops.state;
+        let g = backward(&x, &gamma, beta.as_ref(), &grad, geometry, node_x.is_some());
         if let (Some(node), Some(dx)) = (node_x, g.dx) {
             grads.register::<Flex>(node.id, dx);
         }
@@ -180,7 +234,10 @@ fn normalize_tracked(
         .compute_bound()
         .stateful()
     {
-        OpsKind::Tracked(prep) => prep.finish((x.primitive, gamma.primitive, geometry), out),
+        OpsKind::Tracked(prep) => {
+            let beta = geometry.relu.then(|| beta.primitive.clone());
+            prep.finish((x.primitive, gamma.primitive, beta, geometry), out)
+        }
         OpsKind::UnTracked(prep) => prep.finish(out),
     }
 }
@@ -216,6 +273,9 @@ fn forward_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], geo: Geo
         for (((o, &v), &g), &b) in out.iter_mut().zip(x).zip(gamma).zip(beta) {
             *o = (v - mean) * rstd * g + b;
         }
+        if geo.relu {
+            relu_in_place(out);
+        }
     } else {
         for (c, (orun, xrun)) in out
             .chunks_exact_mut(geo.inner)
@@ -228,6 +288,16 @@ fn forward_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], geo: Geo
                 *o = v * scale + shift;
             }
         }
+        if geo.relu {
+            relu_in_place(out);
+        }
+    }
+}
+
+/// burn's ReLU, `max(v, 0)`, so the fused output is the composed one bit for bit.
+fn relu_in_place(out: &mut [f32]) {
+    for o in out {
+        *o = o.max(0.0);
     }
 }
 
@@ -263,9 +333,12 @@ struct NormGrads {
 /// The gradients of `forward` for the output gradient `dy`: with `xh` the normalised input and
 /// `h = dy * gamma`, `dx = rstd * (h - mean(h) - xh * mean(h * xh))` per row, `dgamma = sum(dy *
 /// xh)` and `dbeta = sum(dy)` per channel.
+/// With `geo.relu`, `dy` is first masked where the recomputed output (from `beta`) is not
+/// positive, exactly burn's ReLU backward.
 fn backward(
     x: &FlexTensor,
     gamma: &FlexTensor,
+    beta: Option<&FlexTensor>,
     dy: &FlexTensor,
     geo: Geometry,
     want_dx: bool,
@@ -273,6 +346,8 @@ fn backward(
     let x = x.to_contiguous();
     let gamma = gamma.to_contiguous();
     let dy = dy.to_contiguous();
+    let beta = beta.filter(|_| geo.relu).map(FlexTensor::to_contiguous);
+    let bs: Option<&[f32]> = beta.as_ref().map(|b| b.storage());
     let (xs, gs, dys): (&[f32], &[f32], &[f32]) = (x.storage(), gamma.storage(), dy.storage());
     assert_eq!(xs.len(), dys.len(), "fused norm: gradient shape");
     let n = geo.row_len();
@@ -290,6 +365,11 @@ fn backward(
             let mut acc = vec![0.0f32; 2 * channels];
             let (dgamma, dbeta) = acc.split_at_mut(channels);
             let rows = i.len() / n;
+            // The recomputed output and the masked gradient of one row (ReLU only).
+            let (mut y, mut masked) = match bs {
+                Some(_) => (vec![0.0f32; n], vec![0.0f32; n]),
+                None => (Vec::new(), Vec::new()),
+            };
             for r in 0..rows {
                 let span = r * n..(r + 1) * n;
                 let c0 = (r % geo.groups) * geo.channels_per_group;
@@ -299,9 +379,25 @@ fn backward(
                 } else {
                     Some(&mut o[span.clone()])
                 };
+                let grow = match bs {
+                    Some(bs) => {
+                        forward_row(
+                            &i[span.clone()],
+                            &mut y,
+                            &gs[cs.clone()],
+                            &bs[cs.clone()],
+                            geo,
+                        );
+                        for ((m, &out), &d) in masked.iter_mut().zip(&y).zip(&g[span.clone()]) {
+                            *m = if out > 0.0 { d } else { 0.0 };
+                        }
+                        &masked[..]
+                    }
+                    None => &g[span.clone()],
+                };
                 backward_row(
-                    &i[span.clone()],
-                    &g[span],
+                    &i[span],
+                    grow,
                     &gs[cs.clone()],
                     orow,
                     &mut dgamma[cs.clone()],
@@ -527,6 +623,71 @@ mod tests {
             dx < 1e-3 && dg < 1e-3 && db < 1e-3,
             "{:?}: {dx} {dg} {db}",
             x.dims()
+        );
+    }
+
+    /// The ReLU inside the kernels gives exactly the ReLU after them: output and every gradient,
+    /// bit for bit, with a shift that sends about half the outputs below zero.
+    #[test]
+    fn fused_relu_is_the_relu_after_the_norm_bit_for_bit() {
+        use burn::tensor::activation::relu;
+        let bits = |t: Tensor<Flex, 1>| -> Vec<u32> {
+            t.into_data()
+                .to_vec::<f32>()
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        let flat = |t: Tensor<A, 2>| bits(t.inner().flatten(0, 1));
+        let mut ln = perturbed_layer_norm(40);
+        ln.beta = Some(Param::from_tensor(random::<A, 1>([40], 20) - 0.3));
+        let x = random::<A, 2>([33, 40], 21).require_grad();
+        let w = random::<A, 2>([33, 40], 22);
+        let fused = layer_norm_relu(&ln, x.clone());
+        let after = relu(layer_norm(&ln, x.clone()));
+        assert_eq!(flat(fused.clone()), flat(after.clone()));
+        let zeros = flat(fused.clone()).iter().filter(|&&b| b == 0).count();
+        assert!(
+            zeros > 33 * 40 / 5,
+            "the test's ReLU cuts too little: {zeros} zeros"
+        );
+        let gf = (fused * w.clone()).sum().backward();
+        let ga = (after * w).sum().backward();
+        assert_eq!(
+            bits(x.grad(&gf).unwrap().flatten(0, 1)),
+            bits(x.grad(&ga).unwrap().flatten(0, 1))
+        );
+        let beta = ln.beta.as_ref().unwrap();
+        assert_eq!(bits(beta.grad(&gf).unwrap()), bits(beta.grad(&ga).unwrap()));
+        assert_eq!(
+            bits(ln.gamma.grad(&gf).unwrap()),
+            bits(ln.gamma.grad(&ga).unwrap())
+        );
+
+        let gn = perturbed_group_norm(4, 16);
+        let x = random::<A, 4>([3, 16, 5, 7], 23).require_grad();
+        let w = random::<A, 4>([3, 16, 5, 7], 24);
+        let fused = group_norm_relu(&gn, x.clone());
+        let after = relu(group_norm(&gn, x.clone()));
+        let flat4 = |t: Tensor<A, 4>| bits(t.inner().flatten(0, 3));
+        assert_eq!(flat4(fused.clone()), flat4(after.clone()));
+        let gf = (fused * w.clone()).sum().backward();
+        let ga = (after * w).sum().backward();
+        let gx = |g| bits(x.grad(g).unwrap().flatten(0, 3));
+        assert_eq!(gx(&gf), gx(&ga));
+        let (gamma, beta) = (gn.gamma.as_ref().unwrap(), gn.beta.as_ref().unwrap());
+        assert_eq!(
+            bits(gamma.grad(&gf).unwrap()),
+            bits(gamma.grad(&ga).unwrap())
+        );
+        assert_eq!(bits(beta.grad(&gf).unwrap()), bits(beta.grad(&ga).unwrap()));
+        // Inference on the CPU backend takes the fused forward too.
+        let gi = GroupNormConfig::new(2, 6).init::<Flex>(&Default::default());
+        let xi = random::<Flex, 3>([3, 6, 10], 25);
+        assert_eq!(
+            bits(group_norm_relu(&gi, xi.clone()).flatten(0, 2)),
+            bits(relu(group_norm(&gi, xi)).flatten(0, 2))
         );
     }
 

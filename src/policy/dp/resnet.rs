@@ -27,7 +27,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
 use crate::policy::common::conv2d::conv2d;
-use crate::policy::common::norm::group_norm;
+use crate::policy::common::norm::{group_norm, group_norm_relu};
 
 pub use crate::policy::interface::PretrainedError;
 
@@ -86,7 +86,7 @@ impl<B: Backend> BasicBlock<B> {
     }
 
     fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let h = relu(group_norm(&self.bn1, conv2d(&self.conv1, x.clone())));
+        let h = group_norm_relu(&self.bn1, conv2d(&self.conv1, x.clone()));
         let h = group_norm(&self.bn2, conv2d(&self.conv2, h));
         let res = match &self.downsample {
             Some(d) => group_norm(&d.norm, conv2d(&d.conv, x)),
@@ -139,7 +139,7 @@ impl<B: Backend> ResNetGn<B> {
     pub fn forward(&self, images: Tensor<B, 4>) -> Tensor<B, 2> {
         let mut x = self
             .pool
-            .forward(relu(group_norm(&self.bn1, conv2d(&self.conv1, images))));
+            .forward(group_norm_relu(&self.bn1, conv2d(&self.conv1, images)));
         for block in &self.blocks {
             x = block.forward(x);
         }

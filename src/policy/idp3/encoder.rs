@@ -9,7 +9,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
 use crate::policy::common::bias_relu::bias_relu;
-use crate::policy::common::norm::layer_norm;
+use crate::policy::common::norm::{layer_norm, layer_norm_relu};
 
 /// `linear` applied to the concatenation of `parts` along the last axis and max-pooled over each
 /// cloud's `n` points, as a sum of one matrix product per part with the matching rows of the
@@ -196,7 +196,7 @@ impl<B: Backend> MlpPointEncoder<B> {
         let mut y = points_as_rows(points);
         let mut kept = Vec::new();
         for (layer, norm) in self.layers.iter().zip(&self.norms) {
-            y = relu(layer_norm(norm, layer.forward(y)));
+            y = layer_norm_relu(norm, layer.forward(y));
             if self.pyramid {
                 kept.push(y.clone());
             }
