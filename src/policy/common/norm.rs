@@ -63,14 +63,7 @@ fn layer_norm_with<B: Backend, const D: usize>(
     x: Tensor<B, D>,
     relu: bool,
 ) -> Tensor<B, D> {
-    let composed = |x| {
-        let y = norm.forward(x);
-        if relu {
-            burn::tensor::activation::relu(y)
-        } else {
-            y
-        }
-    };
+    let composed = |x| relu_if(relu, norm.forward(x));
     let Some(beta) = norm.beta.as_ref() else {
         return composed(x);
     };
@@ -86,6 +79,15 @@ fn layer_norm_with<B: Backend, const D: usize>(
         relu,
     };
     fused_autodiff(x, norm.gamma.val(), beta.val(), geometry)
+}
+
+/// burn's ReLU of `y` where `relu` asks for it (the composed paths).
+fn relu_if<B: Backend, const D: usize>(relu: bool, y: Tensor<B, D>) -> Tensor<B, D> {
+    if relu {
+        burn::tensor::activation::relu(y)
+    } else {
+        y
+    }
 }
 
 /// `norm.forward(x)` for `x` of shape `[batch, channels, ...]`, fused on the CPU backends.
@@ -109,14 +111,7 @@ fn group_norm_with<B: Backend, const D: usize>(
     x: Tensor<B, D>,
     relu: bool,
 ) -> Tensor<B, D> {
-    let composed = |x| {
-        let y = norm.forward(x);
-        if relu {
-            burn::tensor::activation::relu(y)
-        } else {
-            y
-        }
-    };
+    let composed = |x| relu_if(relu, norm.forward(x));
     let (Some(gamma), Some(beta)) = (norm.gamma.as_ref(), norm.beta.as_ref()) else {
         return composed(x);
     };
