@@ -347,10 +347,11 @@ mod with_the_feature {
         assert_eq!(urdf[0]["name"], PARAM_ROBOT_DESCRIPTION);
         assert_eq!(urdf[0]["value"], DEFAULT_URDF);
 
-        // The egocentric cloud as recorded: its frame, 6 float fields, every point.
+        // The egocentric cloud as recorded: its frame, xyz floats and byte colours, every point.
         assert_eq!(cloud.frame_id, "head_camera_optical_frame");
         assert_eq!(cloud.fields.len(), 6);
-        assert_eq!(cloud.data.len(), POINTS * 24);
+        assert_eq!(cloud.point_stride, idp3::record::encode::POINT_STRIDE_RGB8);
+        assert_eq!(cloud.data.len(), POINTS * 16);
 
         // The robot's links as its URDF's tree: one parent per frame, the hands' fingers below
         // the hand base the recording's /tf places.
