@@ -52,19 +52,12 @@ fn linear_relu<B: Backend>(
     shift: Option<Tensor<B, 2>>,
 ) -> Tensor<B, 2> {
     let product = x.matmul(linear.weight.val());
-    match &linear.bias {
-        Some(bias) => bias_relu(product, bias.val(), shift),
-        None => {
-            let [rows, h] = product.dims();
-            relu(match shift {
-                Some(s) => {
-                    let g = s.dims()[0];
-                    (product.reshape([g, rows / g, h]) + s.unsqueeze_dim::<3>(1)).reshape([rows, h])
-                }
-                None => product,
-            })
-        }
-    }
+    // A layer built without a bias (all of iDP3's have one) adds zeros: one path for both.
+    let bias = match &linear.bias {
+        Some(bias) => bias.val(),
+        None => Tensor::zeros([product.dims()[1]], &product.device()),
+    };
+    bias_relu(product, bias, shift)
 }
 
 /// `[batch, n, c]` -> `[batch * n, c]`: the encoders' per-point layers run on one matrix of all
