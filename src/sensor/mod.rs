@@ -4,6 +4,7 @@
 //! - [`camera`]: L515 modes, intrinsics (from the field of view or a calibration file), optical poses.
 //! - [`geometry`]: the simulator's colliders as analytic primitives for one frame.
 //! - [`render`]: the tiled CPU ray caster (depth, incidence, material label, colour).
+//! - [`shade`]: its shading model, a tile's pixels at a time as vector lanes.
 //! - [`noise`]: range noise, dropout, flying pixels, quantisation, range limits; seeded.
 //! - [`pointcloud`]: the pipeline stages as plain functions.
 //! - [`output`]: PNG and PLY files. [`image`]: the RGB image type every later stage reads.
@@ -16,6 +17,7 @@ pub mod noise;
 pub mod output;
 pub mod pointcloud;
 pub mod render;
+pub mod shade;
 pub mod snapshot;
 
 use rapier3d::math::{Pose, Vector};

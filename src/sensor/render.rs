@@ -10,8 +10,11 @@ use rayon::prelude::*;
 
 use super::camera::Intrinsics;
 use super::geometry::{PrimShape, SceneGeometry};
+use super::shade::{shade_tile, Lighting, TileLanes, TileShade};
 
 const TILE: usize = 8;
+// A tile's pixels are the shading's lanes.
+const _: () = assert!(TILE * TILE == super::shade::LANES);
 /// Geometry closer than this (m, z-depth) is not seen: far below any depth camera's minimum range.
 const NEAR: f32 = 1e-3;
 /// Material index of pixels that hit nothing.
@@ -128,36 +131,6 @@ impl SlabBound {
         let enter = enter - BOUND_SLACK * enter.abs() - 1e-6;
         let exit = exit + BOUND_SLACK * exit.abs() + 1e-6;
         (enter <= exit && exit > NEAR).then_some(enter)
-    }
-}
-
-/// Gamma-2 encoding through a table (a square root per channel per pixel is measurable).
-fn srgb_table() -> &'static [u8; 1025] {
-    static T: std::sync::OnceLock<[u8; 1025]> = std::sync::OnceLock::new();
-    T.get_or_init(|| {
-        let mut t = [0u8; 1025];
-        for (i, v) in t.iter_mut().enumerate() {
-            *v = ((i as f32 / 1024.0).sqrt() * 255.0 + 0.5) as u8;
-        }
-        t
-    })
-}
-
-#[inline]
-fn srgb(table: &[u8; 1025], c: f32) -> u8 {
-    // Through i32: the clamped index fits it, and the saturating conversion to usize costs a
-    // dozen instructions per channel.
-    table[(c.clamp(0.0, 1.0) * 1024.0) as i32 as usize]
-}
-
-/// floor(x) for finite x without a libm call (baseline x86-64 has no rounding instruction).
-#[inline]
-fn floor_i64(x: f32) -> i64 {
-    let t = x as i64;
-    if (t as f32) > x {
-        t - 1
-    } else {
-        t
     }
 }
 
@@ -295,23 +268,10 @@ pub fn render(
         Vec::new()
     };
     let band = TILE * w;
-    let light = Vector::new(0.3, 0.2, 0.93).normalize();
-    let light_cam = cam_inv.rotation * light;
-    let up_cam = cam_inv.rotation * Vector::Z;
-    let cam_origin = cam_pose.translation;
-    let gamma = srgb_table();
+    let lighting = Lighting::new(cam_pose);
 
-    let background = |d: Vector| {
-        // Nothing hit: a dim background that brightens towards the world's up direction.
-        let up = (d.normalize().dot(up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
-        [
-            srgb(gamma, 0.35 + 0.2 * up),
-            srgb(gamma, 0.37 + 0.2 * up),
-            srgb(gamma, 0.4 + 0.25 * up),
-        ]
-    };
     // A tile at a time: its rays meet each listed primitive in turn (the shape matched once per
-    // tile, not per ray), then the tile is shaded.
+    // tile, not per ray), then the tile is shaded as lanes.
     let shade_band = |ty: usize,
                       d_band: &mut [f32],
                       c_band: &mut [f32],
@@ -322,6 +282,9 @@ pub fn render(
         let mut dirs = [Vector::ZERO; TILE * TILE];
         let mut best_t = [0.0f32; TILE * TILE];
         let mut best = [(u32::MAX, Vector::ZERO); TILE * TILE];
+        let mut lanes = TileLanes::default();
+        let mut shaded = TileShade::default();
+        let mut mats = [NO_HIT; TILE * TILE];
         for tx in 0..tiles_x {
             let list = &entries
                 [offsets[ty * tiles_x + tx] as usize..offsets[ty * tiles_x + tx + 1] as usize];
@@ -330,7 +293,10 @@ pub fn render(
             let n = rows * cols;
             for r in 0..rows {
                 for c in 0..cols {
-                    dirs[r * cols + c] = Vector::new(xs[u0 + c], ys[ty * TILE + r], 1.0);
+                    let (x, y) = (xs[u0 + c], ys[ty * TILE + r]);
+                    dirs[r * cols + c] = Vector::new(x, y, 1.0);
+                    lanes.dx[r * cols + c] = x;
+                    lanes.dy[r * cols + c] = y;
                 }
             }
             best_t[..n].fill(opts.max_depth);
@@ -352,41 +318,47 @@ pub fn render(
                     break;
                 }
             }
-            for r in 0..rows {
-                for c in 0..cols {
-                    let k = r * cols + c;
-                    let (d, i) = (dirs[k], r * w + u0 + c);
-                    let (pi, n_local) = best[k];
-                    if pi == u32::MAX {
-                        if let Some(col) = col_band.as_deref_mut() {
-                            col[i] = background(d);
-                        }
-                        continue;
+            // Each hit's camera-frame normal and material, into the lanes.
+            for k in 0..n {
+                let (pi, n_local) = best[k];
+                let hit = pi != u32::MAX;
+                lanes.hit[k] = if hit { 1.0 } else { 0.0 };
+                let (t, nc, mat) = if hit {
+                    let prim = &geo.prims[pi as usize];
+                    (
+                        best_t[k],
+                        frame_prims[pi as usize].local_to_cam * n_local,
+                        prim.material,
+                    )
+                } else {
+                    (0.0, Vector::ZERO, NO_HIT)
+                };
+                lanes.t[k] = t;
+                lanes.n[0][k] = nc.x;
+                lanes.n[1][k] = nc.y;
+                lanes.n[2][k] = nc.z;
+                mats[k] = mat;
+                if opts.shade {
+                    let (albedo, checker) = match geo.materials.get(mat as usize) {
+                        Some(m) if hit => (m.color, m.checker),
+                        _ => ([0.0; 3], false),
+                    };
+                    for (lane, a) in lanes.albedo.iter_mut().zip(albedo) {
+                        lane[k] = a;
                     }
-                    let t = best_t[k];
-                    let n = frame_prims[pi as usize].local_to_cam * n_local;
-                    let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
-                    d_band[i] = t;
-                    c_band[i] = cos;
-                    let mat = geo.prims[pi as usize].material;
-                    m_band[i] = mat;
-                    if let Some(col) = col_band.as_deref_mut() {
-                        let m = &geo.materials[mat as usize];
-                        let mut k = 1.0;
-                        if m.checker {
-                            let p = cam_origin + cam_rot * (d * t);
-                            let (a, b) = (floor_i64(p.x * 4.0), floor_i64(p.y * 4.0));
-                            k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
-                        }
-                        // Make the normal face the camera, then a headlight plus a key light from above.
-                        let nf = if n.dot(d) > 0.0 { -n } else { n };
-                        let key = nf.dot(light_cam).max(0.0);
-                        let s = k * (0.25 + 0.45 * cos + 0.3 * key);
-                        col[i] = [
-                            srgb(gamma, m.color[0] * s),
-                            srgb(gamma, m.color[1] * s),
-                            srgb(gamma, m.color[2] * s),
-                        ];
+                    lanes.checker[k] = if checker { 1.0 } else { 0.0 };
+                }
+            }
+            shade_tile(&lighting, &lanes, &mut shaded, opts.shade);
+            for r in 0..rows {
+                let (i0, k0) = (r * w + u0, r * cols);
+                d_band[i0..i0 + cols].copy_from_slice(&lanes.t[k0..k0 + cols]);
+                c_band[i0..i0 + cols].copy_from_slice(&shaded.cos[k0..k0 + cols]);
+                m_band[i0..i0 + cols].copy_from_slice(&mats[k0..k0 + cols]);
+                if let Some(col) = col_band.as_deref_mut() {
+                    for (c, px) in col[i0..i0 + cols].iter_mut().enumerate() {
+                        let k = k0 + c;
+                        *px = [shaded.rgb[0][k], shaded.rgb[1][k], shaded.rgb[2][k]];
                     }
                 }
             }
