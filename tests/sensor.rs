@@ -534,6 +534,67 @@ fn voxel_grid_keeps_the_first_point_per_voxel_in_key_order() {
     );
 }
 
+/// The fused egocentric pipeline against its stages in a row, bit for bit and in order: on a
+/// rendered lab frame, on random depth images whose width is no multiple of the lane width (with
+/// zeros, NaN, negative and far depths, depths at the crop's bounds, with and without colour),
+/// on intrinsics so extreme that the voxel box is too large for the grid, and twice in a row on
+/// one thread (the reused grid must be clear again).
+#[test]
+fn the_fused_voxel_pipeline_is_the_stages_in_a_row() {
+    let bits = |pts: &[Point]| pts.iter().map(|p| p.map(f32::to_bits)).collect::<Vec<_>>();
+    let stages = |depth: &[f32], color: Option<&[[u8; 3]]>, i: &Intrinsics| {
+        voxel_grid_first_unordered(&depth_to_camera_points(depth, color, i), VOXEL)
+    };
+    let check = |depth: &[f32], color: Option<&[[u8; 3]]>, i: &Intrinsics, what: &str| {
+        let (fused, reference) = (
+            camera_voxel_points(depth, color, i, VOXEL),
+            stages(depth, color, i),
+        );
+        assert_eq!(bits(&fused), bits(&reference), "{what}");
+        fused.len()
+    };
+    let (_, sim) = lab();
+    let mut cam = SimCamera::egocentric(&sim, L515Mode::Qvga, NoiseConfig::idp3(), 1).unwrap();
+    let f = cam.capture(&sim);
+    let n = check(&f.depth, Some(&f.color), &f.intrinsics, "lab frame");
+    assert!(n > 5_000, "the lab frame keeps {n} voxels");
+    check(&f.depth, None, &f.intrinsics, "lab frame without colour");
+
+    let mut rng = Rng::new(3);
+    for (w, h) in [(37u32, 23u32), (8, 5), (1, 9), (64, 48)] {
+        let i = Intrinsics::from_fov(w, h, 70.0, 55.0);
+        let depth: Vec<f32> = (0..w * h)
+            .map(|_| match rng.below(10) {
+                0 => 0.0,
+                1 => f32::NAN,
+                2 => -0.3,
+                3 => 2.5,
+                4 => CROP_NEAR,
+                5 => CROP_FAR,
+                _ => 0.1 + 0.9 * rng.uniform() as f32,
+            })
+            .collect();
+        let color: Vec<[u8; 3]> = (0..w * h)
+            .map(|k| [k as u8, (k / 7) as u8, 255 - k as u8])
+            .collect();
+        check(&depth, Some(&color), &i, &format!("random {w} x {h}"));
+        check(
+            &depth,
+            None,
+            &i,
+            &format!("random {w} x {h} without colour"),
+        );
+    }
+    // A focal length of a thousandth of a pixel: the box exceeds any dense grid.
+    let i = Intrinsics {
+        fx: 1e-3,
+        fy: 1e-3,
+        ..Intrinsics::from_fov(16, 8, 70.0, 55.0)
+    };
+    let depth: Vec<f32> = (0..128).map(|k| 0.2 + 0.005 * k as f32).collect();
+    check(&depth, None, &i, "extreme intrinsics");
+}
+
 #[test]
 fn uniform_sampling_pads_and_draws_with_replacement() {
     let pts: Vec<Point> = (0..100)

@@ -41,6 +41,49 @@ pub struct RenderBench {
     pub world_cloud_hz_per_core: f64,
     pub fps_ms: f64,
     pub fps_input_points: usize,
+    /// A demonstration's egocentric sensing, stage by stage, at 320 x 240 on one thread.
+    pub ego_stages_ms: EgoStages,
+}
+
+/// Milliseconds per frame of each stage of a demonstration's egocentric sensing: the render
+/// with colour, the noise model (returns up to the 1 m crop), and the 10,000-point cloud
+/// (back-projection, crop, voxel grid, sampling).
+#[derive(Clone, Debug, Serialize)]
+pub struct EgoStages {
+    pub render: f64,
+    pub noise: f64,
+    pub cloud: f64,
+    /// Points the crop kept and voxels the grid kept.
+    pub cropped_points: usize,
+    pub voxels: usize,
+}
+
+/// [`EgoStages`] for the head camera on `sim`, best of `reps` on the calling thread's pool.
+fn ego_stages(sim: &Simulator, reps: usize) -> Result<EgoStages, SimError> {
+    use crate::sensor::pointcloud::{camera_voxel_points, depth_to_camera_points, CROP_FAR, VOXEL};
+    let cam = SimCamera::egocentric(sim, L515Mode::Qvga, NoiseConfig::idp3(), 0)
+        .map_err(|e| SimError::Model(e.to_string()))?;
+    let (geo, pose, intr) = (SceneGeometry::from_sim(sim), cam.pose(sim), cam.intrinsics);
+    let opts = RenderOptions {
+        max_depth: cam.noise.max_distance * 1.5 + 1.0,
+        shade: true,
+    };
+    let (t_render, out) = best_of(reps, || render(&geo, &pose, &intr, &opts));
+    let reflectivity: Vec<f32> = geo.materials.iter().map(|m| m.reflectivity).collect();
+    let (t_noise, depth) = best_of(reps, || {
+        crate::sensor::noise::apply_noise_within(&out, &reflectivity, &cam.noise, 0, 0, CROP_FAR)
+    });
+    let mut rng = Rng::new(0);
+    let (t_cloud, _) = best_of(reps, || {
+        egocentric_cloud(&depth, Some(&out.color), &intr, 10_000, &mut rng)
+    });
+    Ok(EgoStages {
+        render: t_render * 1e3,
+        noise: t_noise * 1e3,
+        cloud: t_cloud * 1e3,
+        cropped_points: depth_to_camera_points(&depth, None, &intr).len(),
+        voxels: camera_voxel_points(&depth, None, &intr, VOXEL).len(),
+    })
 }
 
 fn best_of<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
@@ -140,6 +183,7 @@ pub fn run(
             crate::sensor::pointcloud::farthest_point_sample(&pts, 1024)
         })
     });
+    let ego_stages_ms = one.install(|| ego_stages(&sim, reps))?;
     let cloud_mode = "qvga".to_string();
     let cloud_hz_per_core = by_mode
         .iter()
@@ -161,6 +205,7 @@ pub fn run(
             world_cloud_hz_per_core: frames as f64 / t_world,
             fps_ms: t_fps * 1e3,
             fps_input_points: pts.len(),
+            ego_stages_ms,
         },
         sim,
     ))

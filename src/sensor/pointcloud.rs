@@ -8,6 +8,8 @@
 //! workspace box, then farthest-point sampled.
 
 use rapier3d::math::{Pose, Vector};
+use wide::bytemuck::cast;
+use wide::{f32x8, i32x8};
 
 use super::camera::Intrinsics;
 use crate::util::rng::Rng;
@@ -152,6 +154,9 @@ pub fn voxel_grid_first(points: &[Point], size: f32) -> Vec<Point> {
     out
 }
 
+/// The largest box (in voxels) the unordered voxel grid marks in a dense bit grid (32 MB).
+const DENSE_GRID_CELLS: u64 = 1 << 28;
+
 /// The same points as [`voxel_grid_first`] (the first point of every voxel) in first-occurrence
 /// order instead of key order, found with a dense bit grid (or a hash set for widely spread
 /// points) rather than a sort. The egocentric pipeline
@@ -174,7 +179,7 @@ pub fn voxel_grid_first_unordered(points: &[Point], size: f32) -> Vec<Point> {
     let dims: Vec<u64> = (0..3).map(|k| (hi[k] - lo[k] + 1).max(1) as u64).collect();
     let volume = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
     let mut out = Vec::with_capacity(points.len() / 2);
-    if !points.is_empty() && volume <= 1 << 28 {
+    if !points.is_empty() && volume <= DENSE_GRID_CELLS {
         // A dense bit grid over the occupied box: neighbouring pixels touch neighbouring bits, so
         // this stays in cache where a hash table would not (an egocentric cloud's box is ~1 MB).
         let mut bits = vec![0u64; volume.div_ceil(64) as usize];
@@ -212,6 +217,200 @@ pub fn voxel_grid_first_unordered(points: &[Point], size: f32) -> Vec<Point> {
     out
 }
 
+/// Bound on voxel coordinates (in voxels) within which [`camera_voxel_points`] computes floor in
+/// 32-bit lanes; a cloud reaching beyond it (only with absurd intrinsics) takes the scalar path.
+const LANE_CELL_RANGE: f32 = (1u32 << 30) as f32;
+
+/// floor(q) for |q| < 2^30 (clamped beyond; callers check the range).
+#[inline(always)]
+fn floor_lanes(q: f32x8) -> i32x8 {
+    let q = q
+        .max(f32x8::splat(-LANE_CELL_RANGE))
+        .min(f32x8::splat(LANE_CELL_RANGE));
+    let t = q.fast_trunc_int();
+    // Truncation rounded a negative non-integer up: step down (a true mask is -1 as an integer).
+    let above: i32x8 = cast(f32x8::from_i32x8(t).simd_gt(q));
+    t + above
+}
+
+/// A bit per voxel of a box, in 4 x 4 x 4 blocks of one word each, all zero between uses: the
+/// voxels a cloud has marked are cleared after it, not the whole box.
+#[derive(Default)]
+struct VoxelMarks {
+    words: Vec<u64>,
+    /// The words a cloud has set (its first `touched_len`).
+    touched: Vec<u32>,
+    touched_len: usize,
+    /// Room for every pixel's point: lanes write unconditionally and advance on a new voxel.
+    points: Vec<Point>,
+}
+
+thread_local! {
+    /// One grid per thread, reused by every cloud the thread makes (a megabyte to zero per frame
+    /// otherwise).
+    static MARKS: std::cell::RefCell<VoxelMarks> = std::cell::RefCell::default();
+}
+
+/// The voxel box every point the egocentric crop can keep falls in, from the image size and the
+/// intrinsics alone (x and y are monotonic in the pixel and the depth, so the corners of the
+/// image at the crop's depths bound them), with two voxels of margin for rounding; `None` when
+/// the box is too large for a dense grid.
+fn crop_voxel_box(intr: &Intrinsics, rows: usize, size: f32) -> Option<([i32; 3], [u64; 3])> {
+    let (w, h) = (intr.width.max(1) as f32, rows.max(1) as f32);
+    let mut lo = [f32::MAX; 3];
+    let mut hi = [f32::MIN; 3];
+    for z in [CROP_NEAR, CROP_FAR] {
+        for (u, v) in [(0.0, 0.0), (w - 1.0, h - 1.0)] {
+            let p = [(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z];
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k] / size);
+                hi[k] = hi[k].max(p[k] / size);
+            }
+        }
+    }
+    let range = LANE_CELL_RANGE / 2.0;
+    if lo.iter().chain(&hi).any(|q| !(q.abs() < range)) {
+        return None;
+    }
+    let lo = lo.map(|q| q.floor() as i32 - 2);
+    let blocks: [u64; 3] =
+        std::array::from_fn(|k| ((hi[k].floor() as i32 + 2 - lo[k]) / 4 + 1) as u64);
+    let words = blocks[0].checked_mul(blocks[1])?.checked_mul(blocks[2])?;
+    (words <= DENSE_GRID_CELLS / 64).then_some((lo, blocks))
+}
+
+/// The egocentric pipeline's clip, back-projection, crop and voxel grid fused:
+/// `voxel_grid_first_unordered(&depth_to_camera_points(depth, color, intr), size)`, the same
+/// points in the same order, bit for bit.
+///
+/// Why: the stages in a row cost a sixth of a demonstration's CPU time in passes over
+/// intermediate arrays (every kept point, then its voxel, then a bit grid over the occupied box,
+/// zeroed per frame). Here eight pixels of a row are back-projected at once in vector lanes, and
+/// each kept pixel's voxel is marked in a grid over a box known from the intrinsics, so a point
+/// is written only when it is the first of its voxel.
+pub fn camera_voxel_points(
+    depth: &[f32],
+    color: Option<&[[u8; 3]]>,
+    intr: &Intrinsics,
+    size: f32,
+) -> Vec<Point> {
+    let w = (intr.width as usize).max(1);
+    let stage_by_stage =
+        || voxel_grid_first_unordered(&depth_to_camera_points(depth, color, intr), size);
+    let Some((lo, blocks)) = crop_voxel_box(intr, depth.len().div_ceil(w), size) else {
+        return stage_by_stage();
+    };
+    MARKS.with_borrow_mut(|marks| {
+        let words = (blocks[0] * blocks[1] * blocks[2]) as usize;
+        if marks.words.len() < words {
+            marks.words.resize(words, 0);
+        }
+        // Eight lanes past the last pixel: the padding of a row's last chunk.
+        let room = depth.len() + 8;
+        if marks.points.len() < room {
+            marks.points.resize(room, [0.0; 6]);
+            marks.touched.resize(room, 0);
+        }
+        let found = mark_first_points(depth, color, intr, size, lo, blocks, marks);
+        for &word in &marks.touched[..marks.touched_len] {
+            marks.words[word as usize] = 0;
+        }
+        marks.touched_len = 0;
+        match found {
+            Some(n) => marks.points[..n].to_vec(),
+            None => stage_by_stage(),
+        }
+    })
+}
+
+/// The lanes pass of [`camera_voxel_points`]: the number of points written to `marks.points`,
+/// or `None` when a point falls outside the box (which the margin rules out, but the result must
+/// not depend on it). Branch-free per lane: which lanes are kept and which voxels are new is
+/// data the processor cannot predict.
+fn mark_first_points(
+    depth: &[f32],
+    color: Option<&[[u8; 3]]>,
+    intr: &Intrinsics,
+    size: f32,
+    lo: [i32; 3],
+    blocks: [u64; 3],
+    marks: &mut VoxelMarks,
+) -> Option<usize> {
+    let w = (intr.width as usize).max(1);
+    let s = f32x8::splat;
+    let (cx, cy, fx, fy, size8) = (s(intr.cx), s(intr.cy), s(intr.fx), s(intr.fy), s(size));
+    let lane_u = f32x8::new(std::array::from_fn(|i| i as f32));
+    let (lo8, top) = (
+        lo.map(i32x8::splat),
+        blocks.map(|b| i32x8::splat(b as i32 * 4)),
+    );
+    let VoxelMarks {
+        words,
+        touched,
+        touched_len,
+        points,
+    } = marks;
+    let mut n = 0;
+    for (v, row) in depth.chunks(w).enumerate() {
+        let y_pix = s(v as f32);
+        for (j, chunk) in row.chunks(8).enumerate() {
+            let mut raw = [0.0f32; 8];
+            raw[..chunk.len()].copy_from_slice(chunk);
+            // The clip to [CLIP_MIN, CLIP_MAX] changes no depth the crop keeps, so the crop alone
+            // decides (zero padding past the row's end is cropped too).
+            let z = f32x8::new(raw);
+            let keep = z.simd_gt(s(CROP_NEAR)) & z.simd_lt(s(CROP_FAR));
+            let lanes = keep.to_bitmask();
+            if lanes == 0 {
+                continue;
+            }
+            let u0 = j * 8;
+            let x = (s(u0 as f32) + lane_u - cx) * z / fx;
+            let y = (y_pix - cy) * z / fy;
+            // Voxel coordinates relative to the box; a kept lane outside it ends the pass.
+            let r = [x, y, z].map(|c| floor_lanes(c / size8));
+            let r: [i32x8; 3] = std::array::from_fn(|k| r[k] - lo8[k]);
+            let outside = (0..3).fold(i32x8::ZERO, |m, k| {
+                m | r[k].simd_lt(i32x8::ZERO) | r[k].simd_ge(top[k])
+            });
+            let outside: f32x8 = cast(outside);
+            if (outside & keep).any() {
+                return None;
+            }
+            let r = r.map(|r| r.to_array());
+            let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
+            let base = v * w + u0;
+            for i in 0..8 {
+                let kept = (lanes >> i) & 1 != 0;
+                // A lane that is not kept touches word 0 with an empty bit and writes no point.
+                let c = [r[0][i], r[1][i], r[2][i]].map(|c| if kept { c as u64 } else { 0 });
+                let word =
+                    (((c[2] >> 2) * blocks[1] + (c[1] >> 2)) * blocks[0] + (c[0] >> 2)) as usize;
+                let bit = (1u64 << (((c[2] & 3) << 4) | ((c[1] & 3) << 2) | (c[0] & 3)))
+                    & (kept as u64).wrapping_neg();
+                let old = words[word];
+                words[word] = old | bit;
+                touched[*touched_len] = word as u32;
+                *touched_len += (old == 0 && bit != 0) as usize;
+                let rgb = match color {
+                    Some(c) => c[if kept { base + i } else { 0 }],
+                    None => [0, 0, 0],
+                };
+                points[n] = [
+                    x[i],
+                    y[i],
+                    z[i],
+                    rgb[0] as f32,
+                    rgb[1] as f32,
+                    rgb[2] as f32,
+                ];
+                n += (old & bit == 0 && kept) as usize;
+            }
+        }
+    }
+    Some(n)
+}
+
 /// Stage 5: exactly `n` points: zero-padded when short, otherwise drawn uniformly with replacement;
 /// then shuffled.
 pub fn sample_uniform(points: &[Point], n: usize, rng: &mut Rng) -> Vec<Point> {
@@ -241,8 +440,7 @@ pub fn egocentric_cloud(
     n: usize,
     rng: &mut Rng,
 ) -> Vec<Point> {
-    let pts = depth_to_camera_points(depth, color, intr);
-    let vox = voxel_grid_first_unordered(&pts, VOXEL);
+    let vox = camera_voxel_points(depth, color, intr, VOXEL);
     sample_uniform(&vox, n, rng)
 }
 
