@@ -12,6 +12,7 @@ use wide::bytemuck::cast;
 use wide::{f32x8, i32x8};
 
 use super::camera::Intrinsics;
+use crate::util::lanes::{floor_i32, FLOOR_RANGE};
 use crate::util::rng::Rng;
 
 /// A point: x, y, z (m) and r, g, b (0-255 as floats), iDP3's 6-d layout.
@@ -217,22 +218,6 @@ pub fn voxel_grid_first_unordered(points: &[Point], size: f32) -> Vec<Point> {
     out
 }
 
-/// Bound on voxel coordinates (in voxels) within which [`camera_voxel_points`] computes floor in
-/// 32-bit lanes; a cloud reaching beyond it (only with absurd intrinsics) takes the scalar path.
-const LANE_CELL_RANGE: f32 = (1u32 << 30) as f32;
-
-/// floor(q) for |q| < 2^30 (clamped beyond; callers check the range).
-#[inline(always)]
-fn floor_lanes(q: f32x8) -> i32x8 {
-    let q = q
-        .max(f32x8::splat(-LANE_CELL_RANGE))
-        .min(f32x8::splat(LANE_CELL_RANGE));
-    let t = q.fast_trunc_int();
-    // Truncation rounded a negative non-integer up: step down (a true mask is -1 as an integer).
-    let above: i32x8 = cast(f32x8::from_i32x8(t).simd_gt(q));
-    t + above
-}
-
 /// A bit per voxel of a box, in 4 x 4 x 4 blocks of one word each, all zero between uses: the
 /// voxels a cloud has marked are cleared after it, not the whole box.
 #[derive(Default)]
@@ -268,7 +253,7 @@ fn crop_voxel_box(intr: &Intrinsics, rows: usize, size: f32) -> Option<([i32; 3]
             }
         }
     }
-    let range = LANE_CELL_RANGE / 2.0;
+    let range = FLOOR_RANGE / 2.0;
     if lo.iter().chain(&hi).any(|q| !(q.abs() < range)) {
         return None;
     }
@@ -368,7 +353,7 @@ fn mark_first_points(
             let x = (s(u0 as f32) + lane_u - cx) * z / fx;
             let y = (y_pix - cy) * z / fy;
             // Voxel coordinates relative to the box; a kept lane outside it ends the pass.
-            let r = [x, y, z].map(|c| floor_lanes(c / size8));
+            let r = [x, y, z].map(|c| floor_i32(c / size8));
             let r: [i32x8; 3] = std::array::from_fn(|k| r[k] - lo8[k]);
             let outside = (0..3).fold(i32x8::ZERO, |m, k| {
                 m | r[k].simd_lt(i32x8::ZERO) | r[k].simd_ge(top[k])

@@ -16,6 +16,8 @@ use rapier3d::math::{Matrix, Pose, Vector};
 use wide::bytemuck::cast;
 use wide::{f32x8, i32x8};
 
+use crate::util::lanes::floor_i32;
+
 /// Pixels per tile (8 x 8).
 pub const LANES: usize = 64;
 
@@ -105,22 +107,6 @@ fn gamma(c: f32x8) -> [u8; 8] {
     v.fast_trunc_int().to_array().map(|x| x as u8)
 }
 
-/// Bound on the checker's coordinates (in quarter metres) within which floor is exact and needs
-/// no saturating conversion: 268,000 km.
-const CHECKER_RANGE: f32 = (1u32 << 30) as f32;
-
-/// floor(x) for |x| < 2^30 (clamped beyond).
-#[inline(always)]
-fn floor_int(x: f32x8) -> i32x8 {
-    let x = x
-        .max(f32x8::splat(-CHECKER_RANGE))
-        .min(f32x8::splat(CHECKER_RANGE));
-    let t = x.fast_trunc_int();
-    // Truncation rounded a negative non-integer up: step down (a true mask is -1 as an integer).
-    let above: i32x8 = cast(f32x8::from_i32x8(t).simd_gt(x));
-    t + above
-}
-
 #[inline(always)]
 fn load(a: &[f32; LANES], j: usize) -> f32x8 {
     f32x8::new(std::array::from_fn(|i| a[j * 8 + i]))
@@ -150,7 +136,7 @@ pub fn shade_tile(l: &Lighting, px: &TileLanes, out: &mut TileShade, colour: boo
         let (vx, vy) = (dx * t, dy * t);
         let wx = s(o.x) + ((s(r.x_axis.x) * vx + s(r.y_axis.x) * vy) + s(r.z_axis.x) * t);
         let wy = s(o.y) + ((s(r.x_axis.y) * vx + s(r.y_axis.y) * vy) + s(r.z_axis.y) * t);
-        let parity = (floor_int(wx * s(4.0)) + floor_int(wy * s(4.0))) & i32x8::ONE;
+        let parity = (floor_i32(wx * s(4.0)) + floor_i32(wy * s(4.0))) & i32x8::ONE;
         let odd: f32x8 = cast(parity.simd_eq(i32x8::ONE));
         let darker = odd & load(&px.checker, j).simd_gt(f32x8::ZERO);
         let k_checker = darker.select(s(0.82), f32x8::ONE);

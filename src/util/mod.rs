@@ -1,6 +1,7 @@
 //! Small shared utilities: a seeded random number generator and atomic file writes.
 
 pub mod chart;
+pub mod lanes;
 pub mod machine;
 pub mod rng;
 pub mod stats;
