@@ -6,9 +6,10 @@
 //!
 //! Why lanes: shading a pixel at a time ran as scalar code with a branch per pixel (hit or miss,
 //! checker or not) and a table lookup per channel, and was a fifth of a demonstration's CPU time.
-//! Here every quantity of a tile is an array of [`LANES`] floats and every pass is branch-free
-//! (both sides computed, one selected), so the compiler emits vector code, and the gamma curve is
-//! computed (a square root per channel in vector registers) rather than looked up. Each value
+//! Here every quantity of a tile is an array of [`LANES`] floats, taken eight at a time in
+//! `wide::f32x8` lanes (the compiler left plain loops over the arrays scalar), every pass is
+//! branch-free (both sides computed, one selected), and the gamma curve is computed (a square
+//! root per channel in vector registers) rather than looked up. Each value
 //! goes through the same floating-point operations in the same order as the per-pixel
 //! formulation ([`reference`]), so images are bit-identical to it.
 
