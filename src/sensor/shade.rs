@@ -11,7 +11,7 @@
 //! branch-free (both sides computed, one selected), and the gamma curve is computed (a square
 //! root per channel in vector registers) rather than looked up. Each value
 //! goes through the same floating-point operations in the same order as the per-pixel
-//! formulation ([`reference`]), so images are bit-identical to it.
+//! formulation (kept as the tests' reference), so images are bit-identical to it.
 
 use rapier3d::math::{Matrix, Pose, Vector};
 use wide::bytemuck::cast;
@@ -157,53 +157,53 @@ pub fn shade_tile(l: &Lighting, px: &TileLanes, out: &mut TileShade, colour: boo
     }
 }
 
-/// The per-pixel formulation the lanes reproduce bit for bit: (|cos|, colour) of one ray with
-/// direction `d` (z = 1) that hit at `t` with camera-frame normal `n` (`None`: a miss).
-pub fn reference(
-    l: &Lighting,
-    d: Vector,
-    hit: Option<(f32, Vector, [f32; 3], bool)>,
-) -> (f32, [u8; 3]) {
-    let table = |c: f32| {
-        let i = (c.clamp(0.0, 1.0) * 1024.0) as i32 as usize;
-        ((i as f32 / 1024.0).sqrt() * 255.0 + 0.5) as u8
-    };
-    let Some((t, n, color, checker)) = hit else {
-        let up = (d.normalize().dot(l.up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
-        return (
-            0.0,
-            [
-                table(0.35 + 0.2 * up),
-                table(0.37 + 0.2 * up),
-                table(0.4 + 0.25 * up),
-            ],
-        );
-    };
-    let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
-    let mut k = 1.0;
-    if checker {
-        let p = l.cam_origin + l.cam_rot * (d * t);
-        let (a, b) = ((p.x * 4.0).floor() as i64, (p.y * 4.0).floor() as i64);
-        k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
-    }
-    let nf = if n.dot(d) > 0.0 { -n } else { n };
-    let key = nf.dot(l.light_cam).max(0.0);
-    let s = k * (0.25 + 0.45 * cos + 0.3 * key);
-    (
-        cos,
-        [
-            table(color[0] * s),
-            table(color[1] * s),
-            table(color[2] * s),
-        ],
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::util::rng::Rng;
     use rapier3d::math::Rotation;
+
+    /// The per-pixel formulation the lanes reproduce bit for bit: (|cos|, colour) of one ray with
+    /// direction `d` (z = 1) that hit at `t` with camera-frame normal `n` (`None`: a miss).
+    fn reference(
+        l: &Lighting,
+        d: Vector,
+        hit: Option<(f32, Vector, [f32; 3], bool)>,
+    ) -> (f32, [u8; 3]) {
+        let table = |c: f32| {
+            let i = (c.clamp(0.0, 1.0) * 1024.0) as i32 as usize;
+            ((i as f32 / 1024.0).sqrt() * 255.0 + 0.5) as u8
+        };
+        let Some((t, n, color, checker)) = hit else {
+            let up = (d.normalize().dot(l.up_cam) * 0.5 + 0.5).clamp(0.0, 1.0);
+            return (
+                0.0,
+                [
+                    table(0.35 + 0.2 * up),
+                    table(0.37 + 0.2 * up),
+                    table(0.4 + 0.25 * up),
+                ],
+            );
+        };
+        let cos = (n.dot(d) * (d.length_squared()).sqrt().recip()).abs();
+        let mut k = 1.0;
+        if checker {
+            let p = l.cam_origin + l.cam_rot * (d * t);
+            let (a, b) = ((p.x * 4.0).floor() as i64, (p.y * 4.0).floor() as i64);
+            k = if (a + b) & 1 == 0 { 1.0 } else { 0.82 };
+        }
+        let nf = if n.dot(d) > 0.0 { -n } else { n };
+        let key = nf.dot(l.light_cam).max(0.0);
+        let s = k * (0.25 + 0.45 * cos + 0.3 * key);
+        (
+            cos,
+            [
+                table(color[0] * s),
+                table(color[1] * s),
+                table(color[2] * s),
+            ],
+        )
+    }
 
     /// Every lane matches the per-pixel formulation bit for bit: hits and misses, checkered and
     /// plain, normals facing towards and away from the camera, colours that saturate, checker
