@@ -62,14 +62,22 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// Keeps freed heap memory for reuse instead of returning it to the kernel (glibc only; a no-op
-/// elsewhere, and when the user set any `MALLOC_*_` variable). With glibc's defaults every block
-/// above 128 KiB is its own `mmap`, handed back on free, and a trimmed heap regrows, so the
-/// next buffer of the same size page-faults its memory in again and the kernel zeroes it. The
-/// sensing and recording loops allocate and free 0.1-1 MB buffers every tick, a training step
-/// tensors of a few MB: measured, `idp3 demos --rounds 4` went from 16.3 to 15.1 CPU seconds and
-/// cpu-profile iDP3 training 6-14 % faster (`clear_page`, page faults and `memset` had been
-/// about 8 % of its step in `perf`); see issue 16's notes. Returns the settings glibc refused
-/// (none with these values).
+/// elsewhere, and when the user set any `MALLOC_*_` variable). With glibc's defaults a block
+/// above its mmap threshold (128 KiB, rising to at most 32 MiB) is its own `mmap`, unmapped on
+/// free; each worker thread allocates from its own arena, whose 64 MiB heaps are unmapped when
+/// they empty; and a trimmed heap regrows. Every one of these makes the next buffer of the same
+/// size page-fault its memory in again, zeroed by the kernel, every training step. So: no
+/// per-block mappings, one arena (so the tensors that rayon's workers allocate come from the one
+/// heap too), and no trimming below 1 GiB of free top.
+///
+/// Measured (issue 16's notes): `idp3 demos --rounds 4` 16.3 to 15.1 CPU seconds and cpu-profile
+/// iDP3 training 6-14 % faster with the threshold alone; the mappings and the arenas were left,
+/// and at 4096 points (tensors of 67 MB) the kernel's page-fault handling still took 38 % of a
+/// training step (`perf`): 2.04 s per step with 39 s of system time in a 21-step run, 1.28 s
+/// and 5.5 s with these settings, the same losses bit for bit, peak RSS 4.49 to 4.76 GB; at
+/// 8192 points 4.35 to 2.74 s per step. One arena serialises allocations across threads; a
+/// training step makes a few hundred, so that is not measurable on 2 cores (unmeasured on
+/// many). Returns the settings glibc refused (none with these values).
 pub fn keep_freed_memory() -> Vec<&'static str> {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -81,11 +89,14 @@ pub fn keep_freed_memory() -> Vec<&'static str> {
             return Vec::new();
         }
         let settings = [
-            // Allocations below this come from the heap, not their own mapping: glibc's largest
-            // accepted value on 64-bit (half its 64 MiB heap size; it refuses more).
-            ("M_MMAP_THRESHOLD", libc::M_MMAP_THRESHOLD, 32 << 20),
-            // Free memory at the heap's top goes back to the kernel only beyond this...
-            ("M_TRIM_THRESHOLD", libc::M_TRIM_THRESHOLD, 256 << 20),
+            // Every allocation comes from the heap, none from a mapping of its own (were the
+            // heap unable to grow, glibc still maps memory for it).
+            ("M_MMAP_MAX", libc::M_MMAP_MAX, 0),
+            // One arena: the main heap, which grows without the 64 MiB limit of the others.
+            ("M_ARENA_MAX", libc::M_ARENA_MAX, 1),
+            // Free memory at the heap's top goes back to the kernel only beyond this (a training
+            // step frees its whole working set at once)...
+            ("M_TRIM_THRESHOLD", libc::M_TRIM_THRESHOLD, 1 << 30),
             // ...and the heap grows by this much more than asked, in one system call.
             ("M_TOP_PAD", libc::M_TOP_PAD, 256 << 20),
         ];
@@ -175,4 +186,27 @@ pub fn with_threads<R: Send>(
         .build()
         .map_err(|source| ThreadPoolError::Start { threads, source })?;
     Ok(pool.install(work))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// glibc refuses out-of-range values (an mmap threshold above 32 MiB, say) by returning 0;
+    /// every setting must be taken, or the page-fault churn it prevents comes back silently.
+    #[test]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn glibc_takes_every_allocator_setting() {
+        let user_tuned = std::env::vars_os().any(|(k, _)| {
+            let k = k.to_string_lossy();
+            k.starts_with("MALLOC_") && k.ends_with('_')
+        });
+        if user_tuned {
+            return; // The user's own settings win, and nothing is applied.
+        }
+        assert_eq!(keep_freed_memory(), Vec::<&str>::new());
+        // The process still allocates and frees large blocks after the change.
+        let block = vec![1u8; 80 << 20];
+        assert_eq!(block.iter().map(|&b| b as usize).sum::<usize>(), 80 << 20);
+    }
 }
