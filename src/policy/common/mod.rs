@@ -4,9 +4,10 @@
 //!   EMA schedules. `diffusion`: the training noise, the loss and the one DDIM sampling loop on
 //!   the U-Net, seeded initialisation, the executed part of a chunk.
 //! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
-//!   path re-lays out the weights on every call). `norm`, `conv2d`, `bias_relu`: layer and group
-//!   norm, DP's 2-D convolutions, and the point encoder's bias, per-cloud shift and ReLU, as one
-//!   fused autodiff node each on the CPU backend; `specialize`:
+//!   path re-lays out the weights on every call). `norm`, `conv2d`, `bias_relu`, `max_pool`: layer
+//!   and group norm, DP's 2-D convolutions, the point encoder's bias, per-cloud shift and ReLU,
+//!   and its max over each cloud's points, as one fused autodiff node each on the CPU backend;
+//!   `specialize`:
 //!   how those kernels recognise the CPU backend inside generic code.
 //! - `normalizer`: per-dimension min-max. `sampler`: training windows with padding. `history`:
 //!   the observation history a policy conditions on. `ema`: the weight average that is evaluated
@@ -21,6 +22,7 @@ pub mod conv2d;
 pub mod diffusion;
 pub mod ema;
 pub mod history;
+pub mod max_pool;
 pub mod norm;
 pub mod normalizer;
 pub mod sampler;

@@ -9,6 +9,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
 use crate::policy::common::bias_relu::bias_relu;
+use crate::policy::common::max_pool::max_over_groups;
 use crate::policy::common::norm::{layer_norm, layer_norm_relu};
 
 /// `linear` applied to the concatenation of `parts` along the last axis and max-pooled over each
@@ -68,10 +69,11 @@ fn points_as_rows<B: Backend>(points: Tensor<B, 3>) -> Tensor<B, 2> {
     points.reshape([b * n, c])
 }
 
-/// `[batch * n, c]` per-point features -> `[batch, c]`, the max over each cloud's points.
+/// `[batch * n, c]` per-point features -> `[batch, c]`, the max over each cloud's points (one
+/// fused pass each way on the CPU backends, burn's result bit for bit: `max_pool`).
 fn max_over_points<B: Backend>(y: Tensor<B, 2>, batch: usize, n: usize) -> Tensor<B, 2> {
-    let c = y.dims()[1];
-    y.reshape([batch, n, c]).max_dim(1).reshape([batch, c])
+    debug_assert_eq!(y.dims()[0], batch * n);
+    max_over_groups(y, batch)
 }
 
 /// iDP3's multi-stage ("pyramid") point encoder: per-point linear layers (the reference's 1x1
