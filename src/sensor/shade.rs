@@ -127,6 +127,12 @@ pub fn shade_tile(l: &Lighting, px: &TileLanes, out: &mut TileShade, colour: boo
         let inv_len = f32x8::ONE / ((dx * dx + dy * dy) + f32x8::ONE).sqrt();
         let n_dot_d = (nx * dx + ny * dy) + nz;
         let cos = (n_dot_d * inv_len).abs();
+        let hit = load(&px.hit, j).simd_gt(f32x8::ZERO);
+        out.cos[j * 8..][..8].copy_from_slice(hit.select(cos, f32x8::ZERO).as_array());
+        if !colour {
+            // Depth-only frames need the cosine alone (the noise model's grazing-angle term).
+            continue;
+        }
         // The normal turned to face the camera, against the key light: -(n.l) when it faced away.
         let n_dot_l = (nx * s(lc.x) + ny * s(lc.y)) + nz * s(lc.z);
         let key = n_dot_d
@@ -145,14 +151,10 @@ pub fn shade_tile(l: &Lighting, px: &TileLanes, out: &mut TileShade, colour: boo
         // A miss: the normalised direction against the world's up.
         let d_up = ((dx * inv_len) * s(up.x) + (dy * inv_len) * s(up.y)) + inv_len * s(up.z);
         let sky = (d_up * s(0.5) + s(0.5)).max(f32x8::ZERO).min(f32x8::ONE);
-        let hit = load(&px.hit, j).simd_gt(f32x8::ZERO);
-        out.cos[j * 8..][..8].copy_from_slice(hit.select(cos, f32x8::ZERO).as_array());
-        if colour {
-            for (c, &(base, gain)) in SKY.iter().enumerate() {
-                let lit = load(&px.albedo[c], j) * shade;
-                let v = hit.select(lit, s(base) + s(gain) * sky);
-                out.rgb[c][j * 8..][..8].copy_from_slice(&gamma(v));
-            }
+        for (c, &(base, gain)) in SKY.iter().enumerate() {
+            let lit = load(&px.albedo[c], j) * shade;
+            let v = hit.select(lit, s(base) + s(gain) * sky);
+            out.rgb[c][j * 8..][..8].copy_from_slice(&gamma(v));
         }
     }
 }
