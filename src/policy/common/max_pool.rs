@@ -38,7 +38,9 @@ const TASK_ROWS: usize = 1024;
 /// `[groups, c]`. `groups` must divide the rows (the caller's clouds of `n` points each).
 pub fn max_over_groups<B: Backend>(y: Tensor<B, 2>, groups: usize) -> Tensor<B, 2> {
     let [rows, c] = y.dims();
-    let fused = y.dtype() == DType::F32 && groups > 0 && rows > 0 && rows.is_multiple_of(groups);
+    // (Zero channels or rows go to burn: the kernel's row chunks must not be empty.)
+    let fused =
+        y.dtype() == DType::F32 && c > 0 && groups > 0 && rows > 0 && rows.is_multiple_of(groups);
     if fused && is::<B, CpuAutodiff>() {
         let out = tracked(primitive::<CpuAutodiff, _, 2>(y), groups);
         return tensor::<CpuAutodiff, _, 2>(out);
