@@ -180,6 +180,14 @@ fn bad_observations_are_named() {
     let e = bad.validate().unwrap_err();
     assert_eq!((e.field.as_str(), e.value.as_str()), ("horizon", "14"));
     assert!(e.reason.contains("divisible by 4"), "{e}");
+    let mut empty = cfg.clone();
+    empty.encoder_hidden = 0;
+    let e = empty.validate().unwrap_err();
+    assert_eq!(
+        (e.field.as_str(), e.value.as_str()),
+        ("encoder_hidden", "0")
+    );
+    assert!(e.reason.contains("at least 1"), "{e}");
 }
 
 struct First(Option<f32>);

@@ -117,6 +117,19 @@ impl Idp3Config {
     pub fn validate(&self) -> Result<(), InvalidConfig> {
         self.chunk()
             .validate(&self.down_dims, self.n_groups, self.train_timesteps)?;
+        // Zero widths, stages or points build empty layers and clouds (and panic in the encoder).
+        for (field, value) in [
+            ("num_points", self.num_points),
+            ("encoder_hidden", self.encoder_hidden),
+            ("encoder_out", self.encoder_out),
+            ("encoder_stages", self.encoder_stages),
+            ("state_hidden", self.state_hidden),
+            ("state_out", self.state_out),
+        ] {
+            if value == 0 {
+                return Err(InvalidConfig::new(field, value, "must be at least 1"));
+            }
+        }
         if !self.encoder_hidden.is_multiple_of(self.n_groups) {
             return Err(InvalidConfig::new(
                 "encoder_hidden",
