@@ -81,11 +81,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 pub fn keep_freed_memory() -> Vec<&'static str> {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        let user_tuned = std::env::vars_os().any(|(k, _)| {
-            k.to_str()
-                .is_some_and(|k| k.starts_with("MALLOC_") && k.ends_with('_'))
-        });
-        if user_tuned {
+        if user_tuned_malloc() {
             return Vec::new();
         }
         let settings = [
@@ -109,6 +105,16 @@ pub fn keep_freed_memory() -> Vec<&'static str> {
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     Vec::new()
+}
+
+/// Whether the user set any of glibc's `MALLOC_*_` tunables (then theirs win over
+/// [`keep_freed_memory`]'s).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn user_tuned_malloc() -> bool {
+    std::env::vars_os().any(|(k, _)| {
+        k.to_str()
+            .is_some_and(|k| k.starts_with("MALLOC_") && k.ends_with('_'))
+    })
 }
 
 /// Returns free heap memory to the kernel, also the pages inside the heap that the trim threshold
@@ -197,11 +203,7 @@ mod tests {
     #[test]
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     fn glibc_takes_every_allocator_setting() {
-        let user_tuned = std::env::vars_os().any(|(k, _)| {
-            let k = k.to_string_lossy();
-            k.starts_with("MALLOC_") && k.ends_with('_')
-        });
-        if user_tuned {
+        if user_tuned_malloc() {
             return; // The user's own settings win, and nothing is applied.
         }
         assert_eq!(keep_freed_memory(), Vec::<&str>::new());
