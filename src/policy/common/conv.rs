@@ -85,15 +85,52 @@ pub fn conv1d<B: Backend>(conv: &Conv1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
 
 /// [`conv1d`] of the channel-concatenation of `parts` (all `[batch, c_i, length]`), without
 /// materialising it: the parts' unfolded rows are stacked, which is the same matrix.
+/// On the CPU backends the whole convolution is one fused autodiff node (`conv1d`, the same
+/// numbers bit for bit); elsewhere it is composed from burn's operations.
 pub fn conv1d_concat<B: Backend>(conv: &Conv1d<B>, parts: Vec<Tensor<B, 3>>) -> Tensor<B, 3> {
-    let pad = match &conv.padding {
-        PaddingConfig1d::Explicit(left, right) if conv.dilation == 1 && conv.groups == 1 => {
-            (*left, *right)
-        }
-        PaddingConfig1d::Valid if conv.dilation == 1 && conv.groups == 1 => (0, 0),
-        // `Same` padding (it depends on the length), dilation and groups: burn's own path.
-        _ => return conv.forward(concat_channels(parts)),
+    let Some(pad) = gemm_padding(conv) else {
+        return conv.forward(concat_channels(parts));
     };
+    #[cfg(test)]
+    if tests::COMPOSED_ONLY.get() {
+        return composed(conv, parts, pad);
+    }
+    match super::conv1d::fused(conv, parts, pad, TRANSPOSED_MIN_COLUMNS) {
+        Ok(y) => y,
+        Err(parts) => composed(conv, parts, pad),
+    }
+}
+
+/// [`conv1d_concat`] from burn's generic operations only, on every backend (the fused node's
+/// reference in its tests).
+pub fn conv1d_concat_composed<B: Backend>(
+    conv: &Conv1d<B>,
+    parts: Vec<Tensor<B, 3>>,
+) -> Tensor<B, 3> {
+    match gemm_padding(conv) {
+        Some(pad) => composed(conv, parts, pad),
+        None => conv.forward(concat_channels(parts)),
+    }
+}
+
+/// The left and right padding of a convolution the GEMM path covers: explicit or valid
+/// padding, dilation 1, one group. `Same` padding (it depends on the length), dilation and
+/// groups go to burn's own forward.
+fn gemm_padding<B: Backend>(conv: &Conv1d<B>) -> Option<(usize, usize)> {
+    match &conv.padding {
+        PaddingConfig1d::Explicit(left, right) if conv.dilation == 1 && conv.groups == 1 => {
+            Some((*left, *right))
+        }
+        PaddingConfig1d::Valid if conv.dilation == 1 && conv.groups == 1 => Some((0, 0)),
+        _ => None,
+    }
+}
+
+fn composed<B: Backend>(
+    conv: &Conv1d<B>,
+    parts: Vec<Tensor<B, 3>>,
+    pad: (usize, usize),
+) -> Tensor<B, 3> {
     let [batch, _, length] = parts[0].dims();
     let weight = conv.weight.val();
     let [c_out, c_in, taps] = weight.dims();
@@ -210,13 +247,18 @@ pub fn conv_transpose1d<B: Backend>(conv: &ConvTranspose1d<B>, x: Tensor<B, 3>) 
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use burn::backend::{Autodiff, Flex};
     use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
     use burn::tensor::{Distribution, Tensor};
 
     type B = Flex;
+
+    thread_local! {
+        /// Makes [`conv1d_concat`] on this thread take the composed path (whole-network tests).
+        pub(crate) static COMPOSED_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    }
 
     fn max_abs_diff(a: Tensor<B, 3>, b: Tensor<B, 3>) -> f32 {
         assert_eq!(a.dims(), b.dims());

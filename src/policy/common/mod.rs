@@ -4,7 +4,8 @@
 //!   EMA schedules. `diffusion`: the training noise, the loss and the one DDIM sampling loop on
 //!   the U-Net, seeded initialisation, the executed part of a chunk.
 //! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
-//!   path re-lays out the weights on every call). `norm`, `conv2d`, `bias_relu`, `max_pool`: layer
+//!   path re-lays out the weights on every call); `conv1d`: those convolutions as one fused
+//!   autodiff node on the CPU backend. `norm`, `conv2d`, `bias_relu`, `max_pool`: layer
 //!   and group norm, DP's 2-D convolutions, the point encoder's bias, per-cloud shift and ReLU,
 //!   and its max over each cloud's points, as one fused autodiff node each on the CPU backend;
 //!   `specialize`:
@@ -18,6 +19,7 @@
 pub mod bias_relu;
 pub mod checkpoint;
 pub mod conv;
+pub mod conv1d;
 pub mod conv2d;
 pub mod diffusion;
 pub mod ema;
