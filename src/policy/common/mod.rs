@@ -5,9 +5,10 @@
 //!   the U-Net, seeded initialisation, the executed part of a chunk.
 //! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
 //!   path re-lays out the weights on every call); `conv1d`: those convolutions as one fused
-//!   autodiff node on the CPU backend. `norm`, `conv2d`, `bias_relu`, `max_pool`: layer
-//!   and group norm, DP's 2-D convolutions, the point encoder's bias, per-cloud shift and ReLU,
-//!   and its max over each cloud's points, as one fused autodiff node each on the CPU backend;
+//!   autodiff node on the CPU backend. `norm`, `conv2d`, `bias_relu`, `max_pool`, `mish`:
+//!   layer and group norm, DP's 2-D convolutions, the point encoder's bias, per-cloud shift and
+//!   ReLU, its max over each cloud's points, and the U-Net's activation, as one fused autodiff
+//!   node each on the CPU backend;
 //!   `specialize`:
 //!   how those kernels recognise the CPU backend inside generic code.
 //! - `normalizer`: per-dimension min-max. `sampler`: training windows with padding. `history`:
@@ -25,6 +26,7 @@ pub mod diffusion;
 pub mod ema;
 pub mod history;
 pub mod max_pool;
+pub mod mish;
 pub mod norm;
 pub mod normalizer;
 pub mod sampler;

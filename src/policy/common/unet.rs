@@ -5,10 +5,10 @@
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
-use burn::tensor::activation::mish;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
+use super::mish::mish;
 use super::{conv, norm};
 
 fn conv1x1<B: Backend>(cin: usize, cout: usize, device: &B::Device) -> Conv1d<B> {
