@@ -34,7 +34,9 @@ planned=$(wc -l < "$sweep/cells.jsonl")
   echo "# How these results were made"
   echo
   echo "- command: \`$command\`"
-  echo "- commit: $(git -C "$root" rev-parse HEAD)"
+  # The source of the binary that ran the cells: IDP3_COMMIT when a pinned binary is older
+  # than the checkout (tools/run_cells.sh passes it through), else the checkout's HEAD.
+  echo "- commit: ${IDP3_COMMIT:-$(git -C "$root" rev-parse HEAD)}"
   echo "- machine: $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) cores"
   echo "- published: $(date -u +%Y-%m-%dT%H:%MZ), $finished of $planned cells finished"
   [ -n "$wall" ] && echo "- wall time so far: $wall"

@@ -7,7 +7,8 @@
 #   tools/run_cells.sh SWEEP_DIR NAME "COMMAND" INDEX...
 #
 # IDP3 names the binary (default target/release/idp3; pin a copy so rebuilds do not change a
-# table halfway); WALL_FILE, if set, is a file whose text goes into RUN.md as the wall time.
+# table halfway) and IDP3_COMMIT the commit it was built from (RUN.md's commit; default the
+# checkout's HEAD); WALL_FILE, if set, is a file whose text goes into RUN.md as the wall time.
 # To resume a committed table on a fresh clone: `cp -r results/NAME DIR`, then run this on DIR
 # with the same indices (finished cells are kept; the stages the rest need are recomputed).
 set -uo pipefail
