@@ -210,31 +210,52 @@ impl Phases {
 
 /// `[c_in * kh * kw, batch * oh * ow]`: row `(c, i, j)` holds, for every output pixel, the input
 /// pixel kernel tap `(i, j)` of channel `c` reads (zero in the padding).
+///
+/// Every element is written once, the padding's zeros included, into uninitialised memory: a
+/// zero-filled matrix then overwritten was one more pass over it, 3 % of a DP training step
+/// (`memset` under `unfold`, `perf`; the first layer's matrix is 80 MB at batch 32).
 fn unfold(x: &[f32], g: &Geometry) -> Vec<f32> {
     let n = g.columns();
     let phases = Phases::new(g);
     let x = phases.split(x, g.w);
-    let mut cols = vec![0.0f32; g.taps() * n];
-    cols.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
-        let (c, i, j) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
-        let (lo, hi) = g.valid_columns(j);
-        if lo == hi {
-            return;
-        }
-        let run = phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo);
-        for b in 0..g.batch {
-            let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
-            for o in 0..g.oh {
-                let Some(ih) = g.input_row(o, i) else {
-                    continue;
-                };
-                let src = &plane[ih * g.w..][..g.w];
-                let dst = &mut row[(b * g.oh + o) * g.ow..][..g.ow];
-                dst[lo..hi].copy_from_slice(&src[run.clone()]);
+    let len = g.taps() * n;
+    let mut cols: Vec<f32> = Vec::with_capacity(len);
+    cols.spare_capacity_mut()[..len]
+        .par_chunks_mut(n)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let (c, i, j) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
+            let (lo, hi) = g.valid_columns(j);
+            // (`lo < hi` means output `lo` reads inside the image, so the start is not negative.)
+            let run = (lo < hi).then(|| phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo));
+            for b in 0..g.batch {
+                let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
+                for o in 0..g.oh {
+                    let dst = &mut row[(b * g.oh + o) * g.ow..][..g.ow];
+                    match (g.input_row(o, i), &run) {
+                        (Some(ih), Some(run)) => {
+                            let src = &plane[ih * g.w..][..g.w][run.clone()];
+                            write_zeros(&mut dst[..lo]);
+                            for (d, v) in dst[lo..hi].iter_mut().zip(src) {
+                                d.write(*v);
+                            }
+                            write_zeros(&mut dst[hi..]);
+                        }
+                        _ => write_zeros(dst),
+                    }
+                }
             }
-        }
-    });
+        });
+    // SAFETY: the loop above wrote all `len` elements: each of the `taps` rows is `batch * oh`
+    // runs of `ow` outputs, and every run is written whole (zeros where the tap reads padding).
+    unsafe { cols.set_len(len) };
     cols
+}
+
+fn write_zeros(dst: &mut [std::mem::MaybeUninit<f32>]) {
+    for d in dst {
+        d.write(0.0);
+    }
 }
 
 /// The adjoint of [`unfold`]: each input pixel summed over the taps that read it. One task per
