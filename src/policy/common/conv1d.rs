@@ -407,11 +407,10 @@ fn tracked<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::super::conv::{conv1d_concat, conv1d_concat_composed};
-    use super::super::specialize::testing::{on_threads, random};
+    use super::super::specialize::testing::{bits, on_threads, random};
     use super::*;
     use burn::nn::conv::Conv1dConfig;
     use burn::nn::PaddingConfig1d;
-    use burn::tensor::TensorData;
 
     type Ad = CpuAutodiff;
 
@@ -428,14 +427,6 @@ mod tests {
             .with_stride(stride)
             .with_padding(PaddingConfig1d::Explicit(pad.0, pad.1))
             .init(&Default::default())
-    }
-
-    fn bits(t: TensorData) -> Vec<u32> {
-        t.to_vec::<f32>()
-            .unwrap()
-            .iter()
-            .map(|v| v.to_bits())
-            .collect()
     }
 
     /// Output and every gradient (parts, weight, bias) of `f` on parts of the given widths.

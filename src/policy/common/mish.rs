@@ -131,19 +131,11 @@ fn tracked(x: FloatTensor<CpuAutodiff>) -> FloatTensor<CpuAutodiff> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::specialize::testing::{on_threads, random};
+    use super::super::specialize::testing::{bits, on_threads, random};
     use super::*;
     use burn::tensor::TensorData;
 
     type Ad = CpuAutodiff;
-
-    fn bits(t: TensorData) -> Vec<u32> {
-        t.to_vec::<f32>()
-            .unwrap()
-            .iter()
-            .map(|v| v.to_bits())
-            .collect()
-    }
 
     /// Output and input gradient of `f` on `x`, the loss a fixed random weighting of the output.
     fn run(f: fn(Tensor<Ad, 3>) -> Tensor<Ad, 3>, x: Tensor<Flex, 3>) -> (Vec<u32>, Vec<u32>) {

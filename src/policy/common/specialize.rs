@@ -45,8 +45,8 @@ pub fn flex_tensor(values: Vec<f32>, shape: impl Into<Shape>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape.into()))
 }
 
-/// What the fused kernels' tests share: seeded inputs, the largest difference, a pool of N
-/// threads.
+/// What the fused kernels' tests share: seeded inputs, exact bits, the largest difference, a
+/// pool of N threads.
 #[cfg(test)]
 pub(crate) mod testing {
     use burn::tensor::backend::Backend;
@@ -66,6 +66,16 @@ pub(crate) mod testing {
             .map(|_| (mean + std * rng.normal()) as f32)
             .collect();
         Tensor::from_data(TensorData::new(values, shape), &Default::default())
+    }
+
+    /// The bit patterns of f32 values, for comparisons that must be exact (signed zeros and
+    /// NaNs included).
+    pub fn bits(t: TensorData) -> Vec<u32> {
+        t.to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect()
     }
 
     pub fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> f32 {
