@@ -199,7 +199,23 @@ fn contiguous_batch_major<B: Backend>(x: Tensor<B, 3>) -> Tensor<B, 3> {
 /// tap `k` of input `l` lands on full-output position `l * stride + k`, which is phase
 /// `k % stride` at row `l + k / stride`. Each phase is a sum of shifted tap rows; interleaving the
 /// phases and cropping the padding gives burn's (and PyTorch's) output.
+/// On the CPU backends it is one fused autodiff node (`conv_transpose1d`, the same numbers bit
+/// for bit).
 pub fn conv_transpose1d<B: Backend>(conv: &ConvTranspose1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
+    if conv.dilation != 1 || conv.groups != 1 || conv.padding_out != 0 {
+        return conv.forward(x);
+    }
+    match super::conv_transpose1d::fused(conv, x) {
+        Ok(y) => y,
+        Err(x) => conv_transpose1d_composed(conv, x),
+    }
+}
+
+/// [`conv_transpose1d`] from burn's generic operations only (the fused node's reference).
+pub fn conv_transpose1d_composed<B: Backend>(
+    conv: &ConvTranspose1d<B>,
+    x: Tensor<B, 3>,
+) -> Tensor<B, 3> {
     if conv.dilation != 1 || conv.groups != 1 || conv.padding_out != 0 {
         return conv.forward(x);
     }

@@ -4,8 +4,8 @@
 //!   EMA schedules. `diffusion`: the training noise, the loss and the one DDIM sampling loop on
 //!   the U-Net, seeded initialisation, the executed part of a chunk.
 //! - `unet`, `conv`: the conditional 1-D U-Net, its convolutions as one GEMM each (burn's CPU
-//!   path re-lays out the weights on every call); `conv1d`: those convolutions as one fused
-//!   autodiff node on the CPU backend. `norm`, `conv2d`, `bias_relu`, `max_pool`, `mish`:
+//!   path re-lays out the weights on every call); `conv1d`, `conv_transpose1d`: those convolutions
+//!   as one fused autodiff node each on the CPU backend. `norm`, `conv2d`, `bias_relu`, `max_pool`, `mish`:
 //!   layer and group norm, DP's 2-D convolutions, the point encoder's bias, per-cloud shift and
 //!   ReLU, its max over each cloud's points, and the U-Net's activation, as one fused autodiff
 //!   node each on the CPU backend;
@@ -22,6 +22,7 @@ pub mod checkpoint;
 pub mod conv;
 pub mod conv1d;
 pub mod conv2d;
+pub mod conv_transpose1d;
 pub mod diffusion;
 pub mod ema;
 pub mod history;
