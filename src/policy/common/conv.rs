@@ -202,12 +202,12 @@ fn contiguous_batch_major<B: Backend>(x: Tensor<B, 3>) -> Tensor<B, 3> {
 /// On the CPU backends it is one fused autodiff node (`conv_transpose1d`, the same numbers bit
 /// for bit).
 pub fn conv_transpose1d<B: Backend>(conv: &ConvTranspose1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
-    if conv.dilation != 1 || conv.groups != 1 || conv.padding_out != 0 {
+    if !transposed_gemm_covers(conv) {
         return conv.forward(x);
     }
     match super::conv_transpose1d::fused(conv, x) {
         Ok(y) => y,
-        Err(x) => conv_transpose1d_composed(conv, x),
+        Err(x) => transposed_composed(conv, x),
     }
 }
 
@@ -216,9 +216,19 @@ pub fn conv_transpose1d_composed<B: Backend>(
     conv: &ConvTranspose1d<B>,
     x: Tensor<B, 3>,
 ) -> Tensor<B, 3> {
-    if conv.dilation != 1 || conv.groups != 1 || conv.padding_out != 0 {
+    if !transposed_gemm_covers(conv) {
         return conv.forward(x);
     }
+    transposed_composed(conv, x)
+}
+
+/// Whether the GEMM path covers a transposed convolution: one group, dilation 1, no output
+/// padding (anything else goes to burn's own forward).
+fn transposed_gemm_covers<B: Backend>(conv: &ConvTranspose1d<B>) -> bool {
+    conv.dilation == 1 && conv.groups == 1 && conv.padding_out == 0
+}
+
+fn transposed_composed<B: Backend>(conv: &ConvTranspose1d<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
     let [batch, c_in, length] = x.dims();
     let weight = conv.weight.val();
     let [_, c_out, taps] = weight.dims();

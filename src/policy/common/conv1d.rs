@@ -133,11 +133,10 @@ pub(super) fn fused<B: Backend>(
         .collect();
     all.push(primitive::<CpuAutodiff, _, 3>(weight));
     all.extend(bias.map(primitive::<CpuAutodiff, _, 1>));
-    let has_bias = conv.bias.is_some();
     let y = match inputs {
-        2 => tracked::<2>(array(all), g, has_bias),
-        3 => tracked::<3>(array(all), g, has_bias),
-        _ => tracked::<4>(array(all), g, has_bias),
+        2 => tracked::<2>(array(all), g),
+        3 => tracked::<3>(array(all), g),
+        _ => tracked::<4>(array(all), g),
     };
     Ok(tensor::<CpuAutodiff, _, 3>(y))
 }
@@ -321,12 +320,13 @@ fn product_gradient(dy: &FlexTensor, g: &Geometry) -> FlexTensor {
     }
 }
 
-/// The autodiff node: the unfolded input, the weights and the sizes.
+/// The autodiff node: the unfolded input, the weights and the sizes. Its parents are the parts,
+/// the weight and, when the layer has one, the bias.
 #[derive(Debug)]
 struct Conv1dBackward;
 
 impl<const N: usize> Backward<Flex, N> for Conv1dBackward {
-    type State = (FlexTensor, FlexTensor, Geometry, bool);
+    type State = (FlexTensor, FlexTensor, Geometry);
 
     fn backward(
         self,
@@ -335,11 +335,11 @@ impl<const N: usize> Backward<Flex, N> for Conv1dBackward {
         _checkpointer: &mut Checkpointer,
     ) {
         let dy = grads.consume::<Flex>(&ops.node);
-        let (cols, w, g, has_bias) = ops.state;
+        let (cols, w, g) = ops.state;
         let parts = g.parts.len();
         let dp = product_gradient(&dy, &g);
         let wm = weight_matrix(&w, &g);
-        if let Some(node) = has_bias.then(|| ops.parents[parts + 1].clone()).flatten() {
+        if let Some(Some(node)) = ops.parents.get(parts + 1) {
             let db = <Flex as FloatTensorOps<Flex>>::float_sum_dim(
                 dp.clone(),
                 usize::from(!g.transposed),
@@ -379,11 +379,10 @@ impl<const N: usize> Backward<Flex, N> for Conv1dBackward {
     }
 }
 
-/// `inputs`: the parts, the weight and (if `has_bias`) the bias.
+/// `inputs`: the parts, the weight and, if the layer has one, the bias.
 fn tracked<const N: usize>(
     inputs: [FloatTensor<CpuAutodiff>; N],
     g: Geometry,
-    has_bias: bool,
 ) -> FloatTensor<CpuAutodiff> {
     let parts = g.parts.len();
     let xs: Vec<FlexTensor> = inputs[..parts]
@@ -391,7 +390,7 @@ fn tracked<const N: usize>(
         .map(|t| t.primitive.clone())
         .collect();
     let w = inputs[parts].primitive.clone();
-    let bias = has_bias.then(|| inputs[parts + 1].primitive.clone());
+    let bias = inputs.get(parts + 1).map(|t| t.primitive.clone());
     let (y, cols) = forward(&xs, &w, bias.as_ref(), &g);
     let nodes = inputs.each_ref().map(|t| t.node.clone());
     match Conv1dBackward
@@ -399,7 +398,7 @@ fn tracked<const N: usize>(
         .compute_bound()
         .stateful()
     {
-        OpsKind::Tracked(prep) => prep.finish((cols, w, g, has_bias), y),
+        OpsKind::Tracked(prep) => prep.finish((cols, w, g), y),
         OpsKind::UnTracked(prep) => prep.finish(y),
     }
 }

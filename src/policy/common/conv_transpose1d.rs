@@ -56,7 +56,8 @@ impl Geometry {
 }
 
 /// `conv`'s forward on `x` (`[batch, c_in, length]`) as one node on the CPU backends for f32;
-/// otherwise `x` comes back. The caller has checked dilation 1, one group, no output padding.
+/// otherwise `x` comes back. The caller has checked that the GEMM path covers `conv`
+/// (`conv::transposed_gemm_covers`).
 pub(super) fn fused<B: Backend>(
     conv: &ConvTranspose1d<B>,
     x: Tensor<B, 3>,
@@ -182,14 +183,12 @@ impl<const N: usize> Backward<Flex, N> for ConvTranspose1dBackward {
     ) {
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
         let (xm, w, g) = ops.state;
-        if N == 3 {
-            if let Some(node) = &ops.parents[2] {
-                // burn's broadcast backward of `out + bias[c_out, 1, 1]` on `[c_out, b, out]`.
-                let view = dy.transpose(0, 1);
-                let db = <Flex as FloatTensorOps<Flex>>::float_sum_dim(view, 1);
-                let db = <Flex as FloatTensorOps<Flex>>::float_sum_dim(db, 2);
-                grads.register::<Flex>(node.id, db.reshape(Shape::from(vec![g.c_out])));
-            }
+        if let Some(Some(node)) = ops.parents.get(2) {
+            // burn's broadcast backward of `out + bias[c_out, 1, 1]` on `[c_out, b, out]`.
+            let view = dy.transpose(0, 1);
+            let db = <Flex as FloatTensorOps<Flex>>::float_sum_dim(view, 1);
+            let db = <Flex as FloatTensorOps<Flex>>::float_sum_dim(db, 2);
+            grads.register::<Flex>(node.id, db.reshape(Shape::from(vec![g.c_out])));
         }
         let (node_x, node_w) = (&ops.parents[0], &ops.parents[1]);
         if node_x.is_none() && node_w.is_none() {
@@ -245,7 +244,7 @@ fn tracked<const N: usize>(
     inputs: [FloatTensor<CpuAutodiff>; N],
     g: Geometry,
 ) -> FloatTensor<CpuAutodiff> {
-    let bias = (N == 3).then(|| inputs[2].primitive.clone());
+    let bias = inputs.get(2).map(|t| t.primitive.clone());
     let w = inputs[1].primitive.clone();
     let (y, xm) = forward(&inputs[0].primitive, &w, bias.as_ref(), &g);
     let nodes = inputs.each_ref().map(|t| t.node.clone());

@@ -118,13 +118,15 @@ impl Backward<Flex, 1> for MishBackward {
 }
 
 fn tracked(x: FloatTensor<CpuAutodiff>) -> FloatTensor<CpuAutodiff> {
-    let (y, t) = forward(&x.primitive);
+    // Made contiguous once: the forward reads it and the backward keeps it.
+    let xs = x.primitive.to_contiguous();
+    let (y, t) = forward(&xs);
     match MishBackward
         .prepare::<NoCheckpointing>([x.node.clone()])
         .compute_bound()
         .stateful()
     {
-        OpsKind::Tracked(prep) => prep.finish((x.primitive.to_contiguous(), t), y),
+        OpsKind::Tracked(prep) => prep.finish((xs, t), y),
         OpsKind::UnTracked(prep) => prep.finish(y),
     }
 }
