@@ -6,24 +6,30 @@
 //! layers (3 to 128 channels) that gather, not the arithmetic, is most of the time (22 % of a DP
 //! training step's samples, against 13 % in the GEMM kernel). Its backward runs the weight
 //! gradient as a convolution with the output gradient as a huge kernel and the input gradient as
-//! a transposed convolution. Here, on `Flex` and `Autodiff<Flex>`, the input is unfolded once
-//! into a `[c_in * kh * kw, batch * oh * ow]` matrix (row by row: one kernel tap of one channel
-//! for every output pixel, a strided copy of input rows), and the three products are whole-batch
-//! GEMMs: `y = W cols`, `dW = dy colsᵀ`, `dcols = Wᵀ dy`, the last folded back onto the input
-//! (each input plane summed by one task, in a fixed order). The backward unfolds the input again
-//! rather than keeping the matrix (the first layer's is 80 MB at batch 32).
+//! a transposed convolution. Here, on `Flex` and `Autodiff<Flex>`, the input is unfolded into
+//! `[c_in * kh * kw, columns]` matrices (row by row: one kernel tap of one channel for a run of
+//! output pixels, a strided copy of input rows), and the three products are GEMMs on them:
+//! `y = W cols`, `dW = dy colsᵀ`, `dcols = Wᵀ dy`, the last folded back onto the input.
+//!
+//! The unfolding is done a block of output rows at a time, a block's matrix small enough to stay
+//! in cache while it is multiplied (and, backward, while its gradient is folded back). Unfolded
+//! whole, the batch's matrix went through memory on every pass (the stem's is 80 MB at batch 32),
+//! and the unfold and fold were 18 % of a DP training step. The batch is cut into a fixed number
+//! of tasks of whole images, run in parallel; sums run in an order fixed by the shapes alone, so
+//! results do not depend on the thread count.
 //!
 //! One group, dilation 1, explicit or valid padding and no bias, which is every convolution of
 //! the ResNet; anything else, and every other backend, runs burn's `Conv2d::forward`.
 
 use std::borrow::Cow;
+use std::ops::Range;
 
 use burn::backend::Flex;
 use burn::nn::conv::Conv2d;
 use burn::nn::PaddingConfig2d;
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::{FloatTensor, FloatTensorOps};
-use burn::tensor::{DType, Shape, Tensor};
+use burn::tensor::ops::FloatTensor;
+use burn::tensor::{DType, Tensor};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -111,11 +117,6 @@ impl Geometry {
     /// Output pixels of one image.
     fn pixels(&self) -> usize {
         self.oh * self.ow
-    }
-
-    /// Columns of the unfolded matrix: every output pixel of the batch.
-    fn columns(&self) -> usize {
-        self.batch * self.pixels()
     }
 
     /// Input row of output row `o` under kernel row `k`, if inside the image.
@@ -208,135 +209,348 @@ impl Phases {
     }
 }
 
-/// `[c_in * kh * kw, batch * oh * ow]`: row `(c, i, j)` holds, for every output pixel, the input
-/// pixel kernel tap `(i, j)` of channel `c` reads (zero in the padding).
-///
-/// Every element is written once, the padding's zeros included, into uninitialised memory: a
-/// zero-filled matrix then overwritten was one more pass over it, 3 % of a DP training step
-/// (`memset` under `unfold`, `perf`; the first layer's matrix is 80 MB at batch 32).
-fn unfold(x: &[f32], g: &Geometry) -> Vec<f32> {
-    let n = g.columns();
-    let phases = Phases::new(g);
-    let x = phases.split(x, g.w);
-    let len = g.taps() * n;
-    let mut cols: Vec<f32> = Vec::with_capacity(len);
-    cols.spare_capacity_mut()[..len]
-        .par_chunks_mut(n)
-        .enumerate()
-        .for_each(|(r, row)| {
-            let (c, i, j) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
-            let (lo, hi) = g.valid_columns(j);
-            // (`lo < hi` means output `lo` reads inside the image, so the start is not negative.)
-            let run = (lo < hi).then(|| phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo));
-            for b in 0..g.batch {
-                let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
-                for o in 0..g.oh {
-                    let dst = &mut row[(b * g.oh + o) * g.ow..][..g.ow];
-                    match (g.input_row(o, i), &run) {
-                        (Some(ih), Some(run)) => {
-                            let src = &plane[ih * g.w..][..g.w][run.clone()];
-                            write_zeros(&mut dst[..lo]);
-                            for (d, v) in dst[lo..hi].iter_mut().zip(src) {
-                                d.write(*v);
-                            }
-                            write_zeros(&mut dst[hi..]);
-                        }
-                        _ => write_zeros(dst),
-                    }
-                }
-            }
-        });
-    // SAFETY: the loop above wrote all `len` elements: each of the `taps` rows is `batch * oh`
-    // runs of `ow` outputs, and every run is written whole (zeros where the tap reads padding).
-    unsafe { cols.set_len(len) };
-    cols
-}
+/// Unfolded columns per block, at most (48 K floats, 192 KiB: inside the core's L2 cache beside
+/// the weights and the block's output). A block is a run of whole output rows.
+const BLOCK_FLOATS: usize = 48 * 1024;
 
-fn write_zeros(dst: &mut [std::mem::MaybeUninit<f32>]) {
-    for d in dst {
-        d.write(0.0);
+/// Columns per block, at least: narrower GEMMs (the deep stages' 3 x 3 maps under a wide
+/// kernel) spend more on packing the weights than on multiplying.
+const MIN_BLOCK_COLUMNS: usize = 256;
+
+/// The batch is cut into this many tasks of whole images, whatever the thread count: tasks run
+/// in parallel, and the weight gradient is the sum of the tasks' partial sums in task order, so
+/// results do not depend on the threads.
+const TASKS: usize = 8;
+
+impl Geometry {
+    /// Output rows over the batch (row `b * oh + o`).
+    fn rows(&self) -> usize {
+        self.batch * self.oh
+    }
+
+    /// Output rows per block.
+    fn block_rows(&self) -> usize {
+        let by_cache = BLOCK_FLOATS / (self.taps() * self.ow).max(1);
+        let by_width = MIN_BLOCK_COLUMNS.div_ceil(self.ow.max(1));
+        by_cache.max(by_width).clamp(1, self.rows().max(1))
+    }
+
+    /// Images per task.
+    fn task_images(&self) -> usize {
+        self.batch.div_ceil(TASKS).max(1)
+    }
+
+    /// The blocks (output-row ranges) of the task that starts at image `b0`, in order.
+    fn blocks(&self, b0: usize) -> impl Iterator<Item = Range<usize>> {
+        let end = ((b0 + self.task_images()).min(self.batch)) * self.oh;
+        let step = self.block_rows();
+        (b0 * self.oh..end)
+            .step_by(step)
+            .map(move |r| r..(r + step).min(end))
     }
 }
 
-/// The adjoint of [`unfold`]: each input pixel summed over the taps that read it. One task per
-/// input plane, taps in order, so the sums do not depend on the thread count.
-fn fold(cols: &[f32], g: &Geometry) -> Vec<f32> {
-    let n = g.columns();
-    let plane_len = g.h * g.w;
-    let phases = Phases::new(g);
-    let mut x = vec![0.0f32; g.batch * g.c_in * plane_len];
-    x.par_chunks_mut(plane_len)
-        .enumerate()
-        .for_each(|(bc, plane)| {
-            let (b, c) = (bc / g.c_in, bc % g.c_in);
-            for i in 0..g.kh {
-                for j in 0..g.kw {
-                    let (lo, hi) = g.valid_columns(j);
-                    if lo == hi {
-                        continue;
-                    }
-                    let run = phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo);
-                    let row = &cols[((c * g.kh + i) * g.kw + j) * n..][..n];
-                    for o in 0..g.oh {
-                        let Some(ih) = g.input_row(o, i) else {
-                            continue;
-                        };
-                        let src = &row[(b * g.oh + o) * g.ow..][lo..hi];
-                        let dst = &mut plane[ih * g.w..][run.clone()];
-                        for (d, s) in dst.iter_mut().zip(src) {
-                            *d += *s;
-                        }
-                    }
+/// Unfolds output rows `rows` into `cols` (`[taps, rows.len() * ow]`): row `(c, i, j)` holds,
+/// for every output pixel of those rows, the input pixel kernel tap `(i, j)` of channel `c` reads
+/// (zero in the padding). `x` is the batch's input, each row split into its stride phases.
+fn unfold_rows(x: &[f32], g: &Geometry, phases: &Phases, rows: Range<usize>, cols: &mut [f32]) {
+    let len = rows.len() * g.ow;
+    for (t, row) in cols.chunks_exact_mut(len).take(g.taps()).enumerate() {
+        let (c, i, j) = (t / (g.kh * g.kw), (t / g.kw) % g.kh, t % g.kw);
+        let (lo, hi) = g.valid_columns(j);
+        // (`lo < hi` means output `lo` reads inside the image, so the start is not negative.)
+        let run = (lo < hi).then(|| phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo));
+        for (dst, r) in row.chunks_exact_mut(g.ow).zip(rows.clone()) {
+            let (b, o) = (r / g.oh, r % g.oh);
+            match (g.input_row(o, i), &run) {
+                (Some(ih), Some(run)) => {
+                    let line = &x[((b * g.c_in + c) * g.h + ih) * g.w..][..g.w];
+                    dst[..lo].fill(0.0);
+                    dst[lo..hi].copy_from_slice(&line[run.clone()]);
+                    dst[hi..].fill(0.0);
                 }
+                _ => dst.fill(0.0),
             }
-        });
-    phases.merge(x, g.w)
+        }
+    }
 }
 
-/// `[c_out, batch * pixels]` (the GEMM's layout) <-> `[batch, c_out, pixels]` (NCHW).
-fn channels_to_batch_major(y: &[f32], g: &Geometry) -> Vec<f32> {
-    let p = g.pixels();
-    let mut out = vec![0.0f32; y.len()];
-    out.par_chunks_mut(p).enumerate().for_each(|(bo, dst)| {
-        let (b, o) = (bo / g.c_out, bo % g.c_out);
-        dst.copy_from_slice(&y[o * g.columns() + b * p..][..p]);
-    });
-    out
-}
-
-fn batch_to_channels_major(y: &[f32], g: &Geometry) -> Vec<f32> {
-    let p = g.pixels();
-    let mut out = vec![0.0f32; y.len()];
-    out.par_chunks_mut(g.columns())
-        .enumerate()
-        .for_each(|(o, dst)| {
-            for (b, d) in dst.chunks_exact_mut(p).enumerate() {
-                d.copy_from_slice(&y[(b * g.c_out + o) * p..][..p]);
+/// The adjoint of [`unfold_rows`]: adds each column of `cols` onto the input pixels it was read
+/// from, in `dx` (the task's images from `b0` on, stride-phase split like the input).
+fn fold_rows(
+    cols: &[f32],
+    g: &Geometry,
+    phases: &Phases,
+    rows: Range<usize>,
+    b0: usize,
+    dx: &mut [f32],
+) {
+    let len = rows.len() * g.ow;
+    for (t, row) in cols.chunks_exact(len).take(g.taps()).enumerate() {
+        let (c, i, j) = (t / (g.kh * g.kw), (t / g.kw) % g.kh, t % g.kw);
+        let (lo, hi) = g.valid_columns(j);
+        if lo == hi {
+            continue;
+        }
+        let run = phases.run(lo * g.stride[1] + j - g.pad[1], hi - lo);
+        for (src, r) in row.chunks_exact(g.ow).zip(rows.clone()) {
+            let (b, o) = (r / g.oh, r % g.oh);
+            let Some(ih) = g.input_row(o, i) else {
+                continue;
+            };
+            let line = &mut dx[(((b - b0) * g.c_in + c) * g.h + ih) * g.w..][..g.w];
+            for (d, s) in line[run.clone()].iter_mut().zip(&src[lo..hi]) {
+                *d += *s;
             }
-        });
-    out
+        }
+    }
 }
 
-fn matmul(a: FlexTensor, b: FlexTensor) -> FlexTensor {
-    <Flex as FloatTensorOps<Flex>>::float_matmul(a, b)
+/// Where output row `r`'s `ow` values of channel `ch` lie in the NCHW output of the task's
+/// images (from `b0` on).
+fn nchw_run(g: &Geometry, b0: usize, ch: usize, r: usize) -> Range<usize> {
+    let (b, o) = (r / g.oh, r % g.oh);
+    let at = ((b - b0) * g.c_out + ch) * g.pixels() + o * g.ow;
+    at..at + g.ow
 }
 
-fn weight_matrix(w: &FlexTensor, g: &Geometry) -> FlexTensor {
-    w.to_contiguous()
-        .reshape(Shape::from(vec![g.c_out, g.taps()]))
+/// Writes a block's `[c_out, rows.len() * ow]` matrix into the task's NCHW output.
+fn scatter_block(block: &[f32], g: &Geometry, rows: Range<usize>, b0: usize, nchw: &mut [f32]) {
+    let len = rows.len() * g.ow;
+    for (ch, line) in block.chunks_exact(len).take(g.c_out).enumerate() {
+        for (part, r) in line.chunks_exact(g.ow).zip(rows.clone()) {
+            nchw[nchw_run(g, b0, ch, r)].copy_from_slice(part);
+        }
+    }
 }
 
+/// The inverse of [`scatter_block`]: a block's matrix from the task's NCHW values.
+fn gather_block(nchw: &[f32], g: &Geometry, rows: Range<usize>, b0: usize, block: &mut [f32]) {
+    let len = rows.len() * g.ow;
+    for (ch, line) in block.chunks_exact_mut(len).take(g.c_out).enumerate() {
+        for (part, r) in line.chunks_exact_mut(g.ow).zip(rows.clone()) {
+            part.copy_from_slice(&nchw[nchw_run(g, b0, ch, r)]);
+        }
+    }
+}
+
+/// A matrix operand: its values and the strides of its rows and columns.
+#[derive(Clone, Copy)]
+struct Operand<'a> {
+    values: &'a [f32],
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl<'a> Operand<'a> {
+    fn row_major(values: &'a [f32], cols: usize) -> Self {
+        Self {
+            values,
+            row_stride: cols,
+            col_stride: 1,
+        }
+    }
+
+    fn transposed(self) -> Self {
+        Self {
+            row_stride: self.col_stride,
+            col_stride: self.row_stride,
+            ..self
+        }
+    }
+
+    /// Panics unless element `(rows - 1, cols - 1)` is inside the values.
+    fn check(&self, rows: usize, cols: usize) {
+        if rows > 0 && cols > 0 {
+            let last = (rows - 1) * self.row_stride + (cols - 1) * self.col_stride;
+            assert!(last < self.values.len(), "GEMM operand out of bounds");
+        }
+    }
+}
+
+/// `dst = a b` (`m x k` times `k x n`, `dst` row-major `m x n`), or `dst += a b` with
+/// `accumulate`; single-threaded (the convolution parallelises over its tasks).
+fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    a: Operand,
+    b: Operand,
+) {
+    assert!(dst.len() >= m * n, "GEMM output out of bounds");
+    a.check(m, k);
+    b.check(k, n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the checks above keep every element gemm reads (`a`: m x k, `b`: k x n, by their
+    // strides) and writes (`dst`: m x n, row-major) inside the slices; `dst` is borrowed mutably,
+    // so it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.values.as_ptr(),
+            a.col_stride as isize,
+            a.row_stride as isize,
+            b.values.as_ptr(),
+            b.col_stride as isize,
+            b.row_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// The buffers one task reuses across its blocks.
+struct Scratch {
+    cols: Vec<f32>,
+    block: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(g: &Geometry) -> Self {
+        let len = g.block_rows() * g.ow;
+        Self {
+            cols: vec![0.0; g.taps() * len],
+            block: vec![0.0; g.c_out.max(g.taps()) * len],
+        }
+    }
+}
+
+/// `y = W * x`, block by block: each block's unfolded columns are built, multiplied and written
+/// to the NCHW output while they are in cache (the whole batch's matrix, 80 MB for the stem at
+/// batch 32, went through memory twice per pass: 18 % of a DP training step with the fold).
 fn forward(x: &FlexTensor, w: &FlexTensor, g: Geometry) -> FlexTensor {
     let x = x.to_contiguous();
-    let cols = flex_tensor(unfold(x.storage(), &g), [g.taps(), g.columns()]);
-    let y = matmul(weight_matrix(w, &g), cols).to_contiguous();
-    flex_tensor(
-        channels_to_batch_major(y.storage(), &g),
-        [g.batch, g.c_out, g.oh, g.ow],
-    )
+    let w = w.to_contiguous();
+    let phases = Phases::new(&g);
+    let xs = phases.split(x.storage(), g.w);
+    let weights = Operand::row_major(w.storage(), g.taps());
+    let mut y = vec![0.0f32; g.batch * g.c_out * g.pixels()];
+    y.par_chunks_mut(g.task_images() * g.c_out * g.pixels())
+        .enumerate()
+        .for_each(|(task, out)| {
+            let b0 = task * g.task_images();
+            let mut s = Scratch::new(&g);
+            for rows in g.blocks(b0) {
+                let len = rows.len() * g.ow;
+                let cols = &mut s.cols[..g.taps() * len];
+                unfold_rows(&xs, &g, &phases, rows.clone(), cols);
+                let block = &mut s.block[..g.c_out * len];
+                gemm_into(
+                    g.c_out,
+                    len,
+                    g.taps(),
+                    block,
+                    false,
+                    weights,
+                    Operand::row_major(cols, len),
+                );
+                scatter_block(block, &g, rows, b0, out);
+            }
+        });
+    flex_tensor(y, [g.batch, g.c_out, g.oh, g.ow])
 }
 
-/// The autodiff node: the input and weight are kept; the unfolded matrix is rebuilt.
+/// The gradients of [`forward`] for the output gradient `dy` (NCHW): the weight's
+/// (`dW = sum over blocks of dy cols^T`, each task's blocks in order, then the tasks in order)
+/// and the input's (`dcols = W^T dy` per block, folded onto the input), each when asked for.
+fn backward(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    dy: &FlexTensor,
+    g: Geometry,
+    want_dw: bool,
+    want_dx: bool,
+) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+    let x = x.to_contiguous();
+    let w = w.to_contiguous();
+    let phases = Phases::new(&g);
+    let xs = want_dw.then(|| phases.split(x.storage(), g.w));
+    let weights = Operand::row_major(w.storage(), g.taps());
+    let dw_len = g.c_out * g.taps();
+    let plane = g.c_in * g.h * g.w;
+    let mut dx = vec![0.0f32; if want_dx { g.batch * plane } else { 0 }];
+    let tasks = g.batch.div_ceil(g.task_images());
+    let dx_chunks: Vec<&mut [f32]> = if want_dx {
+        dx.chunks_mut(g.task_images() * plane).collect()
+    } else {
+        std::iter::repeat_with(<&mut [f32]>::default)
+            .take(tasks)
+            .collect()
+    };
+    let partials: Vec<Vec<f32>> = dx_chunks
+        .into_par_iter()
+        .zip(
+            dy.storage()
+                .par_chunks(g.task_images() * g.c_out * g.pixels()),
+        )
+        .enumerate()
+        .map(|(task, (dx, dy))| {
+            let b0 = task * g.task_images();
+            let mut s = Scratch::new(&g);
+            let mut dw = vec![0.0f32; if want_dw { dw_len } else { 0 }];
+            for (n, rows) in g.blocks(b0).enumerate() {
+                let len = rows.len() * g.ow;
+                gather_block(dy, &g, rows.clone(), b0, &mut s.block[..g.c_out * len]);
+                let block = &s.block[..g.c_out * len];
+                if let Some(xs) = &xs {
+                    let cols = &mut s.cols[..g.taps() * len];
+                    unfold_rows(xs, &g, &phases, rows.clone(), cols);
+                    let cols = Operand::row_major(cols, len).transposed();
+                    gemm_into(
+                        g.c_out,
+                        g.taps(),
+                        len,
+                        &mut dw,
+                        n > 0,
+                        Operand::row_major(block, len),
+                        cols,
+                    );
+                }
+                if want_dx {
+                    let dcols = &mut s.cols[..g.taps() * len];
+                    gemm_into(
+                        g.taps(),
+                        len,
+                        g.c_out,
+                        dcols,
+                        false,
+                        weights.transposed(),
+                        Operand::row_major(block, len),
+                    );
+                    fold_rows(dcols, &g, &phases, rows, b0, dx);
+                }
+            }
+            dw
+        })
+        .collect();
+    let dw = want_dw.then(|| {
+        let mut sum = vec![0.0f32; dw_len];
+        for p in &partials {
+            for (s, v) in sum.iter_mut().zip(p) {
+                *s += *v;
+            }
+        }
+        sum
+    });
+    let dx = want_dx.then(|| phases.merge(dx, g.w));
+    (dw, dx)
+}
+
+/// The autodiff node: the input and weight are kept; the unfolded blocks are rebuilt.
 #[derive(Debug)]
 struct Conv2dBackward;
 
@@ -352,22 +566,12 @@ impl Backward<Flex, 2> for Conv2dBackward {
         let [node_x, node_w] = ops.parents;
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
         let (x, w, g) = ops.state;
-        let dy = flex_tensor(
-            batch_to_channels_major(dy.storage(), &g),
-            [g.c_out, g.columns()],
-        );
-        if let Some(node) = node_w {
-            let x = x.to_contiguous();
-            let cols = flex_tensor(unfold(x.storage(), &g), [g.taps(), g.columns()]);
-            let dw = matmul(dy.clone(), cols.transpose(0, 1))
-                .to_contiguous()
-                .reshape(Shape::from(vec![g.c_out, g.c_in, g.kh, g.kw]));
-            grads.register::<Flex>(node.id, dw);
+        let (dw, dx) = backward(&x, &w, &dy, g, node_w.is_some(), node_x.is_some());
+        if let (Some(node), Some(dw)) = (node_w, dw) {
+            grads.register::<Flex>(node.id, flex_tensor(dw, [g.c_out, g.c_in, g.kh, g.kw]));
         }
-        if let Some(node) = node_x {
-            let dcols = matmul(weight_matrix(&w, &g).transpose(0, 1), dy).to_contiguous();
-            let dx = flex_tensor(fold(dcols.storage(), &g), [g.batch, g.c_in, g.h, g.w]);
-            grads.register::<Flex>(node.id, dx);
+        if let (Some(node), Some(dx)) = (node_x, dx) {
+            grads.register::<Flex>(node.id, flex_tensor(dx, [g.batch, g.c_in, g.h, g.w]));
         }
     }
 }
@@ -440,6 +644,23 @@ mod tests {
         check(&layer(8, 8, 3, 1, [1, 1, 1, 1]), random([3, 8, 9, 11], 2));
         check(&layer(8, 16, 3, 2, [1, 1, 1, 1]), random([2, 8, 9, 10], 3));
         check(&layer(8, 16, 1, 2, [0, 0, 0, 0]), random([2, 8, 7, 7], 4));
+    }
+
+    #[test]
+    fn blocks_that_split_images_and_tasks_of_several_images() {
+        // The stem on 60 x 50 images: 30 output rows per image, blocks of 13 rows, so blocks
+        // start inside images and end in the next; 10 images in 5 tasks of 2.
+        let stem = layer(3, 8, 7, 2, [3, 3, 3, 3]);
+        let g = Geometry::of(&stem, [10, 3, 60, 50]).unwrap();
+        let blocks: Vec<_> = g.blocks(0).collect();
+        assert!(blocks.len() > 2 && blocks.iter().any(|r| r.start % g.oh != 0));
+        assert_eq!((g.task_images(), blocks.last().unwrap().end), (2, 2 * g.oh));
+        check(&stem, random([10, 3, 60, 50], 11));
+        // A deep stage's 3 x 3 maps: one block per task, 20 images in 7 tasks (the last of 2).
+        let deep = layer(32, 16, 3, 1, [1, 1, 1, 1]);
+        let g = Geometry::of(&deep, [20, 32, 3, 3]).unwrap();
+        assert_eq!((g.task_images(), g.blocks(18).count()), (3, 1));
+        check(&deep, random([20, 32, 3, 3], 12));
     }
 
     #[test]
