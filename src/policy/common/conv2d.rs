@@ -413,7 +413,8 @@ fn gemm_into(
     }
 }
 
-/// The buffers one task reuses across its blocks.
+/// The buffers one task reuses across its blocks: the unfolded columns (backward, also their
+/// gradient) and the block's `[c_out, columns]` output (backward, its output gradient).
 struct Scratch {
     cols: Vec<f32>,
     block: Vec<f32>,
@@ -424,7 +425,7 @@ impl Scratch {
         let len = g.block_rows() * g.ow;
         Self {
             cols: vec![0.0; g.taps() * len],
-            block: vec![0.0; g.c_out.max(g.taps()) * len],
+            block: vec![0.0; g.c_out * len],
         }
     }
 }
@@ -475,10 +476,11 @@ fn backward(
     want_dw: bool,
     want_dx: bool,
 ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
-    let x = x.to_contiguous();
+    // The input is read only for the weight gradient (unfolded again).
+    let x = want_dw.then(|| x.to_contiguous());
     let w = w.to_contiguous();
     let phases = Phases::new(&g);
-    let xs = want_dw.then(|| phases.split(x.storage(), g.w));
+    let xs = x.as_ref().map(|x| phases.split(x.storage(), g.w));
     let weights = Operand::row_major(w.storage(), g.taps());
     let dw_len = g.c_out * g.taps();
     let plane = g.c_in * g.h * g.w;
