@@ -17,6 +17,8 @@
 use crate::util::InvalidConfig;
 use serde::{Deserialize, Serialize};
 
+use wide::f32x8;
+
 use super::render::{RenderOutput, NO_HIT};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -269,6 +271,121 @@ fn standard_normal(table: &[f32], u: f32) -> f32 {
     table[i] + (table[i + 1] - table[i]) * f
 }
 
+/// `x as u32 as f32` for `x > 0`: through i32 below 2^31 (one instruction each way, where u32
+/// takes a branchy sequence without AVX-512), the same integer and the same rounding.
+#[inline(always)]
+fn round_half_up_positive(x: f32) -> f32 {
+    if x < 2_147_483_648.0 {
+        x as i32 as f32
+    } else {
+        x as u32 as f32
+    }
+}
+
+/// The flying-pixel stage over one frame: a pixel whose depth jumps against a 4-neighbour may take
+/// a depth mixed with that neighbour's.
+struct Flying<'a> {
+    depth: &'a [f32],
+    material: &'a [u16],
+    w: usize,
+    h: usize,
+    far: f32,
+    edge_jump: f32,
+    prob: f32,
+    base: u64,
+}
+
+impl Flying<'_> {
+    /// One pixel, in full (row borders and the lanes where a jump was found).
+    #[inline]
+    fn pixel(&self, v: usize, u: usize) -> f32 {
+        let (w, h) = (self.w, self.h);
+        let i = v * w + u;
+        let z = self.depth[i];
+        if z <= 0.0 || self.material[i] == NO_HIT {
+            return 0.0;
+        }
+        // A missing neighbour (at the image border) reads as the pixel itself: never a jump.
+        // No return counts as far. Neighbours in the order right, left, below, above; the first
+        // that jumps is the other surface.
+        let far_if_none = |zn: f32| if zn <= 0.0 { self.far } else { zn };
+        let right = far_if_none(if u + 1 < w { self.depth[i + 1] } else { z });
+        let left = far_if_none(if u > 0 { self.depth[i - 1] } else { z });
+        let below = far_if_none(if v + 1 < h { self.depth[i + w] } else { z });
+        let above = far_if_none(if v > 0 { self.depth[i - w] } else { z });
+        let jump = self.edge_jump + 0.02 * z;
+        let jumps = |zn: f32| (zn - z).abs() > jump;
+        if !(jumps(right) | jumps(left) | jumps(below) | jumps(above)) {
+            return z;
+        }
+        let zn = if jumps(right) {
+            right
+        } else if jumps(left) {
+            left
+        } else if jumps(below) {
+            below
+        } else {
+            above
+        };
+        let (p, a) = units(hash_pixel(self.base, i as u64));
+        if p < self.prob {
+            z + (zn - z) * a
+        } else {
+            z
+        }
+    }
+
+    /// Row `v` into `out`. Eight interior pixels at a time test their jumps as lanes (the same
+    /// arithmetic as [`Self::pixel`], so the same results); the few lanes with a jump, and the
+    /// row's first and last pixels, go through [`Self::pixel`].
+    fn row(&self, v: usize, out: &mut [f32]) {
+        let (w, h) = (self.w, self.h);
+        let row = v * w;
+        let cur = &self.depth[row..row + w];
+        let up = if v > 0 { &self.depth[row - w..row] } else { cur };
+        let down = if v + 1 < h {
+            &self.depth[row + w..row + 2 * w]
+        } else {
+            cur
+        };
+        let mats = &self.material[row..row + w];
+        let load = |s: &[f32]| f32x8::new(s[..8].try_into().expect("8 lanes"));
+        let (zero, far) = (f32x8::ZERO, f32x8::splat(self.far));
+        let far_if_none = |zn: f32x8| zn.simd_le(zero).bitselect(far, zn);
+        let (edge, slope) = (f32x8::splat(self.edge_jump), f32x8::splat(0.02));
+        let mut u = 1;
+        // Lanes u..u + 8 read their right neighbours up to u + 8, which must lie in the row.
+        while u + 9 <= w {
+            let z = load(&cur[u..]);
+            let jump = edge + slope * z;
+            let jumps = |zn: f32x8| (zn - z).abs().simd_gt(jump);
+            let any = jumps(far_if_none(load(&cur[u + 1..])))
+                | jumps(far_if_none(load(&cur[u - 1..])))
+                | jumps(far_if_none(load(&down[u..])))
+                | jumps(far_if_none(load(&up[u..])));
+            // Lanes with no return (z <= 0; a NaN depth counts as a return, as in `pixel`).
+            let none = z.simd_le(zero).to_bitmask();
+            let zs = z.to_array();
+            let o = &mut out[u..u + 8];
+            for k in 0..8 {
+                let skip = (none >> k) & 1 != 0 || mats[u + k] == NO_HIT;
+                o[k] = if skip { 0.0 } else { zs[k] };
+            }
+            let mut flagged = any.to_bitmask() & !none;
+            while flagged != 0 {
+                let k = flagged.trailing_zeros() as usize;
+                flagged &= flagged - 1;
+                o[k] = self.pixel(v, u + k);
+            }
+            u += 8;
+        }
+        out[0] = self.pixel(v, 0);
+        for (k, o) in out.iter_mut().enumerate().take(w).skip(u.max(1)) {
+            *o = self.pixel(v, k);
+        }
+    }
+}
+
 /// Applies the noise model to exact depth. Returns measured depth (m), 0 where there is no return.
 /// `reflectivity` gives each material's reflectivity.
 pub fn apply_noise(
@@ -337,53 +454,25 @@ pub fn apply_noise_within(
     } else {
         0.0
     };
-    for v in 0..h {
-        let row = v * w;
-        let cur = &depth[row..row + w];
-        // A missing neighbour (at the image border) reads as the pixel itself: never a jump.
-        let up = if v > 0 { &depth[row - w..row] } else { cur };
-        let down = if v + 1 < h {
-            &depth[row + w..row + 2 * w]
-        } else {
-            cur
+    if cfg.flying_prob > 0.0 {
+        let flying = Flying {
+            depth,
+            material: &frame.material,
+            w,
+            h,
+            far,
+            edge_jump: cfg.edge_jump,
+            prob: cfg.flying_prob,
+            base: flying_base,
         };
-        let mats = &frame.material[row..row + w];
-        for u in 0..w {
-            let i = row + u;
-            let z = cur[u];
-            let m = mats[u];
-            if z <= 0.0 || m == NO_HIT {
-                continue;
+        for v in 0..h {
+            flying.row(v, &mut out[v * w..(v + 1) * w]);
+        }
+    } else {
+        for ((o, &z), &m) in out.iter_mut().zip(depth).zip(&frame.material) {
+            if !(z <= 0.0 || m == NO_HIT) {
+                *o = z;
             }
-            let mut zm = z;
-            if cfg.flying_prob > 0.0 {
-                // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed
-                // return. Neighbours in the order right, left, below, above; the first that
-                // jumps is the other surface.
-                let jump = cfg.edge_jump + 0.02 * z;
-                let far_if_none = |zn: f32| if zn <= 0.0 { far } else { zn };
-                let right = far_if_none(if u + 1 < w { cur[u + 1] } else { z });
-                let left = far_if_none(if u > 0 { cur[u - 1] } else { z });
-                let below = far_if_none(down[u]);
-                let above = far_if_none(up[u]);
-                let jumps = |zn: f32| (zn - z).abs() > jump;
-                if jumps(right) | jumps(left) | jumps(below) | jumps(above) {
-                    let zn = if jumps(right) {
-                        right
-                    } else if jumps(left) {
-                        left
-                    } else if jumps(below) {
-                        below
-                    } else {
-                        above
-                    };
-                    let (p, a) = units(hash_pixel(flying_base, i as u64));
-                    if p < cfg.flying_prob {
-                        zm = z + (zn - z) * a;
-                    }
-                }
-            }
-            out[i] = zm;
         }
     }
     // The range noise in a pass of its own: a shorter loop body lets the processor overlap more
@@ -415,11 +504,233 @@ pub fn apply_noise_within(
         }
         if inv_unit > 0.0 && zm > 0.0 {
             // Round half up by truncation (depths are positive; avoids a libm call per pixel).
-            zm = ((zm * inv_unit + 0.5) as u32) as f32 * cfg.depth_unit;
+            zm = round_half_up_positive(zm * inv_unit + 0.5) * cfg.depth_unit;
         }
         if zm >= cfg.min_distance && zm <= cfg.max_distance {
             *o = zm;
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::camera::Intrinsics;
+    use crate::util::rng::Rng;
+
+    /// The noise model as it was before the flying-pixel stage worked eight pixels at a time: the
+    /// vectorised one must give the same depths bit for bit.
+    fn apply_noise_within_reference(
+        frame: &RenderOutput,
+        reflectivity: &[f32],
+        cfg: &NoiseConfig,
+        seed: u64,
+        frame_index: u64,
+        limit: f32,
+    ) -> Vec<f32> {
+        let (w, h) = (
+            frame.intrinsics.width as usize,
+            frame.intrinsics.height as usize,
+        );
+        let mut out = vec![0.0f32; w * h];
+        let table = RangeTable::new(cfg);
+        let normals = normal_table();
+        // Per material: reflectivity and sigma at 1 m; labels without a reflectivity read as 0.5
+        // with the unscaled sigma.
+        let materials: Vec<(f32, f32)> = reflectivity
+            .iter()
+            .map(|&rho| {
+                let scale = if cfg.reflectivity_scaling {
+                    cfg.sigma_1m * (0.95 / rho.max(0.01)).sqrt()
+                } else {
+                    cfg.sigma_1m
+                };
+                (rho, scale)
+            })
+            .collect();
+        let unknown = (0.5, cfg.sigma_1m);
+        let largest_deviate = normals.iter().fold(0.0f32, |a, x| a.max(x.abs()));
+        let skip_above = limit + 0.5 * cfg.depth_unit + 1e-4;
+        // Returns stronger than this signal drop out with probability below exp(-30) (what
+        // `dropout_probability` rounds to 0): tested by multiplication, without its division and
+        // exponential, since most returns are strong.
+        let strong = if cfg.dropout_width > 0.0 {
+            cfg.dropout_signal + 30.0 * cfg.dropout_width
+        } else {
+            cfg.dropout_signal
+        };
+        let depth = &frame.depth;
+        let far = cfg.max_distance;
+        let (flying_base, return_base) = (
+            stream_base(seed, frame_index, 1),
+            stream_base(seed, frame_index, 2),
+        );
+        let inv_unit = if cfg.depth_unit > 0.0 {
+            1.0 / cfg.depth_unit
+        } else {
+            0.0
+        };
+        for v in 0..h {
+            let row = v * w;
+            let cur = &depth[row..row + w];
+            // A missing neighbour (at the image border) reads as the pixel itself: never a jump.
+            let up = if v > 0 { &depth[row - w..row] } else { cur };
+            let down = if v + 1 < h {
+                &depth[row + w..row + 2 * w]
+            } else {
+                cur
+            };
+            let mats = &frame.material[row..row + w];
+            for u in 0..w {
+                let i = row + u;
+                let z = cur[u];
+                let m = mats[u];
+                if z <= 0.0 || m == NO_HIT {
+                    continue;
+                }
+                let mut zm = z;
+                if cfg.flying_prob > 0.0 {
+                    // A discontinuity with a 4-neighbour (no return counts as far): maybe a mixed
+                    // return. Neighbours in the order right, left, below, above; the first that
+                    // jumps is the other surface.
+                    let jump = cfg.edge_jump + 0.02 * z;
+                    let far_if_none = |zn: f32| if zn <= 0.0 { far } else { zn };
+                    let right = far_if_none(if u + 1 < w { cur[u + 1] } else { z });
+                    let left = far_if_none(if u > 0 { cur[u - 1] } else { z });
+                    let below = far_if_none(down[u]);
+                    let above = far_if_none(up[u]);
+                    let jumps = |zn: f32| (zn - z).abs() > jump;
+                    if jumps(right) | jumps(left) | jumps(below) | jumps(above) {
+                        let zn = if jumps(right) {
+                            right
+                        } else if jumps(left) {
+                            left
+                        } else if jumps(below) {
+                            below
+                        } else {
+                            above
+                        };
+                        let (p, a) = units(hash_pixel(flying_base, i as u64));
+                        if p < cfg.flying_prob {
+                            zm = z + (zn - z) * a;
+                        }
+                    }
+                }
+                out[i] = zm;
+            }
+        }
+        // The range noise in a pass of its own: a shorter loop body lets the processor overlap more
+        // pixels' table lookups and hashes (measured: the two passes take a tenth less time than one).
+        for (i, o) in out.iter_mut().enumerate() {
+            let mut zm = *o;
+            if zm <= 0.0 {
+                continue;
+            }
+            *o = 0.0;
+            let (rho, sigma_scale) = materials
+                .get(frame.material[i] as usize)
+                .copied()
+                .unwrap_or(unknown);
+            let sigma = sigma_scale * table.pow(zm);
+            if zm - sigma * largest_deviate > skip_above {
+                continue;
+            }
+            let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
+            let cos = frame.cos_incidence[i];
+            if cfg.dropout_signal > 0.0
+                && rho * cos <= strong * (zm * zm).max(1e-6)
+                && u_drop < cfg.dropout_probability(zm, cos, rho)
+            {
+                continue;
+            }
+            if sigma > 0.0 {
+                zm += sigma * standard_normal(normals, u_normal);
+            }
+            if inv_unit > 0.0 && zm > 0.0 {
+                // Round half up by truncation (depths are positive; avoids a libm call per pixel).
+                zm = ((zm * inv_unit + 0.5) as u32) as f32 * cfg.depth_unit;
+            }
+            if zm >= cfg.min_distance && zm <= cfg.max_distance {
+                *o = zm;
+            }
+        }
+        out
+    }
+
+    /// A frame of `w` x `h` with depth steps (discontinuities), holes, misses, an unknown
+    /// material and, optionally, NaN depths.
+    fn frame(w: u32, h: u32, seed: u64, nan: bool) -> RenderOutput {
+        let mut rng = Rng::new(seed);
+        let n = (w * h) as usize;
+        let (mut depth, mut cos, mut material) = (vec![0.0; n], vec![0.0; n], vec![NO_HIT; n]);
+        let mut level = 0.6f32;
+        for i in 0..n {
+            let r = rng.uniform();
+            if r < 0.08 {
+                level = 0.2 + 3.0 * rng.uniform() as f32;
+            }
+            let hole = rng.uniform() < 0.05;
+            if !hole {
+                depth[i] = level + 0.004 * rng.uniform() as f32;
+                cos[i] = rng.uniform() as f32;
+                material[i] = (rng.next_u64() % 4) as u16;
+            }
+            if rng.uniform() < 0.01 {
+                // A return without a material, and a material without a return.
+                material[i] = if hole { 1 } else { NO_HIT };
+            }
+            if nan && rng.uniform() < 0.01 {
+                depth[i] = f32::NAN;
+            }
+        }
+        RenderOutput {
+            intrinsics: Intrinsics::from_fov(w, h, 70.0, 55.0),
+            depth,
+            cos_incidence: cos,
+            material,
+            color: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn vectorised_flying_pixels_match_the_scalar_model_bit_for_bit() {
+        let always = NoiseConfig {
+            flying_prob: 1.0,
+            ..NoiseConfig::default()
+        };
+        let configs = [
+            NoiseConfig::default(),
+            NoiseConfig::idp3(),
+            NoiseConfig::zero(),
+            always,
+        ];
+        // Widths below, at and around the eight-lane blocks; one row and one column.
+        let sizes = [(320, 240), (17, 9), (9, 4), (8, 3), (1, 5), (5, 1), (23, 1)];
+        let mut flying = 0;
+        for (ci, cfg) in configs.iter().enumerate() {
+            for &(w, h) in &sizes {
+                for (k, nan) in [(0u64, false), (1, true)] {
+                    let f = frame(w, h, 11 * ci as u64 + k + w as u64, nan);
+                    // Three materials known, the fourth reads as unknown.
+                    let rho = [0.9, 0.2, 0.05];
+                    for limit in [f32::INFINITY, 1.0] {
+                        let got = apply_noise_within(&f, &rho, cfg, 5, 3, limit);
+                        let want = apply_noise_within_reference(&f, &rho, cfg, 5, 3, limit);
+                        let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "config {ci}, {w} x {h}, nan {nan}, limit {limit}");
+                        if cfg.flying_prob == 1.0 {
+                            // Depths strictly between two surfaces' levels: mixed returns.
+                            flying += got
+                                .iter()
+                                .zip(&f.depth)
+                                .filter(|(g, z)| **g > 0.0 && (**g - **z).abs() > 0.05)
+                                .count();
+                        }
+                    }
+                }
+            }
+        }
+        assert!(flying > 1000, "the frames must exercise the flying pixels: {flying}");
+    }
 }
