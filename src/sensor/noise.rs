@@ -342,7 +342,11 @@ impl Flying<'_> {
         let (w, h) = (self.w, self.h);
         let row = v * w;
         let cur = &self.depth[row..row + w];
-        let up = if v > 0 { &self.depth[row - w..row] } else { cur };
+        let up = if v > 0 {
+            &self.depth[row - w..row]
+        } else {
+            cur
+        };
         let down = if v + 1 < h {
             &self.depth[row + w..row + 2 * w]
         } else {
@@ -717,7 +721,10 @@ mod tests {
                     for limit in [f32::INFINITY, 1.0] {
                         let got = apply_noise_within(&f, &rho, cfg, 5, 3, limit);
                         let want = apply_noise_within_reference(&f, &rho, cfg, 5, 3, limit);
-                        let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                        let same = got
+                            .iter()
+                            .zip(&want)
+                            .all(|(a, b)| a.to_bits() == b.to_bits());
                         assert!(same, "config {ci}, {w} x {h}, nan {nan}, limit {limit}");
                         if cfg.flying_prob == 1.0 {
                             // Depths strictly between two surfaces' levels: mixed returns.
@@ -731,6 +738,9 @@ mod tests {
                 }
             }
         }
-        assert!(flying > 1000, "the frames must exercise the flying pixels: {flying}");
+        assert!(
+            flying > 1000,
+            "the frames must exercise the flying pixels: {flying}"
+        );
     }
 }
