@@ -10,12 +10,16 @@ use idp3::scene::Scene;
 use idp3::sim::{initial_pose, SimConfig, Simulator};
 
 fn lab_sim(seed: u64) -> Simulator {
+    lab_sim_with(seed, SimConfig::default())
+}
+
+fn lab_sim_with(seed: u64, config: SimConfig) -> Simulator {
     let scene = Scene::lab();
     Simulator::new(
         &scene,
         &scene.sample(seed),
         RobotModel::default_gr1().unwrap(),
-        SimConfig::default(),
+        config,
     )
     .unwrap()
 }
@@ -198,7 +202,11 @@ fn cup_on_the_table_stays_at_rest_for_ten_seconds() {
 }
 
 fn run_commands(seed: u64) -> (u64, Vec<f32>) {
-    let mut sim = lab_sim(seed);
+    run_commands_with(seed, SimConfig::default())
+}
+
+fn run_commands_with(seed: u64, config: SimConfig) -> (u64, Vec<f32>) {
+    let mut sim = lab_sim_with(seed, config);
     let layout = sim.layout().clone();
     let mut t = sim.channel_positions();
     for k in 0..30 {
@@ -278,6 +286,36 @@ fn initial_pose_is_the_deploy_start_pose_with_open_hands() {
     );
 }
 
+/// Reusing the arms' mass matrices for a step (`mass_matrix_period = 2`) is an approximation: the
+/// state must differ from the exact one (the reuse happens) and the joints must still end within
+/// a hundredth of a milliradian of it; the default stays exact (the digest test above).
+#[test]
+fn reused_mass_matrices_approximate_the_exact_step_closely() {
+    let (exact, q_exact) = run_commands(11);
+    let (reused, q_reused) = run_commands_with(
+        11,
+        SimConfig {
+            mass_matrix_period: 2,
+            ..SimConfig::default()
+        },
+    );
+    assert_ne!(exact, reused, "period 2 must reuse a matrix");
+    let worst = q_exact
+        .iter()
+        .zip(&q_reused)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "joints {worst} rad from the exact step");
+    let (again, _) = run_commands_with(
+        11,
+        SimConfig {
+            mass_matrix_period: 2,
+            ..SimConfig::default()
+        },
+    );
+    assert_eq!(reused, again, "the approximation is deterministic too");
+}
+
 #[test]
 fn bad_sim_config_is_named() {
     let scene = Scene::lab();
@@ -294,6 +332,18 @@ fn bad_sim_config_is_named() {
     .err()
     .unwrap();
     assert!(e.to_string().contains("substeps"), "{e}");
+    let e = Simulator::new(
+        &scene,
+        &scene.nominal(),
+        RobotModel::default_gr1().unwrap(),
+        SimConfig {
+            mass_matrix_period: 0,
+            ..SimConfig::default()
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("mass_matrix_period"), "{e}");
 }
 
 /// Regression: trunk links hanging from a welded link (the head from the torso, welded to the waist)

@@ -328,6 +328,7 @@ pub fn benchmark(
         "benchmark": "sim",
         "scene": scene.name,
         "physics_step_s": last.physics_step_s,
+        "mass_matrix_period": config.mass_matrix_period,
         "sim_seconds": last.sim_seconds,
         "reps": reps,
         "steps_per_s": steps_per_s,

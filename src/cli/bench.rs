@@ -7,6 +7,7 @@ use clap::{Args, Subcommand};
 use serde_json::Value;
 
 use idp3::policy::{ComputeDevice, Method};
+use idp3::sim::SimConfig;
 
 use super::{load_scene, policy_config, sim_config, ProfileArg};
 
@@ -33,6 +34,10 @@ pub(crate) struct BenchSimArgs {
     /// Physics steps per 1/15 s control period (default 16: a 4.17 ms step).
     #[arg(long)]
     substeps: Option<u32>,
+    /// Reassemble the arms' mass matrices every N physics steps (default 1: every step, exact;
+    /// larger reuses them in between, an approximation).
+    #[arg(long, default_value_t = 1)]
+    mass_matrix_period: u32,
     /// Skip the MuJoCo peer.
     #[arg(long)]
     no_peer: bool,
@@ -90,7 +95,10 @@ fn reason<'a>(out: &'a Value, peer: &str) -> &'a str {
 
 pub(crate) fn cmd_bench_sim(a: BenchSimArgs) -> Result<()> {
     let (scene, model) = load_scene(a.scene.as_deref())?;
-    let config = sim_config(a.substeps);
+    let config = SimConfig {
+        mass_matrix_period: a.mass_matrix_period,
+        ..sim_config(a.substeps)
+    };
     let json = a.json;
     let out = idp3::bench::sim::benchmark(
         &scene,

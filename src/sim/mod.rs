@@ -64,6 +64,13 @@ pub struct SimConfig {
     pub substeps: u32,
     /// Rapier solver iterations; 1 suffices because the servos are implicit springs.
     pub solver_iterations: usize,
+    /// Reassemble and refactorise the arms' joint-space mass matrices every this many physics
+    /// steps, reusing them in between (1: every step, exact). An approximation measured for
+    /// issue 16 (`idp3 bench sim --mass-matrix-period N`); see ARCHITECTURE.md for what it gave.
+    /// Left out of the serialised config at 1, so configs (and the run caches keyed by them)
+    /// read as they did before the option existed.
+    #[serde(skip_serializing_if = "is_every_step")]
+    pub mass_matrix_period: u32,
     /// Servo bandwidth (rad/s) of the arm joints: kp = I w^2, kd = 2 I w for the load inertia I.
     pub arm_omega: f32,
     /// Servo bandwidth (rad/s) of the waist and head joints.
@@ -82,6 +89,7 @@ impl Default for SimConfig {
             control_period: 1.0 / 15.0,
             substeps: 16,
             solver_iterations: 1,
+            mass_matrix_period: 1,
             arm_omega: 60.0,
             trunk_omega: 60.0,
             hand_saturation_error: 0.3,
@@ -89,6 +97,10 @@ impl Default for SimConfig {
             grasp: GraspConfig::default(),
         }
     }
+}
+
+fn is_every_step(period: &u32) -> bool {
+    *period == 1
 }
 
 impl SimConfig {
@@ -116,6 +128,9 @@ impl SimConfig {
         }
         if self.solver_iterations == 0 {
             return bad("solver_iterations", "0".into(), "must be at least 1");
+        }
+        if self.mass_matrix_period == 0 {
+            return bad("mass_matrix_period", "0".into(), "must be at least 1");
         }
         for (f, v) in [
             ("arm_omega", self.arm_omega),

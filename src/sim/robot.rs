@@ -388,6 +388,7 @@ impl SimRobot {
                 .get_mut(handle)
                 .expect("arm multibody");
             mb.set_self_contacts_enabled(false);
+            mb.set_mass_matrix_period(config.mass_matrix_period);
             mb.damping_mut().fill(0.0);
             let mut disp = vec![0.0; mb.ndofs()];
             for d in dofs.iter_mut() {
