@@ -340,6 +340,9 @@ impl Flying<'_> {
     /// row's first and last pixels, go through [`Self::pixel`].
     fn row(&self, v: usize, out: &mut [f32]) {
         let (w, h) = (self.w, self.h);
+        if w == 0 {
+            return;
+        }
         let row = v * w;
         let cur = &self.depth[row..row + w];
         let up = if v > 0 {
@@ -709,8 +712,17 @@ mod tests {
             NoiseConfig::zero(),
             always,
         ];
-        // Widths below, at and around the eight-lane blocks; one row and one column.
-        let sizes = [(320, 240), (17, 9), (9, 4), (8, 3), (1, 5), (5, 1), (23, 1)];
+        // Widths below, at and around the eight-lane blocks; one row, one column, no columns.
+        let sizes = [
+            (320, 240),
+            (17, 9),
+            (9, 4),
+            (8, 3),
+            (1, 5),
+            (5, 1),
+            (23, 1),
+            (0, 3),
+        ];
         let mut flying = 0;
         for (ci, cfg) in configs.iter().enumerate() {
             for &(w, h) in &sizes {
