@@ -291,14 +291,12 @@ fn initial_pose_is_the_deploy_start_pose_with_open_hands() {
 /// a hundredth of a milliradian of it; the default stays exact (the digest test above).
 #[test]
 fn reused_mass_matrices_approximate_the_exact_step_closely() {
+    let reuse = SimConfig {
+        mass_matrix_period: 2,
+        ..SimConfig::default()
+    };
     let (exact, q_exact) = run_commands(11);
-    let (reused, q_reused) = run_commands_with(
-        11,
-        SimConfig {
-            mass_matrix_period: 2,
-            ..SimConfig::default()
-        },
-    );
+    let (reused, q_reused) = run_commands_with(11, reuse.clone());
     assert_ne!(exact, reused, "period 2 must reuse a matrix");
     let worst = q_exact
         .iter()
@@ -306,13 +304,7 @@ fn reused_mass_matrices_approximate_the_exact_step_closely() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     assert!(worst < 1e-5, "joints {worst} rad from the exact step");
-    let (again, _) = run_commands_with(
-        11,
-        SimConfig {
-            mass_matrix_period: 2,
-            ..SimConfig::default()
-        },
-    );
+    let (again, _) = run_commands_with(11, reuse);
     assert_eq!(reused, again, "the approximation is deterministic too");
 }
 
