@@ -9,6 +9,7 @@
 //! is deterministic for a seed.
 
 use crate::run_dir::EvalDir;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -17,7 +18,9 @@ use serde::{Deserialize, Serialize};
 use crate::control::{
     Agent, Blind, OperatorController, PolicyController, ReplayController, Uncommanded,
 };
-use crate::hardware::{GroundTruth, SafetyConfig, SafetyLayer, SimBackend};
+use crate::hardware::{
+    tally_by_channel, ChannelSafety, GroundTruth, SafetyConfig, SafetyLayer, SimBackend,
+};
 use crate::live::LiveView;
 use crate::policy::Policy;
 use crate::record::EpisodeMeta;
@@ -82,6 +85,9 @@ pub struct EpisodeResult {
     pub policy_ms_mean: f64,
     pub policy_ms_max: f64,
     pub safety_events: usize,
+    /// The safety layer's events by channel and kind, with how far they moved the commands.
+    #[serde(default)]
+    pub safety_by_channel: BTreeMap<String, ChannelSafety>,
 }
 
 /// The aggregate over episodes.
@@ -413,6 +419,7 @@ pub fn evaluate_controller(
             policy_ms_mean: ms_mean,
             policy_ms_max: ms_max,
             safety_events: rollout.backend().events().len(),
+            safety_by_channel: tally_by_channel(rollout.backend().events()),
         };
         lines.push_str(&serde_json::to_string(&r).map_err(EvalError::Encode)?);
         lines.push('\n');

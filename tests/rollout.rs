@@ -48,6 +48,18 @@ fn the_operator_through_evaluation_places_the_cup_in_nine_of_ten_rounds() {
     assert!(s.successes <= s.attempts, "{s:?}");
     // The operator reads ground truth, never the camera: no policy calls, no latency.
     assert!(s.episodes.iter().all(|e| e.policy_calls == 0));
+    // The safety layer's tally accounts for every event: the operator's only changes are the
+    // grasping hand's closing steps, limited to the hand's speed; no arm joint is ever limited.
+    for e in &s.episodes {
+        let tallied: usize = e.safety_by_channel.values().map(|c| c.events()).sum();
+        assert_eq!(tallied, e.safety_events, "{e:?}");
+        assert!(e.safety_events > 0, "{e:?}");
+        assert!(
+            e.safety_by_channel.keys().all(|c| c.contains("_hand_")),
+            "{:?}",
+            e.safety_by_channel
+        );
+    }
     assert!(out.join("eval.json").exists() && out.join("episodes.jsonl").exists());
     std::fs::remove_dir_all(&out).ok();
 }

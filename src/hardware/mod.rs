@@ -38,7 +38,7 @@ pub mod watchdog;
 use crate::robot::JointLayout;
 
 pub use control_loop::{ControlLoop, Controller, ControllerError, LoopSummary, TickRecord};
-pub use safety::{SafetyConfig, SafetyEvent, SafetyLayer};
+pub use safety::{tally_by_channel, ChannelSafety, SafetyConfig, SafetyEvent, SafetyLayer};
 pub use sim_backend::SimBackend;
 pub use watchdog::{Watchdog, WatchdogConfig};
 

@@ -160,6 +160,81 @@ pub enum SafetyEvent {
     RejectedNonFinite { channel: String, value: f32 },
 }
 
+impl SafetyEvent {
+    /// The channel the event is about.
+    pub fn channel(&self) -> &str {
+        match self {
+            SafetyEvent::PositionClamped { channel, .. }
+            | SafetyEvent::StepLimited { channel, .. }
+            | SafetyEvent::AccelerationLimited { channel, .. }
+            | SafetyEvent::RejectedNonFinite { channel, .. } => channel,
+        }
+    }
+}
+
+/// How often and how much the safety layer changed one channel's commands over a run: which
+/// limit a controller leans on tells a clamp at rest on a joint limit (many events, tiny
+/// changes) from commands the limits reshape (large changes).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ChannelSafety {
+    pub position_clamped: usize,
+    pub step_limited: usize,
+    pub acceleration_limited: usize,
+    pub rejected_non_finite: usize,
+    /// Sum of `|requested - sent|` over the limited events (channel units).
+    pub total_change: f64,
+    /// Largest `|requested - sent|` of one event (channel units).
+    pub max_change: f32,
+}
+
+impl ChannelSafety {
+    /// Events of every kind.
+    pub fn events(&self) -> usize {
+        self.position_clamped
+            + self.step_limited
+            + self.acceleration_limited
+            + self.rejected_non_finite
+    }
+}
+
+/// Events per channel (channels without events left out), in channel-name order.
+pub fn tally_by_channel(
+    events: &[SafetyEvent],
+) -> std::collections::BTreeMap<String, ChannelSafety> {
+    let mut out = std::collections::BTreeMap::<String, ChannelSafety>::new();
+    for e in events {
+        let t = out.entry(e.channel().to_owned()).or_default();
+        let change = match e {
+            SafetyEvent::PositionClamped {
+                requested, sent, ..
+            } => {
+                t.position_clamped += 1;
+                (requested - sent).abs()
+            }
+            SafetyEvent::StepLimited {
+                requested, sent, ..
+            } => {
+                t.step_limited += 1;
+                (requested - sent).abs()
+            }
+            SafetyEvent::AccelerationLimited {
+                requested, sent, ..
+            } => {
+                t.acceleration_limited += 1;
+                (requested - sent).abs()
+            }
+            SafetyEvent::RejectedNonFinite { .. } => {
+                t.rejected_non_finite += 1;
+                continue;
+            }
+        };
+        t.total_change += f64::from(change);
+        t.max_change = t.max_change.max(change);
+    }
+    out
+}
+
 /// The limits a [`SafetyConfig`] gives on a layout, per channel.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Limits {
@@ -510,7 +585,45 @@ fn limit_speed_up(step: f32, last: f32, dv: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::limit_speed_up;
+    use super::{limit_speed_up, tally_by_channel, SafetyEvent};
+
+    #[test]
+    fn events_are_tallied_per_channel_and_kind() {
+        let ev = |c: &str| c.to_string();
+        let events = vec![
+            SafetyEvent::PositionClamped {
+                channel: ev("a"),
+                requested: 1.5,
+                sent: 1.0,
+            },
+            SafetyEvent::StepLimited {
+                channel: ev("a"),
+                requested: 0.2,
+                sent: 0.1,
+            },
+            SafetyEvent::AccelerationLimited {
+                channel: ev("b"),
+                requested: -0.3,
+                sent: -0.25,
+            },
+            SafetyEvent::RejectedNonFinite {
+                channel: ev("b"),
+                value: f32::NAN,
+            },
+        ];
+        let t = tally_by_channel(&events);
+        assert_eq!(t.len(), 2);
+        assert_eq!((t["a"].position_clamped, t["a"].step_limited), (1, 1));
+        assert!((t["a"].total_change - 0.6).abs() < 1e-6);
+        assert!((t["a"].max_change - 0.5).abs() < 1e-6);
+        assert_eq!(
+            (t["b"].acceleration_limited, t["b"].rejected_non_finite),
+            (1, 1)
+        );
+        assert_eq!(t["b"].events(), 2);
+        assert!((t["b"].max_change - 0.05).abs() < 1e-6);
+        assert!(tally_by_channel(&[]).is_empty());
+    }
 
     #[test]
     fn speed_ups_are_limited_and_stops_are_not() {
