@@ -159,8 +159,15 @@ pub fn stats_from_frames(frames: &[FrameRecord]) -> TaskStats {
             if let Ok(ev) = serde_json::from_value::<TaskEvent>(e.clone()) {
                 match ev {
                     TaskEvent::GraspAttempt { .. } => s.attempts += 1,
-                    TaskEvent::RoundEnd { success, score, .. } => {
+                    TaskEvent::Lifted { .. } => s.lifts += 1,
+                    TaskEvent::RoundEnd {
+                        outcome,
+                        success,
+                        score,
+                        ..
+                    } => {
                         s.rounds += 1;
+                        s.outcomes.add(outcome);
                         s.successes += success as u32;
                         s.score_sum += score;
                         s.score_sq_sum += score * score;

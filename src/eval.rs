@@ -30,7 +30,7 @@ use crate::scene::Scene;
 use crate::sensor::camera::CameraMismatch;
 use crate::sensor::snapshot::workspace_box;
 use crate::sensor::{CameraSpec, L515Mode, NoiseConfig, SimCamera, View};
-use crate::sim::task::{self, TaskKind, TaskStats};
+use crate::sim::task::{self, OutcomeCounts, TaskKind, TaskStats};
 use crate::sim::{SimConfig, Simulator};
 use crate::teleop::operator::OperatorConfig;
 use crate::teleop::retarget::RetargetConfig;
@@ -85,6 +85,13 @@ pub struct EpisodeResult {
     pub policy_ms_mean: f64,
     pub policy_ms_max: f64,
     pub safety_events: usize,
+    /// Rounds in which the object was lifted off the table in a hand, the round the episode's end
+    /// interrupts included.
+    #[serde(default)]
+    pub lifts: u32,
+    /// Finished rounds by outcome (placed, dropped, knocked over, off the table, timed out).
+    #[serde(default)]
+    pub outcomes: OutcomeCounts,
     /// The safety layer's events by channel and kind, with how far they moved the commands.
     #[serde(default)]
     pub safety_by_channel: BTreeMap<String, ChannelSafety>,
@@ -103,6 +110,12 @@ pub struct EvalSummary {
     /// Attempts interrupted by an episode's end, left out of `attempts` (at most one per episode).
     #[serde(default)]
     pub unresolved_attempts: u32,
+    /// Rounds in which the object was lifted, over all episodes.
+    #[serde(default)]
+    pub lifts: u32,
+    /// Finished rounds by outcome, over all episodes.
+    #[serde(default)]
+    pub outcomes: OutcomeCounts,
     /// Pick&Place: successful grasps over grasp attempts as the paper writes it ("21/38").
     pub grasps: String,
     /// Successes over attempts (Pick&Place) or the mean round score (Pour, Wipe).
@@ -419,6 +432,8 @@ pub fn evaluate_controller(
             policy_ms_mean: ms_mean,
             policy_ms_max: ms_max,
             safety_events: rollout.backend().events().len(),
+            lifts: st.lifts,
+            outcomes: st.outcomes.clone(),
             safety_by_channel: tally_by_channel(rollout.backend().events()),
         };
         lines.push_str(&serde_json::to_string(&r).map_err(EvalError::Encode)?);
@@ -431,6 +446,11 @@ pub fn evaluate_controller(
     summary.successes = e.iter().map(|r| r.successes).sum();
     summary.attempts = e.iter().map(|r| r.attempts).sum();
     summary.unresolved_attempts = e.iter().map(|r| r.unresolved_attempts).sum();
+    summary.lifts = e.iter().map(|r| r.lifts).sum();
+    summary.outcomes = OutcomeCounts::default();
+    for r in e {
+        summary.outcomes.merge(&r.outcomes);
+    }
     summary.grasps = format!("{}/{}", summary.successes, summary.attempts);
     let scores = RoundScores {
         rounds: summary.rounds,

@@ -48,9 +48,15 @@ fn the_operator_through_evaluation_places_the_cup_in_nine_of_ten_rounds() {
     assert!(s.successes <= s.attempts, "{s:?}");
     // The operator reads ground truth, never the camera: no policy calls, no latency.
     assert!(s.episodes.iter().all(|e| e.policy_calls == 0));
+    assert_eq!(s.outcomes.total(), s.rounds);
+    assert_eq!(s.lifts, s.episodes.iter().map(|e| e.lifts).sum::<u32>());
     // The safety layer's tally accounts for every event: the operator's only changes are the
     // grasping hand's closing steps, limited to the hand's speed; no arm joint is ever limited.
     for e in &s.episodes {
+        // Every finished round has one outcome; a placed cup was lifted first.
+        assert_eq!(e.outcomes.total(), e.rounds, "{e:?}");
+        assert_eq!(e.outcomes.placed, e.successes, "{e:?}");
+        assert!(e.lifts >= e.outcomes.placed, "{e:?}");
         let tallied: usize = e.safety_by_channel.values().map(|c| c.events()).sum();
         assert_eq!(tallied, e.safety_events, "{e:?}");
         assert!(e.safety_events > 0, "{e:?}");

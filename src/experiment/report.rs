@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::plan::Plan;
 use super::run::{CellResult, SweepDirs};
 use super::ExperimentError;
-use crate::sim::task::TaskKind;
+use crate::sim::task::{OutcomeCounts, TaskKind};
 use crate::util::chart::{bar_chart, Bar, BarGroup};
 
 /// A (method, setting) entry of a table, aggregated over replicates.
@@ -32,6 +32,10 @@ pub struct Entry {
     /// Attempts cut off by an episode's end (not in `attempts`).
     pub unresolved_attempts: u32,
     pub rounds: u32,
+    /// Rounds with a lift, and rounds by outcome, over the finished replicates (zero for cells
+    /// evaluated before outcomes were counted).
+    pub lifts: u32,
+    pub outcomes: OutcomeCounts,
     /// Mean over replicates of the success rate (Pick&Place: successes / attempts; else score).
     pub rate_mean: f64,
     /// 95% confidence interval of `rate_mean`, with two or more replicates.
@@ -193,6 +197,11 @@ pub fn collect(plan: &Plan, dirs: &SweepDirs) -> Result<Collected, ExperimentErr
                 attempts,
                 unresolved_attempts: ran.iter().map(|c| c.unresolved_attempts).sum(),
                 rounds: ran.iter().map(|c| c.rounds).sum(),
+                lifts: ran.iter().map(|c| c.lifts).sum(),
+                outcomes: ran.iter().fold(OutcomeCounts::default(), |mut o, c| {
+                    o.merge(&c.outcomes);
+                    o
+                }),
                 rate_mean,
                 rate_ci95,
                 pooled_rate,
@@ -450,6 +459,38 @@ pub fn write_report(
                 e.rounds as f64 / e.episodes.max(1) as f64,
                 e.unresolved_attempts,
                 e.policy_ms_mean
+            ));
+        }
+    }
+    let ended: Vec<&Entry> = c
+        .entries
+        .iter()
+        .filter(|e| e.finished > 0 && e.outcomes.total() > 0)
+        .collect();
+    if !ended.is_empty() {
+        md.push_str(
+            "\n## How the rounds ended\n\nWhere a row fails: rounds in which the object was \
+             lifted (the rounds the episodes' ends interrupt included, so it can exceed the \
+             rounds), and every finished round by outcome (Pick&Place succeeds when the cup is \
+             placed; a round that never gets there times out). Cells evaluated before outcomes \
+             were counted are not in this table.\n\n\
+             | Row | Setting | rounds | lifted | placed | dropped | knocked over | off the table | completed | timed out |\n\
+             |---|---|---|---|---|---|---|---|---|---|\n",
+        );
+        for e in ended {
+            let o = &e.outcomes;
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                e.method,
+                e.setting,
+                o.total(),
+                e.lifts,
+                o.placed,
+                o.dropped,
+                o.knocked_over,
+                o.off_table,
+                o.completed,
+                o.timeout
             ));
         }
     }

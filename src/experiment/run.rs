@@ -95,6 +95,12 @@ pub struct CellResult {
     /// Attempts the episodes' ends interrupted, left out of `attempts`.
     #[serde(default)]
     pub unresolved_attempts: u32,
+    /// Rounds in which the object was lifted, and the finished rounds by outcome (none in the
+    /// results of cells evaluated before these were counted).
+    #[serde(default)]
+    pub lifts: u32,
+    #[serde(default)]
+    pub outcomes: crate::sim::task::OutcomeCounts,
     pub mean_score: f64,
     /// Sum of the squared round scores (with `rounds` and `mean_score`, a mean score's interval).
     #[serde(default)]
@@ -554,6 +560,8 @@ pub fn run_cell(
         successes: 0,
         attempts: 0,
         unresolved_attempts: 0,
+        lifts: 0,
+        outcomes: Default::default(),
         mean_score: 0.0,
         score_sq_sum: 0.0,
         success_rate: 0.0,
@@ -681,6 +689,8 @@ pub fn run_cell(
         result.successes = s.successes;
         result.attempts = s.attempts;
         result.unresolved_attempts = s.unresolved_attempts;
+        result.lifts = s.lifts;
+        result.outcomes = s.outcomes.clone();
         result.mean_score = s.mean_score;
         result.score_sq_sum = s.episodes.iter().map(|e| e.score_sq_sum).sum();
         result.success_rate = s.success_rate;

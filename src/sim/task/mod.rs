@@ -61,6 +61,52 @@ pub enum Outcome {
     Timeout,
 }
 
+/// Rounds by how they ended: where a controller fails (never grasps and times out, knocks the
+/// object over, drops it), which a success rate alone does not say.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutcomeCounts {
+    pub placed: u32,
+    pub dropped: u32,
+    pub knocked_over: u32,
+    pub off_table: u32,
+    pub completed: u32,
+    pub timeout: u32,
+}
+
+impl OutcomeCounts {
+    pub fn add(&mut self, outcome: Outcome) {
+        *match outcome {
+            Outcome::Placed => &mut self.placed,
+            Outcome::Dropped => &mut self.dropped,
+            Outcome::KnockedOver => &mut self.knocked_over,
+            Outcome::OffTable => &mut self.off_table,
+            Outcome::Completed => &mut self.completed,
+            Outcome::Timeout => &mut self.timeout,
+        } += 1;
+    }
+
+    /// Sums two tallies (episodes into a run).
+    pub fn merge(&mut self, other: &OutcomeCounts) {
+        self.placed += other.placed;
+        self.dropped += other.dropped;
+        self.knocked_over += other.knocked_over;
+        self.off_table += other.off_table;
+        self.completed += other.completed;
+        self.timeout += other.timeout;
+    }
+
+    /// Rounds counted.
+    pub fn total(&self) -> u32 {
+        self.placed
+            + self.dropped
+            + self.knocked_over
+            + self.off_table
+            + self.completed
+            + self.timeout
+    }
+}
+
 /// Something a monitor saw, recorded with the tick it happened in.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
@@ -106,6 +152,13 @@ pub struct TaskStats {
     /// Attempts made in the round still in progress (reset when a round closes).
     #[serde(default)]
     pub open_attempts: u32,
+    /// Rounds in which the object was lifted off the table in a hand, the round still under way
+    /// included (so it can exceed the finished `rounds` by one).
+    #[serde(default)]
+    pub lifts: u32,
+    /// Finished rounds by outcome.
+    #[serde(default)]
+    pub outcomes: OutcomeCounts,
 }
 
 impl TaskStats {
@@ -150,6 +203,7 @@ impl TaskStats {
         events: &mut Vec<TaskEvent>,
     ) {
         self.rounds += 1;
+        self.outcomes.add(outcome);
         self.open_attempts = 0;
         self.successes += success as u32;
         self.score_sum += score;
@@ -482,5 +536,45 @@ mod tests {
             (stats.unresolved_attempts(), stats.resolved_attempts()),
             (0, 3)
         );
+        // Each closed round is counted under its outcome.
+        assert_eq!(
+            (
+                stats.outcomes.placed,
+                stats.outcomes.timeout,
+                stats.outcomes.total()
+            ),
+            (1, 1, 2)
+        );
+    }
+
+    #[test]
+    fn outcome_tallies_add_and_merge() {
+        let mut a = OutcomeCounts::default();
+        for o in [
+            Outcome::Placed,
+            Outcome::Dropped,
+            Outcome::KnockedOver,
+            Outcome::OffTable,
+        ] {
+            a.add(o);
+        }
+        let mut b = OutcomeCounts::default();
+        b.add(Outcome::Timeout);
+        b.add(Outcome::Timeout);
+        b.add(Outcome::Completed);
+        a.merge(&b);
+        assert_eq!(
+            a,
+            OutcomeCounts {
+                placed: 1,
+                dropped: 1,
+                knocked_over: 1,
+                off_table: 1,
+                completed: 1,
+                timeout: 2
+            }
+        );
+        assert_eq!(a.total(), 7);
+        assert_eq!(OutcomeCounts::default().total(), 0);
     }
 }

@@ -131,6 +131,7 @@ impl Task for PickPlace {
         if let (Some(h), None) = (held, self.lifted) {
             if p.z > self.spawn.z + LIFT_HEIGHT {
                 self.lifted = Some(h);
+                self.stats.lifts += 1;
                 events.push(TaskEvent::Lifted {
                     round: self.round,
                     hand: h,

@@ -215,6 +215,7 @@ impl Task for Pour {
         if let (Some(h), false) = (held, self.lifted) {
             if p.z > self.rest_z + LIFT_HEIGHT {
                 self.lifted = true;
+                self.stats.lifts += 1;
                 events.push(TaskEvent::Lifted {
                     round: self.round,
                     hand: h,

@@ -174,6 +174,7 @@ impl Task for Wipe {
         if let (Some(h), false) = (held, self.lifted) {
             if pose.translation.z > self.rest_z + LIFT_HEIGHT {
                 self.lifted = true;
+                self.stats.lifts += 1;
                 events.push(TaskEvent::Lifted {
                     round: self.round,
                     hand: h,
