@@ -152,6 +152,28 @@ fn a_tiny_sweep_runs_end_to_end_and_a_killed_one_resumes_to_the_same_results() {
     );
     let rows = outcomes(&whole);
     assert_eq!(rows.len(), 7, "{rows:?}");
+    // Every row has the header's fields, the rounds-by-outcome columns included, and a finished
+    // cell's outcomes add up to its rounds.
+    let csv = std::fs::read_to_string(whole.join("results.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let ends = [
+        "placed",
+        "dropped",
+        "knocked_over",
+        "off_table",
+        "completed",
+        "timeout",
+    ];
+    assert!(header.ends_with(&ends), "{header:?}");
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        assert_eq!(f.len(), header.len(), "{line}");
+        if f[col("status")] == "done" {
+            let sum: u32 = ends.iter().map(|c| f[col(c)].parse::<u32>().unwrap()).sum();
+            assert_eq!(sum.to_string(), f[col("rounds")], "{line}");
+        }
+    }
     assert_eq!(
         rows.iter().filter(|r| r.contains(",done,")).count(),
         5,

@@ -511,7 +511,7 @@ pub fn write_report(
     written.push(report);
 
     let mut csv = String::from(
-        "index,id,method,controller,setting,group,task,replicate,status,successes,attempts,rounds,episodes,success_rate,ci95_low,ci95_high,mean_score,policy_ms_mean,train_seed,eval_seed,train_steps,train_samples,train_epochs,train_wall_s,heldout_action_rmse,heldout_hold_rmse\n",
+        "index,id,method,controller,setting,group,task,replicate,status,successes,attempts,rounds,episodes,success_rate,ci95_low,ci95_high,mean_score,policy_ms_mean,train_seed,eval_seed,train_steps,train_samples,train_epochs,train_wall_s,heldout_action_rmse,heldout_hold_rmse,lifts,placed,dropped,knocked_over,off_table,completed,timeout\n",
     );
     let by_index: BTreeMap<usize, &CellResult> = c.cells.iter().map(|r| (r.index, r)).collect();
     for cell in &plan.cells {
@@ -523,7 +523,7 @@ pub fn write_report(
         };
         let num = |f: &dyn Fn(&CellResult) -> String| r.map(|r| f(r)).unwrap_or_default();
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{status},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             cell.index,
             cell.id,
             csv_field(&cell.method),
@@ -557,6 +557,7 @@ pub fn write_report(
             num(&|r| r
                 .heldout_hold_rmse
                 .map_or(String::new(), |v| format!("{v:.6}"))),
+            r.map_or_else(|| ",,,,,,".to_string(), |r| outcome_fields(r)),
         ));
     }
     let csv_path = root.join("results.csv");
@@ -569,6 +570,19 @@ pub fn write_report(
         .map_err(|e| ExperimentError::file(&json_path, e))?;
     written.push(json_path);
     Ok(written)
+}
+
+/// A cell's lifts and rounds by outcome as seven CSV fields; empty for a cell evaluated before
+/// outcomes were counted (rounds, but none with an outcome), so that no reader takes them for 0.
+fn outcome_fields(r: &CellResult) -> String {
+    let o = &r.outcomes;
+    if r.rounds > 0 && o.total() == 0 {
+        return ",,,,,,".into();
+    }
+    format!(
+        "{},{},{},{},{},{},{}",
+        r.lifts, o.placed, o.dropped, o.knocked_over, o.off_table, o.completed, o.timeout
+    )
 }
 
 /// Draws the learning curve: for each method row family and setting, the pooled success rate
