@@ -199,13 +199,14 @@ pub(crate) fn cmd_eval(a: EvalArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&s)?);
     } else {
         println!(
-            "{} on {} ({}): {} successful grasps / attempts over {} episodes ({} rounds, mean score {:.2}); policy {:.0} ms per chunk; results in {}",
+            "{} on {} ({}): {} successful grasps / attempts over {} episodes ({} rounds{}; mean score {:.2}); policy {:.0} ms per chunk; results in {}",
             s.task,
             s.scene,
             s.view,
             s.grasps,
             s.episodes.len(),
             s.rounds,
+            s.outcomes.describe(),
             s.mean_score,
             s.policy_ms_mean,
             out.display()

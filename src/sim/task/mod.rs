@@ -96,6 +96,27 @@ impl OutcomeCounts {
         self.timeout += other.timeout;
     }
 
+    /// The outcomes that occurred, as ": 3 placed, 2 knocked over" (empty when none did).
+    pub fn describe(&self) -> String {
+        let parts: Vec<String> = [
+            (self.placed, "placed"),
+            (self.completed, "completed"),
+            (self.dropped, "dropped"),
+            (self.knocked_over, "knocked over"),
+            (self.off_table, "off the table"),
+            (self.timeout, "timed out"),
+        ]
+        .iter()
+        .filter(|(n, _)| *n > 0)
+        .map(|(n, what)| format!("{n} {what}"))
+        .collect();
+        if parts.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", parts.join(", "))
+        }
+    }
+
     /// Rounds counted.
     pub fn total(&self) -> u32 {
         self.placed
@@ -576,5 +597,10 @@ mod tests {
         );
         assert_eq!(a.total(), 7);
         assert_eq!(OutcomeCounts::default().total(), 0);
+        assert_eq!(
+            a.describe(),
+            ": 1 placed, 1 completed, 1 dropped, 1 knocked over, 1 off the table, 2 timed out"
+        );
+        assert_eq!(OutcomeCounts::default().describe(), "");
     }
 }
