@@ -206,6 +206,7 @@ pub fn main() -> Result<()> {
         Cmd::Sim(a) => sim::cmd_sim(a),
         Cmd::Render(a) => sim::cmd_render(a),
         Cmd::Policy(policy::PolicyCmd::Describe(a)) => policy::cmd_policy_describe(a),
+        Cmd::Policy(policy::PolicyCmd::ActionError(a)) => policy::cmd_policy_action_error(a),
         Cmd::Train(a) => policy::cmd_train(a),
         Cmd::Demos(a) => demos::cmd_demos(a),
         Cmd::Export(export::ExportCmd::Zarr(a)) => export::cmd_export_zarr(a),

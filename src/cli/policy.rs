@@ -51,6 +51,29 @@ pub(crate) struct TrainArgs {
 pub(crate) enum PolicyCmd {
     /// Parameter count of each module of a policy (any method).
     Describe(DescribeArgs),
+    /// A trained policy's offline action error on recorded demonstrations (the reference's
+    /// metric, no simulation), beside holding still, in total and per body part and channel.
+    ActionError(ActionErrorArgs),
+}
+
+#[derive(Args)]
+pub(crate) struct ActionErrorArgs {
+    /// Run directory of any method (its EMA checkpoint), or one of its step snapshots.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// MCAP demonstrations to score on (ones the policy was not trained on, for the held-out
+    /// error).
+    #[arg(long, required = true, num_args = 1..)]
+    demos: Vec<PathBuf>,
+    /// Predicted chunks compared (frames drawn with `--seed`).
+    #[arg(long, default_value_t = 256)]
+    samples: usize,
+    /// Seed of the frames, point subsets and the diffusion's noise (a sweep uses its training
+    /// seed: `train_config.json`'s `seed` with 64 samples reproduces `metrics.jsonl`).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -129,6 +152,70 @@ pub(crate) fn cmd_policy_describe(a: DescribeArgs) -> Result<()> {
                 println!("{label:<14} {n:>12}");
             }
         }
+    }
+    Ok(())
+}
+
+pub(crate) fn cmd_policy_action_error(a: ActionErrorArgs) -> Result<()> {
+    use anyhow::Context;
+    use idp3::policy::offline::{action_error, action_group};
+    let mut policy = idp3::policy::load_policy(&a.checkpoint, a.seed)
+        .with_context(|| format!("loading the policy of {}", a.checkpoint.display()))?;
+    let dir = a.demos[0]
+        .parent()
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let data = idp3::data::episode_data_from_files(&dir, &a.demos, &policy.inputs())?;
+    idp3::util::release_free_memory();
+    let e = action_error(policy.as_mut(), &data, a.samples, a.seed)?;
+    let names = idp3::robot::layout::ACTION_CHANNELS;
+    if e.channels.len() != names.len() {
+        anyhow::bail!(
+            "the policy predicts {} action channels; the robot has {}",
+            e.channels.len(),
+            names.len()
+        );
+    }
+    let groups = e.by_group(&names, action_group);
+    if a.json {
+        let channels: Vec<_> = names
+            .iter()
+            .zip(&e.channels)
+            .map(|(n, c)| serde_json::json!({"channel": n, "rmse": c.rmse, "hold_rmse": c.hold_rmse}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "checkpoint": a.checkpoint, "samples": e.samples, "seed": a.seed,
+                "rmse": e.rmse, "mae": e.mae, "hold_rmse": e.hold_rmse,
+                "groups": groups, "channels": channels,
+            }))?
+        );
+        return Ok(());
+    }
+    println!(
+        "{} chunks from {} frames: RMSE {:.4} (holding still {:.4}), MAE {:.4}",
+        e.samples,
+        data.frames(),
+        e.rmse,
+        e.hold_rmse,
+        e.mae
+    );
+    println!(
+        "{:<16} {:>8} {:>8} {:>7}",
+        "part", "policy", "hold", "ratio"
+    );
+    for g in &groups {
+        // A part the demonstration never moves (the idle hand) has no ratio to holding still.
+        let ratio = if g.hold_rmse > 1e-6 {
+            format!("{:.2}", g.rmse / g.hold_rmse)
+        } else {
+            "-".to_string()
+        };
+        println!(
+            "{:<16} {:>8.4} {:>8.4} {:>7}",
+            g.group, g.rmse, g.hold_rmse, ratio
+        );
     }
     Ok(())
 }

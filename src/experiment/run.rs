@@ -615,8 +615,8 @@ pub fn run_cell(
                     result.train_samples = Some(c.samples);
                     result.train_epochs = Some(c.epochs);
                     result.train_wall_s = c.wall_s;
-                    result.heldout_action_rmse = c.heldout.map(|e| e.rmse);
-                    result.heldout_hold_rmse = c.heldout.map(|e| e.hold_rmse);
+                    result.heldout_action_rmse = c.heldout.as_ref().map(|e| e.rmse);
+                    result.heldout_hold_rmse = c.heldout.as_ref().map(|e| e.hold_rmse);
                 }
                 Some(match cell.train_step {
                     Some(step) => crate::policy::TrainConfig::snapshot_dir(&t.run_dir, step),

@@ -17,7 +17,7 @@ use crate::util::rng::Rng;
 
 /// The error of predicted against demonstrated actions (joint targets, radians; hand openings
 /// in their recorded units), over every compared action value.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ActionError {
     /// Root mean square error.
     pub rmse: f64,
@@ -32,6 +32,77 @@ pub struct ActionError {
     pub hold_rmse: f64,
     /// Predicted chunks compared.
     pub samples: usize,
+    /// The same two errors per action channel, in the action's order: which joints the policy
+    /// gets wrong (a reach that misses the object shows in the arm, a grasp closed too early or
+    /// late in the hand). Empty in results written before it existed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub channels: Vec<ChannelError>,
+}
+
+/// One action channel's share of an [`ActionError`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChannelError {
+    pub rmse: f64,
+    pub hold_rmse: f64,
+}
+
+/// The channels of a body part, pooled: equal counts per channel, so the pooled RMSE is the
+/// root of the channels' mean square.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroupError {
+    pub group: String,
+    pub channels: usize,
+    pub rmse: f64,
+    pub hold_rmse: f64,
+}
+
+impl ActionError {
+    /// The per-channel errors pooled by body part (`group_of` names a channel's part; channels
+    /// it maps to the same name are pooled, in first-seen order).
+    pub fn by_group(&self, names: &[&str], group_of: impl Fn(&str) -> String) -> Vec<GroupError> {
+        let mut groups: Vec<(String, usize, f64, f64)> = Vec::new();
+        for (c, name) in self.channels.iter().zip(names) {
+            let g = group_of(name);
+            let i = match groups.iter().position(|(n, ..)| *n == g) {
+                Some(i) => i,
+                None => {
+                    groups.push((g, 0, 0.0, 0.0));
+                    groups.len() - 1
+                }
+            };
+            let e = &mut groups[i];
+            e.1 += 1;
+            e.2 += c.rmse * c.rmse;
+            e.3 += c.hold_rmse * c.hold_rmse;
+        }
+        groups
+            .into_iter()
+            .map(|(group, n, sq, hold_sq)| GroupError {
+                group,
+                channels: n,
+                rmse: (sq / n as f64).sqrt(),
+                hold_rmse: (hold_sq / n as f64).sqrt(),
+            })
+            .collect()
+    }
+}
+
+/// The body part of one of the robot's 25 action channels (`robot::layout::ACTION_CHANNELS`).
+pub fn action_group(channel: &str) -> String {
+    let part = if channel.starts_with("waist") || channel.starts_with("head") {
+        "waist and head"
+    } else if channel.starts_with("left_hand") {
+        "left hand"
+    } else if channel.starts_with("right_hand") {
+        "right hand"
+    } else if channel.starts_with("left_") {
+        "left arm"
+    } else if channel.starts_with("right_") {
+        "right arm"
+    } else {
+        channel
+    };
+    part.to_string()
 }
 
 /// The action error of `policy` on `samples` frames of `data` drawn with `seed` (the same seed,
@@ -57,6 +128,7 @@ pub fn action_error(
         .chain(data.episode_ends.iter().copied())
         .collect();
     let (mut sq, mut abs, mut hold_sq, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    let mut channel_sq = vec![(0.0f64, 0.0f64); action_dim];
     for _ in 0..samples {
         let t = rng.below(frames);
         let ep = data.episode_ends.partition_point(|&e| e <= t);
@@ -108,21 +180,33 @@ pub fn action_error(
                 break;
             }
             let shown = &data.action[f * action_dim..(f + 1) * action_dim];
-            for ((p, s), h) in predicted.iter().zip(shown).zip(held) {
+            for (((p, s), h), c) in predicted.iter().zip(shown).zip(held).zip(&mut channel_sq) {
                 let d = (*p - *s) as f64;
+                let hd = ((*h - *s) as f64).powi(2);
                 sq += d * d;
                 abs += d.abs();
-                hold_sq += ((*h - *s) as f64).powi(2);
+                hold_sq += hd;
+                c.0 += d * d;
+                c.1 += hd;
                 n += 1;
             }
         }
     }
     let n_f = n.max(1) as f64;
+    // Every compared action has all channels, so each channel has n / action_dim values.
+    let per_channel = ((n / action_dim).max(1)) as f64;
     Ok(ActionError {
         rmse: (sq / n_f).sqrt(),
         mae: abs / n_f,
         hold_rmse: (hold_sq / n_f).sqrt(),
         samples,
+        channels: channel_sq
+            .iter()
+            .map(|&(sq, hold)| ChannelError {
+                rmse: (sq / per_channel).sqrt(),
+                hold_rmse: (hold / per_channel).sqrt(),
+            })
+            .collect(),
     })
 }
 
@@ -211,6 +295,53 @@ mod tests {
         let mut empty = d.clone();
         empty.episode_ends.clear();
         assert!(action_error(&mut constant, &empty, 40, 3).is_err());
+    }
+
+    #[test]
+    fn channel_errors_say_which_channel_is_wrong_and_pool_to_the_total() {
+        let d = data();
+        let mut oracle = Fixed {
+            oracle: Some(d.clone()),
+            observed: 0,
+            chunk: 8,
+        };
+        let good = action_error(&mut oracle, &d, 40, 3).unwrap();
+        assert_eq!(good.channels.len(), 2);
+        assert!(good.channels.iter().all(|c| c.rmse < 1e-6), "{good:?}");
+        let mut constant = Fixed {
+            oracle: None,
+            observed: 0,
+            chunk: 8,
+        };
+        let bad = action_error(&mut constant, &d, 40, 3).unwrap();
+        // Channel 0 is sin(t) and channel 1 is sin(t) + 1: a constant 5 misses the first by more.
+        let (c0, c1) = (bad.channels[0], bad.channels[1]);
+        assert!(c0.rmse > c1.rmse + 0.5, "{bad:?}");
+        let pooled = bad.by_group(&["a_x", "a_y"], |_| "both".into());
+        assert_eq!(pooled.len(), 1);
+        assert_eq!(pooled[0].channels, 2);
+        assert!(
+            (pooled[0].rmse - bad.rmse).abs() < 1e-9,
+            "{pooled:?} {bad:?}"
+        );
+        assert!((pooled[0].hold_rmse - bad.hold_rmse).abs() < 1e-9);
+        let split = bad.by_group(&["a_x", "a_y"], |n| n.to_string());
+        assert_eq!(split.len(), 2);
+        assert!((split[0].rmse - c0.rmse).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_robots_channels_fall_into_five_body_parts() {
+        let groups: Vec<String> = crate::robot::layout::ACTION_CHANNELS
+            .iter()
+            .map(|c| action_group(c))
+            .collect();
+        let count = |g: &str| groups.iter().filter(|x| *x == g).count();
+        assert_eq!(count("waist and head"), 3);
+        assert_eq!(count("left arm"), 5);
+        assert_eq!(count("right arm"), 5);
+        assert_eq!(count("left hand"), 6);
+        assert_eq!(count("right hand"), 6);
     }
 
     #[test]
