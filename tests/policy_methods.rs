@@ -206,15 +206,15 @@ fn checkpoints_round_trip_and_training_is_deterministic() {
 /// that path (a chunk shifted by a frame, the wrong normaliser, the EMA weights not stored) shows
 /// here as a training-set error near holding still's.
 #[test]
-#[ignore = "measured 2026-12-24: after 400 steps tiny iDP3 scores RMSE 0.397 against 0.345 holding \
-            still (untrained 0.392); the budget that makes it fit is not yet found"]
 fn a_trained_policy_reproduces_its_training_actions_offline() {
     use idp3::policy::offline::action_error;
     for method in [Method::Idp3, Method::Dp3] {
         let cfg = tiny(method);
         let run = temp(&format!("offline-{}", method.name()));
         let untrained = temp(&format!("offline-untrained-{}", method.name()));
-        train_policy(&cfg, &tc(400), &data(), &run, false, |_, _| true).unwrap();
+        // 1500 steps (about 500 epochs of the 24 windows): at 400 the tiny iDP3 still scored
+        // 0.397 against holding still's 0.345, at 1500 0.099 (lr 2e-3 and 5e-4 alike).
+        train_policy(&cfg, &tc(1500), &data(), &run, false, |_, _| true).unwrap();
         train_policy(&cfg, &tc(1), &data(), &untrained, false, |_, _| true).unwrap();
         let mut policy = load_policy(&run, 0).unwrap();
         let fit = action_error(policy.as_mut(), &data(), 48, 5).unwrap();
