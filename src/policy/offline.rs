@@ -239,6 +239,26 @@ mod tests {
         chunk: usize,
     }
 
+    impl Fixed {
+        /// Replays the demonstration's own actions (8-step chunks): the positive control.
+        fn oracle(d: &EpisodeData) -> Self {
+            Self {
+                oracle: Some(d.clone()),
+                observed: 0,
+                chunk: 8,
+            }
+        }
+
+        /// Predicts a constant far from every action: the negative control.
+        fn constant() -> Self {
+            Self {
+                oracle: None,
+                observed: 0,
+                chunk: 8,
+            }
+        }
+    }
+
     impl Policy for Fixed {
         fn reset(&mut self) {
             self.observed = 0;
@@ -275,19 +295,11 @@ mod tests {
     #[test]
     fn the_demonstrations_own_actions_score_zero_and_a_constant_scores_high() {
         let d = data();
-        let mut oracle = Fixed {
-            oracle: Some(d.clone()),
-            observed: 0,
-            chunk: 8,
-        };
+        let mut oracle = Fixed::oracle(&d);
         let good = action_error(&mut oracle, &d, 40, 3).unwrap();
         assert!(good.rmse < 1e-6, "{good:?}");
         assert!(good.hold_rmse > 0.05, "the demonstration moves: {good:?}");
-        let mut constant = Fixed {
-            oracle: None,
-            observed: 0,
-            chunk: 8,
-        };
+        let mut constant = Fixed::constant();
         let bad = action_error(&mut constant, &d, 40, 3).unwrap();
         assert!(bad.rmse > 3.0 && bad.rmse > bad.hold_rmse, "{bad:?}");
         // The same seed compares the same frames.
@@ -300,19 +312,11 @@ mod tests {
     #[test]
     fn channel_errors_say_which_channel_is_wrong_and_pool_to_the_total() {
         let d = data();
-        let mut oracle = Fixed {
-            oracle: Some(d.clone()),
-            observed: 0,
-            chunk: 8,
-        };
+        let mut oracle = Fixed::oracle(&d);
         let good = action_error(&mut oracle, &d, 40, 3).unwrap();
         assert_eq!(good.channels.len(), 2);
         assert!(good.channels.iter().all(|c| c.rmse < 1e-6), "{good:?}");
-        let mut constant = Fixed {
-            oracle: None,
-            observed: 0,
-            chunk: 8,
-        };
+        let mut constant = Fixed::constant();
         let bad = action_error(&mut constant, &d, 40, 3).unwrap();
         // Channel 0 is sin(t) and channel 1 is sin(t) + 1: a constant 5 misses the first by more.
         let (c0, c1) = (bad.channels[0], bad.channels[1]);
@@ -349,9 +353,8 @@ mod tests {
         let d = data();
         let hold = |chunk| {
             let mut oracle = Fixed {
-                oracle: Some(d.clone()),
-                observed: 0,
                 chunk,
+                ..Fixed::oracle(&d)
             };
             action_error(&mut oracle, &d, 40, 3).unwrap().hold_rmse
         };
