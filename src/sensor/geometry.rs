@@ -5,6 +5,7 @@
 
 use rapier3d::math::{Matrix, Pose, Vector};
 use rapier3d::parry::shape::TypedShape;
+use wide::f32x8;
 
 use crate::sim::Simulator;
 
@@ -95,10 +96,12 @@ impl Primitive {
     }
 
     /// [`Self::intersect_local`] for a bundle of rays from one camera origin (`origin`, local
-    /// frame), with camera-frame directions `dirs`: each ray whose best hit so far (`best_t`) lies
-    /// beyond `zmin` is tested, and a closer hit replaces its entry in `best` with `(id, local
-    /// normal)`. Returns whether any ray was tested. The shape is matched once per bundle, not
-    /// once per ray; each ray sees exactly the tests, in the same order, as one at a time.
+    /// frame), with camera-frame directions `(dx[k], dy[k], 1)`: each ray whose best hit so far
+    /// (`hits.t`) lies beyond `zmin` is tested, and a closer hit replaces its entry in `hits`.
+    /// Returns whether any ray was tested. The shape is matched once per bundle, not once per
+    /// ray; each ray sees exactly the tests, in the same order, as one at a time. Boxes (most of a
+    /// scene) are tested eight rays at a time in vector lanes, with the same floating-point
+    /// operations as [`ray_box`], so the hits are bit-identical to it.
     #[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
     pub fn intersect_bundle(
         &self,
@@ -106,59 +109,203 @@ impl Primitive {
         cam_to_local: &Matrix,
         zmin: f32,
         t_min: f32,
-        dirs: &[Vector],
-        best_t: &mut [f32],
-        best: &mut [(u32, Vector)],
+        dx: &[f32],
+        dy: &[f32],
+        hits: &mut BundleHits,
         id: u32,
     ) -> bool {
-        #[inline(always)]
-        fn each(
-            cam_to_local: &Matrix,
-            zmin: f32,
-            dirs: &[Vector],
-            best_t: &mut [f32],
-            best: &mut [(u32, Vector)],
-            id: u32,
-            hit: impl Fn(Vector, f32) -> Option<(f32, Vector)>,
-        ) -> bool {
-            let mut tested = false;
-            for ((d, t_best), b) in dirs.iter().zip(best_t.iter_mut()).zip(best.iter_mut()) {
-                if zmin < *t_best {
-                    tested = true;
-                    if let Some((t, n)) = hit(*cam_to_local * *d, *t_best) {
-                        *t_best = t;
-                        *b = (id, n);
-                    }
-                }
-            }
-            tested
-        }
         let o = origin;
+        let scalar = |from: usize,
+                      hits: &mut BundleHits,
+                      hit: &dyn Fn(Vector, f32) -> Option<(f32, Vector)>| {
+            each(cam_to_local, zmin, dx, dy, from, hits, id, hit)
+        };
         match self.shape {
             PrimShape::Cuboid { half } => {
-                each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
-                    ray_box(o, d, half, t_min, t)
-                })
+                let (tested, done) =
+                    box_lanes(o, half, cam_to_local, zmin, t_min, dx, dy, hits, id);
+                let rest = scalar(done, hits, &|d, t| ray_box(o, d, half, t_min, t));
+                tested | rest
             }
-            PrimShape::Ball { radius } => {
-                each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
-                    ray_sphere(o, d, Vector::ZERO, radius, t_min, t)
-                })
-            }
+            PrimShape::Ball { radius } => scalar(0, hits, &|d, t| {
+                ray_sphere(o, d, Vector::ZERO, radius, t_min, t)
+            }),
             PrimShape::Cylinder {
                 half_height,
                 radius,
-            } => each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
+            } => scalar(0, hits, &|d, t| {
                 ray_cylinder(o, d, half_height, radius, t_min, t, true)
             }),
             PrimShape::Capsule {
                 half_height,
                 radius,
-            } => each(cam_to_local, zmin, dirs, best_t, best, id, |d, t| {
+            } => scalar(0, hits, &|d, t| {
                 ray_capsule(o, d, half_height, radius, t_min, t)
             }),
         }
     }
+}
+
+/// Rays per bundle: the renderer's 8 x 8-pixel tile.
+pub const BUNDLE: usize = 64;
+
+/// The nearest hit each ray of a bundle has found so far, a lane per ray.
+pub struct BundleHits {
+    /// Distance of the hit along the ray (its z-depth), or the search limit while there is none.
+    pub t: [f32; BUNDLE],
+    /// Id of the primitive hit, `u32::MAX` for none.
+    pub id: [u32; BUNDLE],
+    /// The hit's local-frame normal by component (meaningful only where `id` is set).
+    pub n: [[f32; BUNDLE]; 3],
+}
+
+impl Default for BundleHits {
+    fn default() -> Self {
+        Self {
+            t: [0.0; BUNDLE],
+            id: [u32::MAX; BUNDLE],
+            n: [[0.0; BUNDLE]; 3],
+        }
+    }
+}
+
+impl BundleHits {
+    /// No hits for the first `n` rays, searched up to `t_max`.
+    pub fn reset(&mut self, n: usize, t_max: f32) {
+        self.t[..n].fill(t_max);
+        self.id[..n].fill(u32::MAX);
+    }
+
+    #[inline(always)]
+    fn set(&mut self, k: usize, t: f32, id: u32, n: Vector) {
+        self.t[k] = t;
+        self.id[k] = id;
+        self.n[0][k] = n.x;
+        self.n[1][k] = n.y;
+        self.n[2][k] = n.z;
+    }
+}
+
+/// Rays `from..` of a bundle one at a time against `hit(local direction, t_max)`.
+#[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
+#[inline(always)]
+fn each(
+    cam_to_local: &Matrix,
+    zmin: f32,
+    dx: &[f32],
+    dy: &[f32],
+    from: usize,
+    hits: &mut BundleHits,
+    id: u32,
+    hit: &dyn Fn(Vector, f32) -> Option<(f32, Vector)>,
+) -> bool {
+    let mut tested = false;
+    for k in from..dx.len() {
+        if zmin < hits.t[k] {
+            tested = true;
+            if let Some((t, n)) = hit(*cam_to_local * Vector::new(dx[k], dy[k], 1.0), hits.t[k]) {
+                hits.set(k, t, id, n);
+            }
+        }
+    }
+    tested
+}
+
+/// [`ray_box`] for the bundle's rays eight at a time, as far as whole groups of eight go: returns
+/// whether any ray was tested and how many rays were covered (the rest go one at a time). Every
+/// lane goes through `ray_box`'s operations in its order (glam's matrix product, `<`/`>`
+/// selections for min and max, the same comparisons), so it finds the same hits bit for bit; a
+/// lane whose direction is not a number takes the scalar path.
+#[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
+#[inline(always)]
+fn box_lanes(
+    o: Vector,
+    half: Vector,
+    cam_to_local: &Matrix,
+    zmin: f32,
+    t_min: f32,
+    dx: &[f32],
+    dy: &[f32],
+    hits: &mut BundleHits,
+    id: u32,
+) -> (bool, usize) {
+    let s = f32x8::splat;
+    let load = |a: &[f32], j: usize| f32x8::new(a[j..j + 8].try_into().expect("8 lanes"));
+    // glam's min and max (`a < b ? a : b`), not the NaN-aware ones of `wide`.
+    let min = |a: f32x8, b: f32x8| a.simd_lt(b).bitselect(a, b);
+    let max = |a: f32x8, b: f32x8| a.simd_gt(b).bitselect(a, b);
+    let (c0, c1, c2) = (
+        cam_to_local.x_axis,
+        cam_to_local.y_axis,
+        cam_to_local.z_axis,
+    );
+    // The slab numerators, as `ray_box` forms them.
+    let (lo, hi) = (-half - o, half - o);
+    let (one, sign) = (s(1.0), s(-0.0));
+    let (zmin_l, t_min_l) = (s(zmin), s(t_min));
+    let full = dx.len() / 8 * 8;
+    let mut tested = false;
+    for j in (0..full).step_by(8) {
+        let tb = load(&hits.t, j);
+        let test = zmin_l.simd_lt(tb);
+        if !test.any() {
+            continue;
+        }
+        tested = true;
+        let (x, y) = (load(dx, j), load(dy, j));
+        // glam's `Mat3 * Vec3`: x_axis * x, plus y_axis * y, plus z_axis * z (z = 1).
+        let d: [f32x8; 3] = std::array::from_fn(|k| s(c0[k]) * x + s(c1[k]) * y + s(c2[k]) * one);
+        let inv = d.map(|v| one / v);
+        let t0: [f32x8; 3] = std::array::from_fn(|k| s(lo[k]) * inv[k]);
+        let t1: [f32x8; 3] = std::array::from_fn(|k| s(hi[k]) * inv[k]);
+        let tn: [f32x8; 3] = std::array::from_fn(|k| min(t0[k], t1[k]));
+        let tf: [f32x8; 3] = std::array::from_fn(|k| max(t0[k], t1[k]));
+        let t_near = max(tn[0], max(tn[1], tn[2]));
+        let t_far = min(tf[0], min(tf[1], tf[2]));
+        let miss = t_near.simd_gt(t_far) | t_far.simd_le(t_min_l) | t_near.simd_ge(tb);
+        let enters = t_near.simd_gt(t_min_l);
+        let exit_beyond = t_far.simd_ge(tb);
+        let hit = test & !miss & (enters | !exit_beyond);
+        let nan = d[0].is_nan() | d[1].is_nan() | d[2].is_nan();
+        let lanes = hit & !nan;
+        // The face: the first axis of the largest entry (smallest exit, from inside).
+        let near0 = tn[0].simd_ge(tn[1]) & tn[0].simd_ge(tn[2]);
+        let near1 = !near0 & tn[1].simd_ge(tn[2]);
+        let far0 = tf[0].simd_le(tf[1]) & tf[0].simd_le(tf[2]);
+        let far1 = !far0 & tf[1].simd_le(tf[2]);
+        let axis0 = enters.bitselect(near0, far0);
+        let axis1 = enters.bitselect(near1, far1);
+        let axis2 = !(axis0 | axis1);
+        // -signum(d) on the face's axis (d is a number here), +0 on the others.
+        let face = |axis: f32x8, dk: f32x8| axis & ((dk & sign) ^ sign | one);
+        let t = enters.bitselect(t_near, t_far);
+        let n_new = [face(axis0, d[0]), face(axis1, d[1]), face(axis2, d[2])];
+        let mask = lanes.to_bitmask();
+        if mask != 0 {
+            let t_out = lanes.bitselect(t, tb).to_array();
+            hits.t[j..j + 8].copy_from_slice(&t_out);
+            for (k, nk) in n_new.iter().enumerate() {
+                let old = load(&hits.n[k], j);
+                hits.n[k][j..j + 8].copy_from_slice(&lanes.bitselect(*nk, old).to_array());
+            }
+            for k in 0..8 {
+                if (mask >> k) & 1 != 0 {
+                    hits.id[j + k] = id;
+                }
+            }
+        }
+        // Lanes whose direction is not a number: one at a time, exactly as `ray_box` does.
+        let mut odd = (test & nan).to_bitmask();
+        while odd != 0 {
+            let k = j + odd.trailing_zeros() as usize;
+            odd &= odd - 1;
+            let d = *cam_to_local * Vector::new(dx[k], dy[k], 1.0);
+            if let Some((t, n)) = ray_box(o, d, half, t_min, hits.t[k]) {
+                hits.set(k, t, id, n);
+            }
+        }
+    }
+    (tested, full)
 }
 
 /// Capsule along local y: the open cylinder and the two end spheres.
@@ -428,5 +575,142 @@ impl SceneGeometry {
             }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::rng::Rng;
+
+    /// The bundle test as it was before boxes took eight rays at a time: every ray through
+    /// [`ray_box`] on its own.
+    #[allow(clippy::too_many_arguments)] // the arguments of `intersect_bundle`
+    fn box_bundle_reference(
+        prim: &Primitive,
+        origin: Vector,
+        cam_to_local: &Matrix,
+        zmin: f32,
+        dx: &[f32],
+        dy: &[f32],
+        hits: &mut BundleHits,
+        id: u32,
+    ) -> bool {
+        let PrimShape::Cuboid { half } = prim.shape else {
+            unreachable!("a box")
+        };
+        let mut tested = false;
+        for k in 0..dx.len() {
+            if zmin < hits.t[k] {
+                tested = true;
+                let d = *cam_to_local * Vector::new(dx[k], dy[k], 1.0);
+                if let Some((t, n)) = ray_box(origin, d, half, 1e-3, hits.t[k]) {
+                    hits.set(k, t, id, n);
+                }
+            }
+        }
+        tested
+    }
+
+    fn rotation(rng: &mut Rng, axis_aligned: bool) -> Matrix {
+        if axis_aligned {
+            // A quarter turn about a coordinate axis: local directions with exact zeros.
+            let axis = [Vector::X, Vector::Y, Vector::Z][rng.below(3)];
+            let turns = rng.below(4) as f32;
+            return Matrix::from_axis_angle(axis, turns * std::f32::consts::FRAC_PI_2);
+        }
+        let axis = Vector::new(
+            rng.range(-1.0, 1.0) as f32,
+            rng.range(-1.0, 1.0) as f32,
+            rng.range(-1.0, 1.0) as f32,
+        )
+        .normalize_or(Vector::Z);
+        Matrix::from_axis_angle(axis, rng.range(-3.1, 3.1) as f32)
+    }
+
+    #[test]
+    fn boxes_in_lanes_hit_exactly_as_one_ray_at_a_time() {
+        let mut rng = Rng::new(7);
+        let (mut hits_seen, mut from_inside, mut odd_lanes) = (0usize, 0usize, 0usize);
+        for case in 0..3000 {
+            let half = Vector::new(
+                rng.range(0.0, 0.8) as f32,
+                rng.range(0.01, 0.8) as f32,
+                rng.range(0.01, 0.8) as f32,
+            );
+            let prim = Primitive::new(PrimShape::Cuboid { half }, Pose::IDENTITY, 0);
+            // Origins outside, inside and exactly on a face plane.
+            let mut origin = Vector::new(
+                rng.range(-2.0, 2.0) as f32,
+                rng.range(-2.0, 2.0) as f32,
+                rng.range(-2.0, 2.0) as f32,
+            );
+            if case % 7 == 0 {
+                origin.x = half.x;
+            }
+            let inside = origin.abs().cmple(half).all();
+            let cam_to_local = rotation(&mut rng, case % 5 == 0);
+            let n = [64usize, 61, 8, 3, 17][case % 5];
+            let (mut dx, mut dy) = (vec![0.0f32; n], vec![0.0f32; n]);
+            for k in 0..n {
+                dx[k] = rng.range(-0.8, 0.8) as f32;
+                dy[k] = rng.range(-0.6, 0.6) as f32;
+                match rng.below(10) {
+                    0 => dx[k] = 0.0,
+                    1 => dy[k] = -0.0,
+                    _ => {}
+                }
+            }
+            if case % 11 == 0 {
+                dx[rng.below(n)] = f32::NAN;
+                odd_lanes += 1;
+            }
+            let mut a = BundleHits::default();
+            for k in 0..n {
+                // Some rays already hit nearer than the box can be, some far beyond.
+                a.t[k] = if rng.below(4) == 0 {
+                    rng.range(0.0, 0.5) as f32
+                } else {
+                    rng.range(0.5, 10.0) as f32
+                };
+                a.id[k] = if rng.below(2) == 0 { 3 } else { u32::MAX };
+                for c in 0..3 {
+                    a.n[c][k] = rng.range(-1.0, 1.0) as f32;
+                }
+            }
+            let mut b = BundleHits {
+                t: a.t,
+                id: a.id,
+                n: a.n,
+            };
+            let zmin = rng.range(0.0, 1.0) as f32;
+            let got = prim.intersect_bundle(origin, &cam_to_local, zmin, 1e-3, &dx, &dy, &mut a, 9);
+            let want =
+                box_bundle_reference(&prim, origin, &cam_to_local, zmin, &dx, &dy, &mut b, 9);
+            assert_eq!(got, want, "case {case}: tested");
+            for k in 0..n {
+                let same = a.t[k].to_bits() == b.t[k].to_bits()
+                    && a.id[k] == b.id[k]
+                    && (0..3).all(|c| a.n[c][k].to_bits() == b.n[c][k].to_bits());
+                assert!(
+                    same,
+                    "case {case}, ray {k}: {} {} {:?} against {} {} {:?}",
+                    a.t[k],
+                    a.id[k],
+                    [a.n[0][k], a.n[1][k], a.n[2][k]],
+                    b.t[k],
+                    b.id[k],
+                    [b.n[0][k], b.n[1][k], b.n[2][k]]
+                );
+                if b.id[k] == 9 {
+                    hits_seen += 1;
+                    from_inside += inside as usize;
+                }
+            }
+        }
+        // The cases must reach both of the box's paths and the lanes that go one at a time.
+        assert!(hits_seen > 2000, "hits: {hits_seen}");
+        assert!(from_inside > 100, "hits from inside: {from_inside}");
+        assert!(odd_lanes > 100);
     }
 }

@@ -9,12 +9,12 @@ use rapier3d::math::{Matrix, Pose, Vector};
 use rayon::prelude::*;
 
 use super::camera::Intrinsics;
-use super::geometry::{PrimShape, SceneGeometry};
+use super::geometry::{BundleHits, PrimShape, SceneGeometry, BUNDLE};
 use super::shade::{shade_tile, Lighting, TileLanes, TileShade};
 
 const TILE: usize = 8;
 // A tile's pixels are the shading's lanes.
-const _: () = assert!(TILE * TILE == super::shade::LANES);
+const _: () = assert!(TILE * TILE == super::shade::LANES && TILE * TILE == BUNDLE);
 /// Geometry closer than this (m, z-depth) is not seen: far below any depth camera's minimum range.
 const NEAR: f32 = 1e-3;
 /// Material index of pixels that hit nothing.
@@ -279,9 +279,7 @@ pub fn render(
                       col_band: Option<&mut [[u8; 3]]>| {
         let mut col_band = col_band;
         let rows = d_band.len() / w;
-        let mut dirs = [Vector::ZERO; TILE * TILE];
-        let mut best_t = [0.0f32; TILE * TILE];
-        let mut best = [(u32::MAX, Vector::ZERO); TILE * TILE];
+        let mut hits = BundleHits::default();
         let mut lanes = TileLanes::default();
         let mut shaded = TileShade::default();
         let mut mats = [NO_HIT; TILE * TILE];
@@ -293,14 +291,11 @@ pub fn render(
             let n = rows * cols;
             for r in 0..rows {
                 for c in 0..cols {
-                    let (x, y) = (xs[u0 + c], ys[ty * TILE + r]);
-                    dirs[r * cols + c] = Vector::new(x, y, 1.0);
-                    lanes.dx[r * cols + c] = x;
-                    lanes.dy[r * cols + c] = y;
+                    lanes.dx[r * cols + c] = xs[u0 + c];
+                    lanes.dy[r * cols + c] = ys[ty * TILE + r];
                 }
             }
-            best_t[..n].fill(opts.max_depth);
-            best[..n].fill((u32::MAX, Vector::ZERO));
+            hits.reset(n, opts.max_depth);
             for &(zmin, pi) in list {
                 let fp = &frame_prims[pi as usize];
                 let tested = geo.prims[pi as usize].intersect_bundle(
@@ -308,9 +303,9 @@ pub fn render(
                     &fp.cam_to_local,
                     zmin,
                     NEAR,
-                    &dirs[..n],
-                    &mut best_t[..n],
-                    &mut best[..n],
+                    &lanes.dx[..n],
+                    &lanes.dy[..n],
+                    &mut hits,
                     pi,
                 );
                 // The list is sorted by nearest depth: no later entry can be closer either.
@@ -320,13 +315,14 @@ pub fn render(
             }
             // Each hit's camera-frame normal and material, into the lanes.
             for k in 0..n {
-                let (pi, n_local) = best[k];
+                let pi = hits.id[k];
+                let n_local = Vector::new(hits.n[0][k], hits.n[1][k], hits.n[2][k]);
                 let hit = pi != u32::MAX;
                 lanes.hit[k] = if hit { 1.0 } else { 0.0 };
                 let (t, nc, mat) = if hit {
                     let prim = &geo.prims[pi as usize];
                     (
-                        best_t[k],
+                        hits.t[k],
                         frame_prims[pi as usize].local_to_cam * n_local,
                         prim.material,
                     )
