@@ -97,8 +97,9 @@ impl Primitive {
 
     /// [`Self::intersect_local`] for a bundle of rays from one camera origin (`origin`, local
     /// frame), with camera-frame directions `(dx[k], dy[k], 1)`: each ray whose best hit so far
-    /// (`hits.t`) lies beyond `zmin` is tested, and a closer hit replaces its entry in `hits`.
-    /// Returns whether any ray was tested. The shape is matched once per bundle, not once per
+    /// (`hits.t`) lies beyond `zmin` is tested, and a closer hit replaces its entry in `hits`, with
+    /// its normal turned into the camera frame by `local_to_cam` (what shading reads, so each
+    /// pixel's is ready when the tile is done). Returns whether any ray was tested. The shape is matched once per bundle, not once per
     /// ray; each ray sees exactly the tests, in the same order, as one at a time. Boxes (most of a
     /// scene) are tested eight rays at a time in vector lanes, with the same floating-point
     /// operations as [`ray_box`], so the hits are bit-identical to it.
@@ -107,6 +108,7 @@ impl Primitive {
         &self,
         origin: Vector,
         cam_to_local: &Matrix,
+        local_to_cam: &Matrix,
         zmin: f32,
         t_min: f32,
         dx: &[f32],
@@ -115,15 +117,15 @@ impl Primitive {
         id: u32,
     ) -> bool {
         let o = origin;
+        let rot = (cam_to_local, local_to_cam);
         let scalar = |from: usize,
                       hits: &mut BundleHits,
                       hit: &dyn Fn(Vector, f32) -> Option<(f32, Vector)>| {
-            each(cam_to_local, zmin, dx, dy, from, hits, id, hit)
+            each(rot, zmin, dx, dy, from, hits, id, hit)
         };
         match self.shape {
             PrimShape::Cuboid { half } => {
-                let (tested, done) =
-                    box_lanes(o, half, cam_to_local, zmin, t_min, dx, dy, hits, id);
+                let (tested, done) = box_lanes(o, half, rot, zmin, t_min, dx, dy, hits, id);
                 let rest = scalar(done, hits, &|d, t| ray_box(o, d, half, t_min, t));
                 tested | rest
             }
@@ -155,7 +157,7 @@ pub struct BundleHits {
     pub t: [f32; BUNDLE],
     /// Id of the primitive hit, `u32::MAX` for none.
     pub id: [u32; BUNDLE],
-    /// The hit's local-frame normal by component (meaningful only where `id` is set).
+    /// The hit's camera-frame normal by component (meaningful only where `id` is set).
     pub n: [[f32; BUNDLE]; 3],
 }
 
@@ -186,11 +188,12 @@ impl BundleHits {
     }
 }
 
-/// Rays `from..` of a bundle one at a time against `hit(local direction, t_max)`.
+/// Rays `from..` of a bundle one at a time against `hit(local direction, t_max)`; `rot` is
+/// (camera to local, local to camera).
 #[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
 #[inline(always)]
 fn each(
-    cam_to_local: &Matrix,
+    (cam_to_local, local_to_cam): (&Matrix, &Matrix),
     zmin: f32,
     dx: &[f32],
     dy: &[f32],
@@ -204,7 +207,7 @@ fn each(
         if zmin < hits.t[k] {
             tested = true;
             if let Some((t, n)) = hit(*cam_to_local * Vector::new(dx[k], dy[k], 1.0), hits.t[k]) {
-                hits.set(k, t, id, n);
+                hits.set(k, t, id, *local_to_cam * n);
             }
         }
     }
@@ -221,7 +224,7 @@ fn each(
 fn box_lanes(
     o: Vector,
     half: Vector,
-    cam_to_local: &Matrix,
+    (cam_to_local, local_to_cam): (&Matrix, &Matrix),
     zmin: f32,
     t_min: f32,
     dx: &[f32],
@@ -279,7 +282,16 @@ fn box_lanes(
         // -signum(d) on the face's axis (d is a number here), +0 on the others.
         let face = |axis: f32x8, dk: f32x8| axis & ((dk & sign) ^ sign | one);
         let t = enters.bitselect(t_near, t_far);
-        let n_new = [face(axis0, d[0]), face(axis1, d[1]), face(axis2, d[2])];
+        let n_local = [face(axis0, d[0]), face(axis1, d[1]), face(axis2, d[2])];
+        // Into the camera frame, as glam's `Mat3 * Vec3` turns it.
+        let (l0, l1, l2) = (
+            local_to_cam.x_axis,
+            local_to_cam.y_axis,
+            local_to_cam.z_axis,
+        );
+        let n_new: [f32x8; 3] = std::array::from_fn(|k| {
+            s(l0[k]) * n_local[0] + s(l1[k]) * n_local[1] + s(l2[k]) * n_local[2]
+        });
         let mask = lanes.to_bitmask();
         if mask != 0 {
             let t_out = lanes.bitselect(t, tb).to_array();
@@ -301,7 +313,7 @@ fn box_lanes(
             odd &= odd - 1;
             let d = *cam_to_local * Vector::new(dx[k], dy[k], 1.0);
             if let Some((t, n)) = ray_box(o, d, half, t_min, hits.t[k]) {
-                hits.set(k, t, id, n);
+                hits.set(k, t, id, *local_to_cam * n);
             }
         }
     }
@@ -590,6 +602,7 @@ mod tests {
         prim: &Primitive,
         origin: Vector,
         cam_to_local: &Matrix,
+        local_to_cam: &Matrix,
         zmin: f32,
         dx: &[f32],
         dy: &[f32],
@@ -605,7 +618,7 @@ mod tests {
                 tested = true;
                 let d = *cam_to_local * Vector::new(dx[k], dy[k], 1.0);
                 if let Some((t, n)) = ray_box(origin, d, half, 1e-3, hits.t[k]) {
-                    hits.set(k, t, id, n);
+                    hits.set(k, t, id, *local_to_cam * n);
                 }
             }
         }
@@ -684,9 +697,29 @@ mod tests {
                 n: a.n,
             };
             let zmin = rng.range(0.0, 1.0) as f32;
-            let got = prim.intersect_bundle(origin, &cam_to_local, zmin, 1e-3, &dx, &dy, &mut a, 9);
-            let want =
-                box_bundle_reference(&prim, origin, &cam_to_local, zmin, &dx, &dy, &mut b, 9);
+            let to_cam = cam_to_local.transpose();
+            let got = prim.intersect_bundle(
+                origin,
+                &cam_to_local,
+                &to_cam,
+                zmin,
+                1e-3,
+                &dx,
+                &dy,
+                &mut a,
+                9,
+            );
+            let want = box_bundle_reference(
+                &prim,
+                origin,
+                &cam_to_local,
+                &to_cam,
+                zmin,
+                &dx,
+                &dy,
+                &mut b,
+                9,
+            );
             assert_eq!(got, want, "case {case}: tested");
             for k in 0..n {
                 let same = a.t[k].to_bits() == b.t[k].to_bits()

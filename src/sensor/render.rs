@@ -51,6 +51,21 @@ impl Default for RenderOptions {
     }
 }
 
+/// How a pixel that hit a primitive looks to the shading: its material index, albedo, and 1 for a
+/// checkered material (0 otherwise).
+struct Look {
+    material: u16,
+    albedo: [f32; 3],
+    checker: f32,
+}
+
+/// A pixel that hit nothing.
+const MISS: Look = Look {
+    material: NO_HIT,
+    albedo: [0.0; 3],
+    checker: 0.0,
+};
+
 /// Per-frame, per-primitive data in the camera's terms.
 struct FramePrim {
     /// Camera origin in the primitive's local frame.
@@ -269,6 +284,23 @@ pub fn render(
     };
     let band = TILE * w;
     let lighting = Lighting::new(cam_pose);
+    // What a pixel needs of the primitive it hit, looked up once per frame.
+    let looks: Vec<Look> = geo
+        .prims
+        .iter()
+        .map(|p| {
+            let m = geo.materials.get(p.material as usize);
+            Look {
+                material: p.material,
+                albedo: m.map_or([0.0; 3], |m| m.color),
+                checker: if m.is_some_and(|m| m.checker) {
+                    1.0
+                } else {
+                    0.0
+                },
+            }
+        })
+        .collect();
 
     // A tile at a time: its rays meet each listed primitive in turn (the shape matched once per
     // tile, not per ray), then the tile is shaded as lanes.
@@ -301,6 +333,7 @@ pub fn render(
                 let tested = geo.prims[pi as usize].intersect_bundle(
                     fp.origin,
                     &fp.cam_to_local,
+                    &fp.local_to_cam,
                     zmin,
                     NEAR,
                     &lanes.dx[..n],
@@ -313,37 +346,20 @@ pub fn render(
                     break;
                 }
             }
-            // Each hit's camera-frame normal and material, into the lanes.
+            // Each hit's depth, camera-frame normal and look, into the lanes.
+            #[allow(clippy::needless_range_loop)] // one index into eight arrays
             for k in 0..n {
                 let pi = hits.id[k];
-                let n_local = Vector::new(hits.n[0][k], hits.n[1][k], hits.n[2][k]);
                 let hit = pi != u32::MAX;
+                let look = if hit { &looks[pi as usize] } else { &MISS };
                 lanes.hit[k] = if hit { 1.0 } else { 0.0 };
-                let (t, nc, mat) = if hit {
-                    let prim = &geo.prims[pi as usize];
-                    (
-                        hits.t[k],
-                        frame_prims[pi as usize].local_to_cam * n_local,
-                        prim.material,
-                    )
-                } else {
-                    (0.0, Vector::ZERO, NO_HIT)
-                };
-                lanes.t[k] = t;
-                lanes.n[0][k] = nc.x;
-                lanes.n[1][k] = nc.y;
-                lanes.n[2][k] = nc.z;
-                mats[k] = mat;
-                if opts.shade {
-                    let (albedo, checker) = match geo.materials.get(mat as usize) {
-                        Some(m) if hit => (m.color, m.checker),
-                        _ => ([0.0; 3], false),
-                    };
-                    for (lane, a) in lanes.albedo.iter_mut().zip(albedo) {
-                        lane[k] = a;
-                    }
-                    lanes.checker[k] = if checker { 1.0 } else { 0.0 };
+                lanes.t[k] = if hit { hits.t[k] } else { 0.0 };
+                for c in 0..3 {
+                    lanes.n[c][k] = if hit { hits.n[c][k] } else { 0.0 };
+                    lanes.albedo[c][k] = look.albedo[c];
                 }
+                lanes.checker[k] = look.checker;
+                mats[k] = look.material;
             }
             shade_tile(&lighting, &lanes, &mut shaded, opts.shade);
             for r in 0..rows {
