@@ -17,7 +17,7 @@
 use crate::util::InvalidConfig;
 use serde::{Deserialize, Serialize};
 
-use wide::f32x8;
+use wide::{f32x8, i32x8};
 
 use super::render::{RenderOutput, NO_HIT};
 
@@ -393,6 +393,162 @@ impl Flying<'_> {
     }
 }
 
+/// `(x as i32 as usize).min(last)` per lane for `x >= 0` (saturating beyond i32, as the
+/// conversion does), and the index as a float: the table lookups' index and `j as f32`.
+#[inline(always)]
+fn table_index(x: f32x8, last: usize) -> ([usize; 8], f32x8) {
+    let last = last.min(i32::MAX as usize) as i32;
+    let t = x.fast_trunc_int();
+    // Truncation past i32 gives i32::MIN, where the saturating conversion gives i32::MAX.
+    let over = t.simd_lt(i32x8::ZERO) | t.simd_gt(i32x8::splat(last));
+    let j = over.select(i32x8::splat(last), t);
+    (j.to_array().map(|j| j as usize), f32x8::from_i32x8(j))
+}
+
+/// The range stage over one frame (after the flying pixels): dropout, range noise, quantisation
+/// and the range limits of each return, from its own counter-based draw.
+struct RangeNoise<'a> {
+    cfg: &'a NoiseConfig,
+    table: &'a RangeTable,
+    normals: &'a [f32],
+    /// Per material: reflectivity and sigma at 1 m.
+    materials: &'a [(f32, f32)],
+    unknown: (f32, f32),
+    largest_deviate: f32,
+    skip_above: f32,
+    strong: f32,
+    return_base: u64,
+    inv_unit: f32,
+    material: &'a [u16],
+    cos_incidence: &'a [f32],
+}
+
+impl RangeNoise<'_> {
+    /// The measured depth of pixel `i` whose depth after mixing is `zm` (positive or not a
+    /// number); 0 for no return.
+    #[inline]
+    fn pixel(&self, i: usize, mut zm: f32) -> f32 {
+        let cfg = self.cfg;
+        let (rho, sigma_scale) = self
+            .materials
+            .get(self.material[i] as usize)
+            .copied()
+            .unwrap_or(self.unknown);
+        let sigma = sigma_scale * self.table.pow(zm);
+        if zm - sigma * self.largest_deviate > self.skip_above {
+            return 0.0;
+        }
+        let (u_drop, u_normal) = units(hash_pixel(self.return_base, i as u64));
+        let cos = self.cos_incidence[i];
+        if cfg.dropout_signal > 0.0
+            && rho * cos <= self.strong * (zm * zm).max(1e-6)
+            && u_drop < cfg.dropout_probability(zm, cos, rho)
+        {
+            return 0.0;
+        }
+        if sigma > 0.0 {
+            zm += sigma * standard_normal(self.normals, u_normal);
+        }
+        if self.inv_unit > 0.0 && zm > 0.0 {
+            // Round half up by truncation (depths are positive; avoids a libm call per pixel).
+            zm = round_half_up_positive(zm * self.inv_unit + 0.5) * cfg.depth_unit;
+        }
+        if zm >= cfg.min_distance && zm <= cfg.max_distance {
+            zm
+        } else {
+            0.0
+        }
+    }
+
+    /// Pixels `i..i + 8` in place, as [`Self::pixel`] gives them bit for bit: the arithmetic in
+    /// vector lanes, in the same operations and order; the table lookups, the hashes and the
+    /// rare exponential of a weak return per lane. A pixel without a return (depth 0 or below)
+    /// is left as it is; one whose depth is not a number goes through [`Self::pixel`].
+    #[inline]
+    fn lanes(&self, i: usize, out: &mut [f32; 8]) {
+        let cfg = self.cfg;
+        let s = f32x8::splat;
+        let z = f32x8::new(*out);
+        let live = z.simd_gt(f32x8::ZERO);
+        let nan = z.is_nan();
+        let (live_bits, nan_bits) = (live.to_bitmask(), nan.to_bitmask());
+        if live_bits == 0 && nan_bits == 0 {
+            return;
+        }
+        let zs = z.to_array();
+        // Per lane: the material's reflectivity and sigma scale, and the range table's entries.
+        let (mut rho, mut scale) = ([0.0f32; 8], [0.0f32; 8]);
+        let (mut p0, mut p1) = ([0.0f32; 8], [0.0f32; 8]);
+        let table = &self.table.values;
+        // `RangeTable::pow`'s index and fraction (lanes without a return read entry 0).
+        let x = live.select((z * s(self.table.inv_step)).max(f32x8::ZERO), f32x8::ZERO);
+        let (j, jf) = table_index(x, table.len() - 2);
+        for k in 0..8 {
+            (rho[k], scale[k]) = self
+                .materials
+                .get(self.material[i + k] as usize)
+                .copied()
+                .unwrap_or(self.unknown);
+            (p0[k], p1[k]) = (table[j[k]], table[j[k] + 1]);
+        }
+        let (p0, p1) = (f32x8::new(p0), f32x8::new(p1));
+        let pow = p0 + (p1 - p0) * (x - jf);
+        let sigma = f32x8::new(scale) * pow;
+        let near = !(z - sigma * s(self.largest_deviate)).simd_gt(s(self.skip_above));
+        let mut work = (live & near).to_bitmask();
+        // The draws: two 24-bit uniforms per pixel from its hash, as `units` forms them.
+        let (mut a, mut b) = ([0i32; 8], [0i32; 8]);
+        for k in 0..8 {
+            let h = hash_pixel(self.return_base, (i + k) as u64);
+            (a[k], b[k]) = ((h >> 40) as i32, ((h >> 8) & 0xFF_FFFF) as i32);
+        }
+        let unit = |v: [i32; 8]| {
+            (f32x8::from_i32x8(i32x8::new(v)) + s(0.5)) * s(1.0 / (1u64 << 24) as f32)
+        };
+        let (u_drop, u_normal) = (unit(a), unit(b));
+        if cfg.dropout_signal > 0.0 {
+            let cos = f32x8::new(self.cos_incidence[i..i + 8].try_into().expect("8 lanes"));
+            let weak = (f32x8::new(rho) * cos).simd_le(s(self.strong) * (z * z).max(s(1e-6)));
+            let mut weak = weak.to_bitmask() & work;
+            let (cs, ud) = (cos.to_array(), u_drop.to_array());
+            while weak != 0 {
+                let k = weak.trailing_zeros() as usize;
+                weak &= weak - 1;
+                if ud[k] < cfg.dropout_probability(zs[k], cs[k], rho[k]) {
+                    work &= !(1 << k);
+                }
+            }
+        }
+        // `standard_normal`'s lookup per lane, its interpolation in lanes.
+        let x = u_normal * s((self.normals.len() - 1) as f32);
+        let (j, jf) = table_index(x, self.normals.len() - 2);
+        let (mut q0, mut q1) = ([0.0f32; 8], [0.0f32; 8]);
+        for k in 0..8 {
+            (q0[k], q1[k]) = (self.normals[j[k]], self.normals[j[k] + 1]);
+        }
+        let (q0, q1) = (f32x8::new(q0), f32x8::new(q1));
+        let deviate = q0 + (q1 - q0) * (x - jf);
+        let mut zm = sigma.simd_gt(f32x8::ZERO).select(z + sigma * deviate, z);
+        let mut wide_lanes = 0;
+        if self.inv_unit > 0.0 {
+            let v = zm * s(self.inv_unit) + s(0.5);
+            // Below 2^31 the truncation through i32 is `round_half_up_positive`'s; beyond, per lane.
+            wide_lanes = v.simd_ge(s(2_147_483_648.0)).to_bitmask();
+            let rounded = f32x8::from_i32x8(v.fast_trunc_int()) * s(cfg.depth_unit);
+            zm = zm.simd_gt(f32x8::ZERO).select(rounded, zm);
+        }
+        let inside = zm.simd_ge(s(cfg.min_distance)) & zm.simd_le(s(cfg.max_distance));
+        let result = (inside & zm).to_array();
+        for k in 0..8 {
+            if (nan_bits >> k) & 1 != 0 || (wide_lanes >> k) & 1 != 0 && (work >> k) & 1 != 0 {
+                out[k] = self.pixel(i + k, zs[k]);
+            } else if (live_bits >> k) & 1 != 0 {
+                out[k] = if (work >> k) & 1 != 0 { result[k] } else { 0.0 };
+            }
+        }
+    }
+}
+
 /// Applies the noise model to exact depth. Returns measured depth (m), 0 where there is no return.
 /// `reflectivity` gives each material's reflectivity.
 pub fn apply_noise(
@@ -482,39 +638,29 @@ pub fn apply_noise_within(
             }
         }
     }
-    // The range noise in a pass of its own: a shorter loop body lets the processor overlap more
-    // pixels' table lookups and hashes (measured: the two passes take a tenth less time than one).
-    for (i, o) in out.iter_mut().enumerate() {
-        let mut zm = *o;
-        if zm <= 0.0 {
-            continue;
-        }
-        *o = 0.0;
-        let (rho, sigma_scale) = materials
-            .get(frame.material[i] as usize)
-            .copied()
-            .unwrap_or(unknown);
-        let sigma = sigma_scale * table.pow(zm);
-        if zm - sigma * largest_deviate > skip_above {
-            continue;
-        }
-        let (u_drop, u_normal) = units(hash_pixel(return_base, i as u64));
-        let cos = frame.cos_incidence[i];
-        if cfg.dropout_signal > 0.0
-            && rho * cos <= strong * (zm * zm).max(1e-6)
-            && u_drop < cfg.dropout_probability(zm, cos, rho)
-        {
-            continue;
-        }
-        if sigma > 0.0 {
-            zm += sigma * standard_normal(normals, u_normal);
-        }
-        if inv_unit > 0.0 && zm > 0.0 {
-            // Round half up by truncation (depths are positive; avoids a libm call per pixel).
-            zm = round_half_up_positive(zm * inv_unit + 0.5) * cfg.depth_unit;
-        }
-        if zm >= cfg.min_distance && zm <= cfg.max_distance {
-            *o = zm;
+    // The range noise in a pass of its own, eight pixels at a time (the tail and any lane whose
+    // depth is not a number one at a time).
+    let range = RangeNoise {
+        cfg,
+        table: &table,
+        normals,
+        materials: &materials,
+        unknown,
+        largest_deviate,
+        skip_above,
+        strong,
+        return_base,
+        inv_unit,
+        material: &frame.material,
+        cos_incidence: &frame.cos_incidence,
+    };
+    let full = out.len() / 8 * 8;
+    for i in (0..full).step_by(8) {
+        range.lanes(i, (&mut out[i..i + 8]).try_into().expect("8 lanes"));
+    }
+    for (i, o) in out.iter_mut().enumerate().skip(full) {
+        if !(*o <= 0.0) {
+            *o = range.pixel(i, *o);
         }
     }
     out
@@ -526,8 +672,8 @@ mod tests {
     use crate::sensor::camera::Intrinsics;
     use crate::util::rng::Rng;
 
-    /// The noise model as it was before the flying-pixel stage worked eight pixels at a time: the
-    /// vectorised one must give the same depths bit for bit.
+    /// The noise model as it was before its flying-pixel and range stages worked eight pixels at
+    /// a time: the vectorised one must give the same depths bit for bit.
     fn apply_noise_within_reference(
         frame: &RenderOutput,
         reflectivity: &[f32],
@@ -701,7 +847,7 @@ mod tests {
     }
 
     #[test]
-    fn vectorised_flying_pixels_match_the_scalar_model_bit_for_bit() {
+    fn vectorised_noise_matches_the_scalar_model_bit_for_bit() {
         let always = NoiseConfig {
             flying_prob: 1.0,
             ..NoiseConfig::default()
