@@ -658,6 +658,11 @@ fn malformed_experiment_files_name_the_field_and_value() {
             vec!["setting[0].demos", "at least 1"],
         ),
         (
+            "demos = 1",
+            "demos = 1\ndemo_max_seconds = -5",
+            vec!["setting[0].demo_max_seconds", "-5", "positive"],
+        ),
+        (
             "view = \"ego\"",
             "view = \"ego\"\nscene = \"garage\"",
             vec!["setting[0].scene", "'garage'", "kitchen"],
@@ -764,6 +769,39 @@ fn shipped_experiments_parse_and_plan() {
         assert!(t.resolved(8000).steps >= 2 * one - 1);
     }
     assert!(pl.demos.iter().all(|d| d.heldout == 1));
+}
+
+#[test]
+fn a_setting_can_give_its_demonstrations_more_time_without_moving_other_cells() {
+    let base = tiny_plan();
+    let longer = TINY.replace("demos = 1\n", "demos = 1\ndemo_max_seconds = 90\n");
+    let e = Experiment::parse(&longer, "tiny.toml", Path::new(".")).unwrap();
+    let pl = plan(&e, Profile::Cpu, Path::new("."), "tiny.toml").unwrap();
+    assert_eq!(
+        base.demos[0].config.max_seconds, 40.0,
+        "the profile's limit"
+    );
+    assert_eq!(pl.demos[0].config.max_seconds, 90.0, "the setting's own");
+    assert_ne!(base.demos[0].key, pl.demos[0].key);
+    // Unset, the field leaves the stage keys as they were: the capability table's Pick&Place
+    // cells keep the identities of the cells committed before it existed (results/points holds
+    // the same iDP3 cell under this id).
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/capability.toml");
+    let (e, dir) = Experiment::load(&p).unwrap();
+    let pl = plan(&e, Profile::Cpu, &dir, "capability.toml").unwrap();
+    assert!(
+        pl.cells[0].id.starts_with("f3a405e443c3"),
+        "{}",
+        pl.cells[0].id
+    );
+    for d in &pl.demos {
+        let want = if d.task != idp3::sim::task::TaskKind::PickPlace {
+            1200.0
+        } else {
+            600.0
+        };
+        assert_eq!(d.config.max_seconds, want, "{:?}", d.task);
+    }
 }
 
 #[test]

@@ -209,6 +209,12 @@ pub struct SettingSpec {
     /// The evaluation scene (a generalization setting); default: the training scene.
     #[serde(default)]
     pub eval_scene: Option<String>,
+    /// This setting's demonstrations give up after this much simulated time (s); default: the
+    /// profile's `demo_max_seconds`. For tasks whose rounds take longer (the operator pours or
+    /// wipes for about 31-33 s a round, so 20 rounds do not fit in the default 600 s). Unset, it leaves the
+    /// setting's stage keys as they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demo_max_seconds: Option<f64>,
 }
 
 fn default_scene() -> String {
@@ -499,6 +505,15 @@ impl Experiment {
             }
             if s.demos == 0 {
                 return Err(bad(f("demos"), "0".into(), "must be at least 1"));
+            }
+            if let Some(t) = s.demo_max_seconds {
+                if !(t.is_finite() && t > 0.0) {
+                    return Err(bad(
+                        f("demo_max_seconds"),
+                        t.to_string(),
+                        "must be a positive number of seconds",
+                    ));
+                }
             }
             for (k, r) in [
                 ("scene", Some(&s.scene)),

@@ -322,7 +322,7 @@ fn demo_stage(
     })?;
     let config = DemoConfig {
         rounds: p.demo_rounds,
-        max_seconds: p.demo_max_seconds,
+        max_seconds: s.demo_max_seconds.unwrap_or(p.demo_max_seconds),
         world_cloud_in_ego: world_cloud_in_ego && s.view == View::Ego,
         ..DemoConfig::default()
     };
