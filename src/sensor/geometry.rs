@@ -95,37 +95,24 @@ impl Primitive {
         }
     }
 
-    /// [`Self::intersect_local`] for a bundle of rays from one camera origin (`origin`, local
-    /// frame), with camera-frame directions `(dx[k], dy[k], 1)`: each ray whose best hit so far
-    /// (`hits.t`) lies beyond `zmin` is tested, and a closer hit replaces its entry in `hits`, with
-    /// its normal turned into the camera frame by `local_to_cam` (what shading reads, so each
-    /// pixel's is ready when the tile is done). Returns whether any ray was tested. The shape is matched once per bundle, not once per
-    /// ray; each ray sees exactly the tests, in the same order, as one at a time. Boxes (most of a
-    /// scene) are tested eight rays at a time in vector lanes, with the same floating-point
-    /// operations as [`ray_box`], so the hits are bit-identical to it.
-    #[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
-    pub fn intersect_bundle(
-        &self,
-        origin: Vector,
-        cam_to_local: &Matrix,
-        local_to_cam: &Matrix,
-        zmin: f32,
-        t_min: f32,
-        dx: &[f32],
-        dy: &[f32],
-        hits: &mut BundleHits,
-        id: u32,
-    ) -> bool {
-        let o = origin;
-        let rot = (cam_to_local, local_to_cam);
+    /// [`Self::intersect_local`] for a bundle of rays (see [`RayBundle`]): each ray whose best hit
+    /// so far (`hits.t`) lies beyond the bundle's `zmin` is tested, and a closer hit replaces its
+    /// entry in `hits`, with its normal turned into the camera frame (what shading reads, so each
+    /// pixel's is ready when the tile is done). Returns whether any ray was tested. The shape is
+    /// matched once per bundle, not once per ray; each ray sees exactly the tests, in the same
+    /// order, as one at a time. Boxes (most of a scene) are tested eight rays at a time in vector
+    /// lanes, with the same floating-point operations as [`ray_box`], so the hits are
+    /// bit-identical to it.
+    pub fn intersect_bundle(&self, rays: &RayBundle<'_>, hits: &mut BundleHits, id: u32) -> bool {
+        let (o, t_min) = (rays.origin, rays.t_min);
         let scalar = |from: usize,
                       hits: &mut BundleHits,
                       hit: &dyn Fn(Vector, f32) -> Option<(f32, Vector)>| {
-            each(rot, zmin, dx, dy, from, hits, id, hit)
+            each(rays, from, hits, id, hit)
         };
         match self.shape {
             PrimShape::Cuboid { half } => {
-                let (tested, done) = box_lanes(o, half, rot, zmin, t_min, dx, dy, hits, id);
+                let (tested, done) = box_lanes(rays, half, hits, id);
                 let rest = scalar(done, hits, &|d, t| ray_box(o, d, half, t_min, t));
                 tested | rest
             }
@@ -150,6 +137,22 @@ impl Primitive {
 
 /// Rays per bundle: the renderer's 8 x 8-pixel tile.
 pub const BUNDLE: usize = 64;
+
+/// One tile's rays as one primitive sees them: from one camera origin, with camera-frame
+/// directions `(dx[k], dy[k], 1)`.
+pub struct RayBundle<'a> {
+    /// The camera origin in the primitive's local frame.
+    pub origin: Vector,
+    /// Camera-to-local rotation (for the directions) and its inverse (for the normals).
+    pub cam_to_local: &'a Matrix,
+    pub local_to_cam: &'a Matrix,
+    /// The nearest depth the primitive can have in this tile: rays already hit nearer skip it.
+    pub zmin: f32,
+    /// Hits at or below this distance do not count.
+    pub t_min: f32,
+    pub dx: &'a [f32],
+    pub dy: &'a [f32],
+}
 
 /// The nearest hit each ray of a bundle has found so far, a lane per ray.
 pub struct BundleHits {
@@ -188,26 +191,22 @@ impl BundleHits {
     }
 }
 
-/// Rays `from..` of a bundle one at a time against `hit(local direction, t_max)`; `rot` is
-/// (camera to local, local to camera).
-#[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
+/// Rays `from..` of a bundle one at a time against `hit(local direction, t_max)`.
 #[inline(always)]
 fn each(
-    (cam_to_local, local_to_cam): (&Matrix, &Matrix),
-    zmin: f32,
-    dx: &[f32],
-    dy: &[f32],
+    rays: &RayBundle<'_>,
     from: usize,
     hits: &mut BundleHits,
     id: u32,
     hit: &dyn Fn(Vector, f32) -> Option<(f32, Vector)>,
 ) -> bool {
     let mut tested = false;
-    for k in from..dx.len() {
-        if zmin < hits.t[k] {
+    for k in from..rays.dx.len() {
+        if rays.zmin < hits.t[k] {
             tested = true;
-            if let Some((t, n)) = hit(*cam_to_local * Vector::new(dx[k], dy[k], 1.0), hits.t[k]) {
-                hits.set(k, t, id, *local_to_cam * n);
+            let d = *rays.cam_to_local * Vector::new(rays.dx[k], rays.dy[k], 1.0);
+            if let Some((t, n)) = hit(d, hits.t[k]) {
+                hits.set(k, t, id, *rays.local_to_cam * n);
             }
         }
     }
@@ -219,19 +218,17 @@ fn each(
 /// lane goes through `ray_box`'s operations in its order (glam's matrix product, `<`/`>`
 /// selections for min and max, the same comparisons), so it finds the same hits bit for bit; a
 /// lane whose direction is not a number takes the scalar path.
-#[allow(clippy::too_many_arguments)] // one bundle's state, kept in the caller's arrays
 #[inline(always)]
-fn box_lanes(
-    o: Vector,
-    half: Vector,
-    (cam_to_local, local_to_cam): (&Matrix, &Matrix),
-    zmin: f32,
-    t_min: f32,
-    dx: &[f32],
-    dy: &[f32],
-    hits: &mut BundleHits,
-    id: u32,
-) -> (bool, usize) {
+fn box_lanes(rays: &RayBundle<'_>, half: Vector, hits: &mut BundleHits, id: u32) -> (bool, usize) {
+    let RayBundle {
+        origin: o,
+        cam_to_local,
+        local_to_cam,
+        zmin,
+        t_min,
+        dx,
+        dy,
+    } = *rays;
     let s = f32x8::splat;
     let load = |a: &[f32], j: usize| f32x8::new(a[j..j + 8].try_into().expect("8 lanes"));
     // glam's min and max (`a < b ? a : b`), not the NaN-aware ones of `wide`.
@@ -597,32 +594,18 @@ mod tests {
 
     /// The bundle test as it was before boxes took eight rays at a time: every ray through
     /// [`ray_box`] on its own.
-    #[allow(clippy::too_many_arguments)] // the arguments of `intersect_bundle`
-    fn box_bundle_reference(
-        prim: &Primitive,
-        origin: Vector,
-        cam_to_local: &Matrix,
-        local_to_cam: &Matrix,
-        zmin: f32,
-        dx: &[f32],
-        dy: &[f32],
-        hits: &mut BundleHits,
-        id: u32,
-    ) -> bool {
+    fn box_bundle_reference(prim: &Primitive, rays: &RayBundle<'_>, hits: &mut BundleHits) {
         let PrimShape::Cuboid { half } = prim.shape else {
             unreachable!("a box")
         };
-        let mut tested = false;
-        for k in 0..dx.len() {
-            if zmin < hits.t[k] {
-                tested = true;
-                let d = *cam_to_local * Vector::new(dx[k], dy[k], 1.0);
-                if let Some((t, n)) = ray_box(origin, d, half, 1e-3, hits.t[k]) {
-                    hits.set(k, t, id, *local_to_cam * n);
+        for k in 0..rays.dx.len() {
+            if rays.zmin < hits.t[k] {
+                let d = *rays.cam_to_local * Vector::new(rays.dx[k], rays.dy[k], 1.0);
+                if let Some((t, n)) = ray_box(rays.origin, d, half, rays.t_min, hits.t[k]) {
+                    hits.set(k, t, 9, *rays.local_to_cam * n);
                 }
             }
         }
-        tested
     }
 
     fn rotation(rng: &mut Rng, axis_aligned: bool) -> Matrix {
@@ -696,31 +679,21 @@ mod tests {
                 id: a.id,
                 n: a.n,
             };
-            let zmin = rng.range(0.0, 1.0) as f32;
+            let b_before = b.t;
             let to_cam = cam_to_local.transpose();
-            let got = prim.intersect_bundle(
+            let rays = RayBundle {
                 origin,
-                &cam_to_local,
-                &to_cam,
-                zmin,
-                1e-3,
-                &dx,
-                &dy,
-                &mut a,
-                9,
-            );
-            let want = box_bundle_reference(
-                &prim,
-                origin,
-                &cam_to_local,
-                &to_cam,
-                zmin,
-                &dx,
-                &dy,
-                &mut b,
-                9,
-            );
-            assert_eq!(got, want, "case {case}: tested");
+                cam_to_local: &cam_to_local,
+                local_to_cam: &to_cam,
+                zmin: rng.range(0.0, 1.0) as f32,
+                t_min: 1e-3,
+                dx: &dx,
+                dy: &dy,
+            };
+            let tested = prim.intersect_bundle(&rays, &mut a, 9);
+            box_bundle_reference(&prim, &rays, &mut b);
+            let want = (0..n).any(|k| rays.zmin < b_before[k]);
+            assert_eq!(tested, want, "case {case}: tested");
             for k in 0..n {
                 let same = a.t[k].to_bits() == b.t[k].to_bits()
                     && a.id[k] == b.id[k]

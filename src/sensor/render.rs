@@ -9,7 +9,7 @@ use rapier3d::math::{Matrix, Pose, Vector};
 use rayon::prelude::*;
 
 use super::camera::Intrinsics;
-use super::geometry::{BundleHits, PrimShape, SceneGeometry, BUNDLE};
+use super::geometry::{BundleHits, PrimShape, RayBundle, SceneGeometry, BUNDLE};
 use super::shade::{shade_tile, Lighting, TileLanes, TileShade};
 
 const TILE: usize = 8;
@@ -330,17 +330,16 @@ pub fn render(
             hits.reset(n, opts.max_depth);
             for &(zmin, pi) in list {
                 let fp = &frame_prims[pi as usize];
-                let tested = geo.prims[pi as usize].intersect_bundle(
-                    fp.origin,
-                    &fp.cam_to_local,
-                    &fp.local_to_cam,
+                let rays = RayBundle {
+                    origin: fp.origin,
+                    cam_to_local: &fp.cam_to_local,
+                    local_to_cam: &fp.local_to_cam,
                     zmin,
-                    NEAR,
-                    &lanes.dx[..n],
-                    &lanes.dy[..n],
-                    &mut hits,
-                    pi,
-                );
+                    t_min: NEAR,
+                    dx: &lanes.dx[..n],
+                    dy: &lanes.dy[..n],
+                };
+                let tested = geo.prims[pi as usize].intersect_bundle(&rays, &mut hits, pi);
                 // The list is sorted by nearest depth: no later entry can be closer either.
                 if !tested {
                     break;
