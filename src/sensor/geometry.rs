@@ -657,9 +657,9 @@ mod tests {
                     _ => {}
                 }
             }
-            if case % 11 == 0 {
-                dx[rng.below(n)] = f32::NAN;
-                odd_lanes += 1;
+            let nan_ray = (case % 11 == 0).then(|| rng.below(n));
+            if let Some(k) = nan_ray {
+                dx[k] = f32::NAN;
             }
             let mut a = BundleHits::default();
             for k in 0..n {
@@ -694,6 +694,8 @@ mod tests {
             box_bundle_reference(&prim, &rays, &mut b);
             let want = (0..n).any(|k| rays.zmin < b_before[k]);
             assert_eq!(tested, want, "case {case}: tested");
+            // A NaN ray that is tested (in a lane group or the tail) goes one at a time.
+            odd_lanes += nan_ray.is_some_and(|k| rays.zmin < b_before[k]) as usize;
             for k in 0..n {
                 let same = a.t[k].to_bits() == b.t[k].to_bits()
                     && a.id[k] == b.id[k]
@@ -717,6 +719,6 @@ mod tests {
         // The cases must reach both of the box's paths and the lanes that go one at a time.
         assert!(hits_seen > 2000, "hits: {hits_seen}");
         assert!(from_inside > 100, "hits from inside: {from_inside}");
-        assert!(odd_lanes > 100);
+        assert!(odd_lanes > 100, "tested NaN rays: {odd_lanes}");
     }
 }

@@ -190,13 +190,21 @@ fn hash_pixel(base: u64, pixel: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The two 24-bit halves of a hash that [`units`] turns into uniforms, as i32 (exact, and one
+/// conversion instruction where u64 takes several).
+#[inline(always)]
+fn unit_bits(h: u64) -> (i32, i32) {
+    ((h >> 40) as i32, ((h >> 8) & 0xFF_FFFF) as i32)
+}
+
+/// The spacing of [`units`]' values: 2^-24.
+const UNIT: f32 = 1.0 / (1u64 << 24) as f32;
+
 /// Two independent uniforms in (0, 1) from one hash (its high and low halves).
 #[inline]
 fn units(h: u64) -> (f32, f32) {
-    // 24-bit values, converted through i32 (exact, and one instruction where u64 takes several).
-    let a = ((h >> 40) as i32 as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
-    let b = (((h >> 8) & 0xFF_FFFF) as i32 as f32 + 0.5) * (1.0 / (1u64 << 24) as f32);
-    (a, b)
+    let (a, b) = unit_bits(h);
+    ((a as f32 + 0.5) * UNIT, (b as f32 + 0.5) * UNIT)
 }
 
 /// Standard normal by inverse-CDF lookup: 4096 equal-probability cells, each at its exact conditional
@@ -499,12 +507,9 @@ impl RangeNoise<'_> {
         // The draws: two 24-bit uniforms per pixel from its hash, as `units` forms them.
         let (mut a, mut b) = ([0i32; 8], [0i32; 8]);
         for k in 0..8 {
-            let h = hash_pixel(self.return_base, (i + k) as u64);
-            (a[k], b[k]) = ((h >> 40) as i32, ((h >> 8) & 0xFF_FFFF) as i32);
+            (a[k], b[k]) = unit_bits(hash_pixel(self.return_base, (i + k) as u64));
         }
-        let unit = |v: [i32; 8]| {
-            (f32x8::from_i32x8(i32x8::new(v)) + s(0.5)) * s(1.0 / (1u64 << 24) as f32)
-        };
+        let unit = |v: [i32; 8]| (f32x8::from_i32x8(i32x8::new(v)) + s(0.5)) * s(UNIT);
         let (u_drop, u_normal) = (unit(a), unit(b));
         if cfg.dropout_signal > 0.0 {
             let cos = f32x8::new(self.cos_incidence[i..i + 8].try_into().expect("8 lanes"));
